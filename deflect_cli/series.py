@@ -1,0 +1,88 @@
+"""Decoded sensor streams as plain numeric arrays (no I/O): what readers produce, what the
+simulator writes, what the Madgwick stage and the alignment consume.
+
+Conventions: time is integer nanoseconds (``stamp_ns``, int64, sorted ascending); quaternions
+are xyzw; positions in metres; angular rates in rad/s; accelerations in m/s².
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class JointStateSeries:
+    """``sensor_msgs/JointState`` positions.
+
+    stamp_ns : (T,) int64
+    names : joint names, the columns of ``position``
+    position : (T, J) float64, NaN where a message lacked that joint
+    """
+
+    stamp_ns: IntArray
+    names: tuple[str, ...]
+    position: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+@dataclass(frozen=True)
+class ImuSeries:
+    """``sensor_msgs/Imu`` samples in the IMU's own axes.
+
+    stamp_ns : (T,) int64
+    gyro : (T, 3) rad/s
+    accel : (T, 3) m/s² (specific force: reads +g upwards at rest)
+    quat_xyzw : (T, 4) or None, the message's orientation where it carries one
+    """
+
+    stamp_ns: IntArray
+    gyro: FloatArray
+    accel: FloatArray
+    quat_xyzw: FloatArray | None = None
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+@dataclass(frozen=True)
+class PoseSeries:
+    """Poses of a frame (a marker), or orientations only (``position`` NaN) from an IMU stage.
+
+    stamp_ns : (T,) int64
+    position : (T, 3) m
+    quat_xyzw : (T, 4) unit, w >= 0 not required
+    """
+
+    stamp_ns: IntArray
+    position: FloatArray
+    quat_xyzw: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
+
+
+Series = JointStateSeries | ImuSeries | PoseSeries
+
+
+@dataclass
+class StreamCounts:
+    """What happened to one stream's messages: read, kept, and dropped with reasons."""
+
+    read: int = 0
+    kept: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+
+    def drop(self, reason: str, n: int = 1) -> None:
+        if n:
+            self.dropped[reason] = self.dropped.get(reason, 0) + int(n)
+
+    def as_dict(self) -> dict[str, object]:
+        return {"read": self.read, "kept": self.kept, "dropped": dict(self.dropped)}
