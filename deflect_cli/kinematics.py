@@ -26,6 +26,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from deflect_cli.errors import ModelError
+from deflect_cli.fastmath import sincos_half
 
 FloatArray = NDArray[np.float64]
 
@@ -198,7 +199,9 @@ class BatchedFK:
     """Positions and quaternions of chosen frames for many state vectors at once.
 
     Call with ``x (N, m)`` to get ``pos (N, F, 3)`` and ``quat (N, F, 4)`` (xyzw, w >= 0) in
-    the robot's base frame, F = ``len(frames)`` in the order given.
+    the robot's base frame, F = ``len(frames)`` in the order given. The filter uses
+    :meth:`evaluate_soa` on its (m, N) particle layout, which writes (F, 3, N) and (F, 4, N)
+    arrays so that every loop over particles is contiguous and vectorises.
     """
 
     def __init__(self, robot: RobotModel, frames: Sequence[str]) -> None:
@@ -206,7 +209,7 @@ class BatchedFK:
         self.frames = tuple(frames)
         fids = [robot._check_frame(f, "frame") for f in self.frames]
         data = model.createData()
-        pin.forwardKinematics(model, data, robot.q_hold)
+        pin.framesForwardKinematics(model, data, robot.q_hold)
         col_of = {jid: c for c, jid in enumerate(robot._jid)}
         # Joints that some requested frame hangs from, parents before children (Pinocchio's
         # joint order is already topological).
@@ -222,11 +225,10 @@ class BatchedFK:
         self._parent = np.full(J, -1, dtype=np.int64)
         self._col = np.full(J, -1, dtype=np.int64)
         self._axis = np.zeros((J, 3))
-        self._R = np.zeros((J, 3, 3))
+        self._q = np.zeros((J, 4))
         self._t = np.zeros((J, 3))
         for k, j in enumerate(chain):
-            p = model.parents[j]
-            self._parent[k] = pos_in_chain.get(p, -1)
+            self._parent[k] = pos_in_chain.get(model.parents[j], -1)
             if j in col_of:
                 c = col_of[j]
                 self._col[k] = c
@@ -234,19 +236,19 @@ class BatchedFK:
                 M = model.jointPlacements[j]
             else:  # held joint: its whole motion is a constant placement
                 M = data.liMi[j]
-            self._R[k] = M.rotation
+            self._q[k] = pin.Quaternion(M.rotation).coeffs()
             self._t[k] = M.translation
         F = len(fids)
         self._fparent = np.full(F, -1, dtype=np.int64)
-        self._fR = np.zeros((F, 3, 3))
+        self._fq = np.zeros((F, 4))
         self._ft = np.zeros((F, 3))
         for i, fid in enumerate(fids):
             fr = model.frames[fid]
             self._fparent[i] = pos_in_chain.get(fr.parentJoint, -1)
-            self._fR[i] = fr.placement.rotation
+            self._fq[i] = pin.Quaternion(fr.placement.rotation).coeffs()
             self._ft[i] = fr.placement.translation
         # Root transform: inverse pose of the base frame, which must not move with the state.
-        self._R0 = np.eye(3)
+        self._q0 = np.array([0.0, 0.0, 0.0, 1.0])
         self._t0 = np.zeros(3)
         if robot.base_frame is not None:
             bid = model.getFrameId(robot.base_frame)
@@ -258,130 +260,104 @@ class BatchedFK:
                         f"'{model.names[j]}'; choose a frame fixed to the root"
                     )
                 j = model.parents[j]
-            pin.framesForwardKinematics(model, data, robot.q_hold)
             Tinv = data.oMf[bid].inverse()
-            self._R0 = Tinv.rotation.copy()
+            self._q0 = pin.Quaternion(Tinv.rotation).coeffs().copy()
             self._t0 = Tinv.translation.copy()
         self.m = robot.m
+        self._work: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     def __call__(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        x = np.ascontiguousarray(x, dtype=np.float64)
+        x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.m:
             raise ValueError(f"'x' must have shape (N, {self.m}), got {x.shape}")
         N = x.shape[0]
         F = len(self.frames)
-        pos = np.empty((N, F, 3))
-        quat = np.empty((N, F, 4))
-        _fk_kernel(x, self._parent, self._col, self._axis, self._R, self._t, self._fparent,
-                   self._fR, self._ft, self._R0, self._t0, pos, quat)
-        return pos, quat
+        pos = np.empty((F, 3, N))
+        quat = np.empty((F, 4, N))
+        self.evaluate_soa(np.ascontiguousarray(x.T), pos, quat)
+        return pos.transpose(2, 0, 1), quat.transpose(2, 0, 1)
+
+    def evaluate_soa(self, xT: FloatArray, pos: FloatArray, quat: FloatArray) -> None:
+        """FK for particles ``xT (m, N)`` into ``pos (F, 3, N)`` and ``quat (F, 4, N)``."""
+        N = xT.shape[1]
+        work = self._work.get(N)
+        if work is None:
+            J = self._parent.shape[0]
+            work = (np.empty((J, 4, N)), np.empty((J, 3, N)))
+            self._work = {N: work}
+        _fk_kernel(xT, self._parent, self._col, self._axis, self._q, self._t, self._fparent,
+                   self._fq, self._ft, self._q0, self._t0, work[0], work[1], pos, quat)
 
 
-@numba.njit(cache=True, fastmath=False)
-def _fk_kernel(x, parent, col, axis, Rj, tj, fparent, fR, ft, R0, t0, pos, quat):  # type: ignore[no-untyped-def]
-    N = x.shape[0]
+@numba.njit(cache=True, fastmath=True)
+def _fk_kernel(xT, parent, col, axis, qj, tj, fparent, fq, ft, q0, t0, Q, T, pos, quat):  # type: ignore[no-untyped-def]
+    # Pose of joint k in the root: oMi[k] = oMi[parent] * placement[k] * exp(axis_k * theta),
+    # kept as a quaternion Q[k] and translation T[k]; then each frame oMf = oMi[parent] * fM.
+    N = xT.shape[1]
     J = parent.shape[0]
     F = fparent.shape[0]
-    Ro = np.empty((J, 3, 3))  # oMi rotation of each chain joint
-    to = np.empty((J, 3))
-    A = np.empty((3, 3))
-    B = np.empty((3, 3))
-    for n in range(N):
-        for k in range(J):
-            p = parent[k]
-            # parent pose (universe = root transform)
+    for k in range(J):
+        p = parent[k]
+        c = col[k]
+        ax, ay, az = axis[k, 0], axis[k, 1], axis[k, 2]
+        bx, by, bz, bw = qj[k, 0], qj[k, 1], qj[k, 2], qj[k, 3]
+        tx, ty, tz = tj[k, 0], tj[k, 1], tj[k, 2]
+        for n in range(N):
             if p < 0:
-                for a in range(3):
-                    for b in range(3):
-                        A[a, b] = R0[a, b]
-                PR = A
-                pt0, pt1, pt2 = t0[0], t0[1], t0[2]
+                px, py, pz, pw = q0[0], q0[1], q0[2], q0[3]
+                ox, oy, oz = t0[0], t0[1], t0[2]
             else:
-                PR = Ro[p]
-                pt0, pt1, pt2 = to[p, 0], to[p, 1], to[p, 2]
-            # placement rotation times the joint's own rotation about its axis (Rodrigues)
-            c = col[k]
+                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
+                ox, oy, oz = T[p, 0, n], T[p, 1, n], T[p, 2, n]
+            # translation: parent origin + parent rotation applied to the placement offset
+            ux = 2.0 * (py * tz - pz * ty)
+            uy = 2.0 * (pz * tx - px * tz)
+            uz = 2.0 * (px * ty - py * tx)
+            T[k, 0, n] = ox + tx + pw * ux + (py * uz - pz * uy)
+            T[k, 1, n] = oy + ty + pw * uy + (pz * ux - px * uz)
+            T[k, 2, n] = oz + tz + pw * uz + (px * uy - py * ux)
+            # parent ⊙ placement
+            aw = pw * bw - px * bx - py * by - pz * bz
+            a0 = pw * bx + px * bw + py * bz - pz * by
+            a1 = pw * by - px * bz + py * bw + pz * bx
+            a2 = pw * bz + px * by - py * bx + pz * bw
             if c >= 0:
-                th = x[n, c]
-                s = np.sin(th)
-                co = np.cos(th)
-                v = 1.0 - co
-                ux, uy, uz = axis[k, 0], axis[k, 1], axis[k, 2]
-                r00 = co + ux * ux * v
-                r01 = ux * uy * v - uz * s
-                r02 = ux * uz * v + uy * s
-                r10 = uy * ux * v + uz * s
-                r11 = co + uy * uy * v
-                r12 = uy * uz * v - ux * s
-                r20 = uz * ux * v - uy * s
-                r21 = uz * uy * v + ux * s
-                r22 = co + uz * uz * v
-                for a in range(3):
-                    m0, m1, m2 = Rj[k, a, 0], Rj[k, a, 1], Rj[k, a, 2]
-                    B[a, 0] = m0 * r00 + m1 * r10 + m2 * r20
-                    B[a, 1] = m0 * r01 + m1 * r11 + m2 * r21
-                    B[a, 2] = m0 * r02 + m1 * r12 + m2 * r22
+                s, cw = sincos_half(xT[c, n])
+                cx, cy, cz = ax * s, ay * s, az * s
+                Q[k, 0, n] = aw * cx + a0 * cw + a1 * cz - a2 * cy
+                Q[k, 1, n] = aw * cy - a0 * cz + a1 * cw + a2 * cx
+                Q[k, 2, n] = aw * cz + a0 * cy - a1 * cx + a2 * cw
+                Q[k, 3, n] = aw * cw - a0 * cx - a1 * cy - a2 * cz
             else:
-                for a in range(3):
-                    for b in range(3):
-                        B[a, b] = Rj[k, a, b]
-            for a in range(3):
-                Ro[k, a, 0] = PR[a, 0] * B[0, 0] + PR[a, 1] * B[1, 0] + PR[a, 2] * B[2, 0]
-                Ro[k, a, 1] = PR[a, 0] * B[0, 1] + PR[a, 1] * B[1, 1] + PR[a, 2] * B[2, 1]
-                Ro[k, a, 2] = PR[a, 0] * B[0, 2] + PR[a, 1] * B[1, 2] + PR[a, 2] * B[2, 2]
-            to[k, 0] = pt0 + PR[0, 0] * tj[k, 0] + PR[0, 1] * tj[k, 1] + PR[0, 2] * tj[k, 2]
-            to[k, 1] = pt1 + PR[1, 0] * tj[k, 0] + PR[1, 1] * tj[k, 1] + PR[1, 2] * tj[k, 2]
-            to[k, 2] = pt2 + PR[2, 0] * tj[k, 0] + PR[2, 1] * tj[k, 1] + PR[2, 2] * tj[k, 2]
-        for f in range(F):
-            p = fparent[f]
+                Q[k, 0, n] = a0
+                Q[k, 1, n] = a1
+                Q[k, 2, n] = a2
+                Q[k, 3, n] = aw
+    for f in range(F):
+        p = fparent[f]
+        bx, by, bz, bw = fq[f, 0], fq[f, 1], fq[f, 2], fq[f, 3]
+        tx, ty, tz = ft[f, 0], ft[f, 1], ft[f, 2]
+        for n in range(N):
             if p < 0:
-                PR = R0
-                pt0, pt1, pt2 = t0[0], t0[1], t0[2]
+                px, py, pz, pw = q0[0], q0[1], q0[2], q0[3]
+                ox, oy, oz = t0[0], t0[1], t0[2]
             else:
-                PR = Ro[p]
-                pt0, pt1, pt2 = to[p, 0], to[p, 1], to[p, 2]
-            for a in range(3):
-                A[a, 0] = PR[a, 0] * fR[f, 0, 0] + PR[a, 1] * fR[f, 1, 0] + PR[a, 2] * fR[f, 2, 0]
-                A[a, 1] = PR[a, 0] * fR[f, 0, 1] + PR[a, 1] * fR[f, 1, 1] + PR[a, 2] * fR[f, 2, 1]
-                A[a, 2] = PR[a, 0] * fR[f, 0, 2] + PR[a, 1] * fR[f, 1, 2] + PR[a, 2] * fR[f, 2, 2]
-            pos[n, f, 0] = pt0 + PR[0, 0] * ft[f, 0] + PR[0, 1] * ft[f, 1] + PR[0, 2] * ft[f, 2]
-            pos[n, f, 1] = pt1 + PR[1, 0] * ft[f, 0] + PR[1, 1] * ft[f, 1] + PR[1, 2] * ft[f, 2]
-            pos[n, f, 2] = pt2 + PR[2, 0] * ft[f, 0] + PR[2, 1] * ft[f, 1] + PR[2, 2] * ft[f, 2]
-            _rot_to_quat(A, quat, n, f)
-
-
-@numba.njit(cache=True)
-def _rot_to_quat(R, out, n, f):  # type: ignore[no-untyped-def]
-    # Shepperd's method: branch on the largest of trace and diagonal for stability.
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > R[0, 0] and tr > R[1, 1] and tr > R[2, 2]:
-        s = np.sqrt(tr + 1.0) * 2.0
-        w = 0.25 * s
-        x = (R[2, 1] - R[1, 2]) / s
-        y = (R[0, 2] - R[2, 0]) / s
-        z = (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
-        w = (R[2, 1] - R[1, 2]) / s
-        x = 0.25 * s
-        y = (R[0, 1] + R[1, 0]) / s
-        z = (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
-        w = (R[0, 2] - R[2, 0]) / s
-        x = (R[0, 1] + R[1, 0]) / s
-        y = 0.25 * s
-        z = (R[1, 2] + R[2, 1]) / s
-    else:
-        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
-        w = (R[1, 0] - R[0, 1]) / s
-        x = (R[0, 2] + R[2, 0]) / s
-        y = (R[1, 2] + R[2, 1]) / s
-        z = 0.25 * s
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    nrm = np.sqrt(w * w + x * x + y * y + z * z)
-    out[n, f, 0] = x / nrm
-    out[n, f, 1] = y / nrm
-    out[n, f, 2] = z / nrm
-    out[n, f, 3] = w / nrm
+                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
+                ox, oy, oz = T[p, 0, n], T[p, 1, n], T[p, 2, n]
+            ux = 2.0 * (py * tz - pz * ty)
+            uy = 2.0 * (pz * tx - px * tz)
+            uz = 2.0 * (px * ty - py * tx)
+            pos[f, 0, n] = ox + tx + pw * ux + (py * uz - pz * uy)
+            pos[f, 1, n] = oy + ty + pw * uy + (pz * ux - px * uz)
+            pos[f, 2, n] = oz + tz + pw * uz + (px * uy - py * ux)
+            aw = pw * bw - px * bx - py * by - pz * bz
+            a0 = pw * bx + px * bw + py * bz - pz * by
+            a1 = pw * by - px * bz + py * bw + pz * bx
+            a2 = pw * bz + px * by - py * bx + pz * bw
+            # the paper's Rot: the representative with w >= 0; renormalise rounding drift
+            sg = 1.0 if aw >= 0.0 else -1.0
+            inv = sg / np.sqrt(aw * aw + a0 * a0 + a1 * a1 + a2 * a2)
+            quat[f, 0, n] = a0 * inv
+            quat[f, 1, n] = a1 * inv
+            quat[f, 2, n] = a2 * inv
+            quat[f, 3, n] = aw * inv
