@@ -247,8 +247,10 @@ def _summarise(theta, w, level, mean, lo, hi):  # type: ignore[no-untyped-def]
         for n in range(N):
             d[n] = fm_wrap(theta[j, n] - mu)
         ql, qh = _weighted_quantiles(d, w, 0.5 * (1.0 - level), 0.5 * (1.0 + level), bins)
-        lo[j] = mu + ql
-        hi[j] = mu + qh
+        # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
+        # the tail mass sits on one side of the mean
+        lo[j] = mu + min(ql, 0.0)
+        hi[j] = mu + max(qh, 0.0)
 
 
 @numba.njit(cache=True)
