@@ -109,9 +109,10 @@ def _held(reference: np.ndarray) -> np.ndarray:
 def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
     """Read ``log`` for ``config``: decode, Madgwick stage, relative markers, align on ticks."""
     robot = load_robot(config)
-    info, topic_list = list_topics(log)
-    topics = {t.topic for t in topic_list}
+    # listing topics is a pass over the file: only needed to look for the truth streams
+    topics = {t.topic for t in list_topics(log)[1]} if truth else set()
     res = read_streams(log, _requests(config, truth, topics))
+    info = res.info
     series = res.series
     streams: dict[str, dict[str, Any]] = {}
     for name, c in res.counts.items():

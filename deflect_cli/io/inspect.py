@@ -1,0 +1,138 @@
+"""Human-facing summaries of a recording: a topic table and a starting TOML config.
+
+Both take what :func:`deflect_cli.io.reader.list_topics` returns; neither reads files.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+
+from .reader import RecordingInfo, TopicInfo
+
+__all__ = ["format_topics", "config_skeleton"]
+
+_TODO_FRAME = "TODO: URDF frame of this IMU"
+
+
+def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
+    """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, roles."""
+    head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "roles")
+    rows = [
+        (
+            t.topic,
+            t.msgtype,
+            str(t.count),
+            f"{t.rate_hz:.1f}",
+            f"{(t.end_ns - t.start_ns) / 1e9:.2f}",
+            f"{t.max_gap_s:.3f}",
+            ", ".join(t.roles) or "-",
+        )
+        for t in topics
+    ]
+    widths = [max(len(r[k]) for r in [head, *rows]) for k in range(len(head))]
+    right = {2, 3, 4, 5}
+
+    def line(r: Sequence[str]) -> str:
+        cells = [c.rjust(w) if k in right else c.ljust(w) for k, (c, w) in
+                 enumerate(zip(r, widths, strict=True))]
+        return "  ".join(cells).rstrip()
+
+    title = (
+        f"{info.path} ({info.format}, {info.size_bytes} bytes, {info.message_count} messages, "
+        f"sha256 {info.sha256[:12]})"
+    )
+    sep = "  ".join("-" * w for w in widths)
+    return "\n".join([title, line(head), sep, *(line(r) for r in rows)]) + "\n"
+
+
+def _q(s: str) -> str:
+    """A TOML basic string."""
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _qlist(items: Sequence[str]) -> str:
+    return "[" + ", ".join(_q(x) for x in items) + "]"
+
+
+def _name_of(topic: str) -> str:
+    parts = [p for p in re.split(r"[^A-Za-z0-9]+", topic) if p]
+    parts = [p for p in parts if p not in ("data", "raw")] or parts
+    return "_".join(parts) or "stream"
+
+
+def _match_frame(topic: str, frames: Sequence[str]) -> str | None:
+    """A frame whose name appears in the topic (longest first)."""
+    low = topic.lower()
+    for f in sorted(frames, key=len, reverse=True):
+        if f and f.lower() in low:
+            return f
+    return None
+
+
+def config_skeleton(
+    topics: Sequence[TopicInfo], urdf: str, joints: list[str], frames: list[str]
+) -> str:
+    """A starting TOML config for the recording's topics.
+
+    Sections: [robot], [time] (tick = the reference topic), [filter], [reference], one [[imu]]
+    per Imu topic, one [[marker]] per pose topic, [report]. Frames that cannot be guessed from
+    the topic names are left as ``TODO`` strings for the user.
+    """
+    refs = [t for t in topics if "reference" in t.roles]
+    imus = [t for t in topics if "imu-raw" in t.roles or "imu-orientation" in t.roles]
+    markers = [t for t in topics if "marker" in t.roles]
+    ref = max(refs, key=lambda t: t.count) if refs else None
+    ref_topic = ref.topic if ref else "TODO: a sensor_msgs/JointState topic"
+    out = [
+        "# deflect config generated from the recording's topics; check every TODO.",
+        "[robot]",
+        f"urdf = {_q(urdf)}",
+        f"joints = {_qlist(joints)}",
+        "",
+        "[time]",
+        'source = "header"',
+        f"tick = {_q(ref_topic)}",
+        "max_age = 0.1",
+        "",
+        "[filter]",
+        "particles = 2048",
+        "",
+        "[reference]",
+        f"topic = {_q(ref_topic)}",
+        "kappa = 15.0",
+    ]
+    used: set[str] = set()
+
+    def unique(name: str) -> str:
+        base, k = name, 2
+        while name in used:
+            name, k = f"{base}_{k}", k + 1
+        used.add(name)
+        return name
+
+    for t in imus:
+        frame = _match_frame(t.topic, frames) or _TODO_FRAME
+        mode = "message" if "imu-orientation" in t.roles else "madgwick"
+        out += [
+            "",
+            "[[imu]]",
+            f"name = {_q(unique(_name_of(t.topic)))}",
+            f"topic = {_q(t.topic)}",
+            f"frame = {_q(frame)}",
+            f"orientation = {_q(mode)}",
+            "bingham = [-800.0, -800.0, 0.0, 0.0]",
+        ]
+    for t in markers:
+        frame = _match_frame(t.topic, frames) or "TODO: URDF frame of this marker"
+        out += [
+            "",
+            "[[marker]]",
+            f"name = {_q(unique(_name_of(t.topic)))}",
+            f"topic = {_q(t.topic)}",
+            f"frame = {_q(frame)}",
+            "covariance = [0.01, 0.01, 0.01]",
+            'role = "observe"',
+        ]
+    out += ["", "[report]", f"frames = {_qlist(frames)}", ""]
+    return "\n".join(out)

@@ -1,0 +1,108 @@
+"""align / tick_stamps / relative_pose on hand-computed cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deflect_cli import quat
+from deflect_cli.io.align import align, relative_pose, tick_stamps
+from deflect_cli.series import JointStateSeries, PoseSeries
+
+NAN = np.nan
+
+
+def _pose(t: list[int], q: list[list[float]] | None = None) -> PoseSeries:
+    n = len(t)
+    qq = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)) if q is None else np.array(q, dtype=float)
+    return PoseSeries(np.array(t, dtype=np.int64), np.arange(3.0 * n).reshape(n, 3), qq)
+
+
+def test_tick_stamps() -> None:
+    np.testing.assert_array_equal(tick_stamps(0, 1_000_000_000, rate_hz=4),
+                                  [0, 250_000_000, 500_000_000, 750_000_000, 1_000_000_000])
+    np.testing.assert_array_equal(tick_stamps(0, 10, rate_hz=3e8), [0, 3, 7, 10])
+    np.testing.assert_array_equal(tick_stamps(5, 20, stream=np.array([1, 5, 5, 9, 30])), [5, 9])
+    with pytest.raises(ValueError):
+        tick_stamps(0, 1)
+
+
+def test_latest_within_max_age_else_missing() -> None:
+    m = _pose([10, 20, 40])
+    t = align(np.array([5, 10, 15, 25, 31, 40, 55], dtype=np.int64), (), None, {}, {"m": m},
+              max_age_ns=10)
+    p = t.position["m"][:, 0]
+    # tick 5: before any sample; 10: sample 0; 15: sample 0 (age 5); 25: sample 1 (age 5);
+    # 31: sample 1 too old (11); 40: sample 2; 55: too old (15)
+    np.testing.assert_array_equal(p, [NAN, 0, 0, 3, NAN, 6, NAN])
+    assert t.missing == {"reference": 0, "m": 3}
+
+
+def test_reference_per_joint_and_per_stream_max_age() -> None:
+    ref = JointStateSeries(np.array([0, 10, 20], dtype=np.int64), ("a", "b"),
+                           np.array([[1.0, 2.0], [NAN, 3.0], [4.0, NAN]]))
+    t = align(np.array([10, 20, 25], dtype=np.int64), ("b", "a", "zz"), ref, {}, {},
+              max_age_ns={"reference": 12})
+    # b: 3 at 10, 3 at 20 (age 10), at 25 age 15 > 12 → NaN; a: 1 at 10, 4 at 20 and 25
+    np.testing.assert_array_equal(t.reference, [[3, 1, NAN], [3, 4, NAN], [NAN, 4, NAN]])
+    assert t.missing["reference"] == 3
+    with pytest.raises(ValueError, match="max_age"):
+        align(np.array([1]), ("a",), ref, {"x": _pose([0])}, {}, max_age_ns={"reference": 1})
+
+
+def test_slerp_halfway_equals_quat_slerp() -> None:
+    q0 = [0.0, 0.0, 0.0, 1.0]
+    q1 = [0.0, 0.0, np.sin(0.5), np.cos(0.5)]
+    o = _pose([0, 100], [q0, q1])
+    ticks = np.array([0, 50, 100, 150], dtype=np.int64)
+    t = align(ticks, (), None, {"o": o}, {}, max_age_ns=60, orientation_interp="slerp")
+    q = t.orientation["o"]
+    np.testing.assert_array_equal(q[0], q0)
+    np.testing.assert_allclose(q[1], quat.slerp(q0, q1, 0.5), atol=0, rtol=0)
+    np.testing.assert_array_equal(q[2], q1)
+    np.testing.assert_array_equal(q[3], q1)  # no later sample: latest (age 50)
+    # too far from the later sample (max_age 40): latest rule, and 50 is within 40? no → NaN
+    t2 = align(ticks, (), None, {"o": o}, {}, max_age_ns=40, orientation_interp="slerp")
+    assert np.isnan(t2.orientation["o"][1]).all()
+    t3 = align(np.array([30], dtype=np.int64), (), None, {"o": o}, {}, max_age_ns=40,
+               orientation_interp="slerp")
+    np.testing.assert_array_equal(t3.orientation["o"][0], q0)  # later sample 70 away: latest
+    lat = align(ticks, (), None, {"o": o}, {}, max_age_ns=60)
+    np.testing.assert_array_equal(lat.orientation["o"][1], q0)
+
+
+def test_to_frame_columns() -> None:
+    ref = JointStateSeries(np.array([0], dtype=np.int64), ("a",), np.array([[1.0]]))
+    t = align(np.array([0, 1], dtype=np.int64), ("a",), ref, {"m": _pose([0])},
+              {"m": _pose([0])}, max_age_ns=0)
+    f = t.to_frame()
+    assert list(f.columns) == ["ref:a", "m:qx", "m:qy", "m:qz", "m:qw", "m:x", "m:y", "m:z"]
+    assert f.index.name == "stamp_ns" and f.shape == (2, 8)
+    assert np.isnan(f.iloc[1]).all()
+
+
+def test_relative_pose_against_matrices() -> None:
+    rng = np.random.default_rng(3)
+
+    def rq(n: int) -> np.ndarray:
+        q = rng.normal(size=(n, 4))
+        return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+    base = PoseSeries(np.array([0, 100, 200], dtype=np.int64), rng.normal(size=(3, 3)), rq(3))
+    marker = PoseSeries(np.array([-5, 50, 150, 199, 400], dtype=np.int64),
+                        rng.normal(size=(5, 3)), rq(5))
+    rel, dropped = relative_pose(marker, base, max_age_ns=60)
+    # -5: no base yet; 50 → base 0; 150 → base 1; 199 → base 1 (age 99 > 60) dropped; 400 dropped
+    assert dropped == 3
+    np.testing.assert_array_equal(rel.stamp_ns, [50, 150])
+
+    def T(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        M = np.eye(4)
+        M[:3, :3] = quat.to_matrix(q)
+        M[:3, 3] = p
+        return M
+
+    for k, (mi, bi) in enumerate([(1, 0), (2, 1)]):
+        want = np.linalg.inv(T(base.position[bi], base.quat_xyzw[bi])) @ T(
+            marker.position[mi], marker.quat_xyzw[mi])
+        np.testing.assert_allclose(T(rel.position[k], rel.quat_xyzw[k]), want, atol=1e-12)

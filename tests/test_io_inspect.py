@@ -1,0 +1,37 @@
+"""format_topics / config_skeleton on a synthetic recording's list_topics."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+from io_fixtures import synthetic_streams
+
+from deflect_cli.io.inspect import config_skeleton, format_topics
+from deflect_cli.io.reader import list_topics
+from deflect_cli.io.writer import write_recording
+
+
+def test_table_and_skeleton(tmp_path: Path) -> None:
+    info, topics = list_topics(write_recording(tmp_path / "r.mcap", synthetic_streams(1.0)))
+    table = format_topics(info, topics)
+    lines = table.splitlines()
+    assert "r.mcap" in lines[0] and "mcap" in lines[0]
+    assert lines[1].split()[:3] == ["topic", "type", "count"]
+    row = next(x for x in lines if x.startswith("/imu/link2"))
+    assert "sensor_msgs/msg/Imu" in row and "200.0" in row and "imu-raw" in row
+    cfg = tomllib.loads(config_skeleton(topics, "robot.urdf", ["joint_a"], ["link2_imu", "ee"]))
+    assert cfg["robot"] == {"urdf": "robot.urdf", "joints": ["joint_a"]}
+    assert cfg["time"] == {"source": "header", "tick": "/joint_states", "max_age": 0.1}
+    assert cfg["filter"]["particles"] == 2048
+    assert cfg["reference"] == {"topic": "/joint_states", "kappa": 15.0}
+    imus = {i["topic"]: i for i in cfg["imu"]}
+    assert set(imus) == {"/imu/link2", "/imu/link3"}
+    assert imus["/imu/link2"]["orientation"] == "madgwick"
+    assert imus["/imu/link3"]["frame"].startswith("TODO")
+    assert imus["/imu/link2"]["bingham"] == [-800.0, -800.0, 0.0, 0.0]
+    assert len({i["name"] for i in cfg["imu"]}) == 2
+    markers = {m["topic"]: m for m in cfg["marker"]}
+    assert set(markers) == {"/marker/ee", "/tf"}
+    assert markers["/marker/ee"]["frame"] == "ee" and markers["/marker/ee"]["role"] == "observe"
+    assert cfg["report"]["frames"] == ["link2_imu", "ee"]
