@@ -365,7 +365,7 @@ def _bad_bool(key: str, v: Any) -> Any:
     raise ConfigError(f"{key}: expected true or false, got {v!r}")
 
 
-def _dym(word: str, options: Sequence[str]) -> str:
+def _dym(word: str, options: Sequence[str] | Mapping[str, Any]) -> str:
     hint = difflib.get_close_matches(word, list(options), n=1)
     return f" (did you mean '{hint[0]}'?)" if hint else ""
 

@@ -372,8 +372,8 @@ class ParticleFilter:
             term.loglik(self._ctx, obs, self._ll[k])
         inc, ess, dropped, collapsed = _weigh(self._ll, self._active, self._logw, self._w)
         if dropped.any():
-            for k in np.flatnonzero(dropped):
-                self.dropped_terms[self.terms[k].name] += 1
+            for d in np.flatnonzero(dropped):
+                self.dropped_terms[self.terms[int(d)].name] += 1
         if collapsed:
             self.collapsed_steps += 1
         # summarise θeff

@@ -179,7 +179,9 @@ class RobotModel:
             return pin.SE3.Identity()
         return self.data.oMf[self.model.getFrameId(self.base_frame)]
 
-    def frame_pose(self, theta: Sequence[float] | FloatArray, frame: str) -> tuple[FloatArray, FloatArray]:
+    def frame_pose(
+        self, theta: Sequence[float] | FloatArray, frame: str
+    ) -> tuple[FloatArray, FloatArray]:
         """Position (3,) and quaternion (4,) of one frame at ``theta`` through Pinocchio."""
         fid = self._check_frame(frame, "frame")
         q = self.q_full(theta)

@@ -77,11 +77,12 @@ def _age_ns(seconds: float | None, default: float) -> int:
 
 
 def _time_source(cfg_source: str | None, default: str) -> Any:
+    """The stream's own time source, else the config's (validated as "header" or "log")."""
     return cfg_source or default
 
 
 def _requests(config: Config, truth: bool, topics: set[str]) -> list[StreamRequest]:
-    src = config.time.source
+    src: Any = config.time.source
     reqs = [StreamRequest("reference", config.reference.topic, "joint_states", src)]
     for imu in config.imu:
         reqs.append(StreamRequest(f"imu:{imu.name}", imu.topic, "imu",
@@ -161,7 +162,7 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
         key = f"marker:{m.name}"
         if key not in series:
             continue
-        pose = series[key]
+        pose = series[key]  # type: ignore[assignment]
         assert isinstance(pose, PoseSeries)
         if m.relative_to is not None:
             base = series[f"base:{m.name}"]
@@ -483,13 +484,13 @@ def score(config: Config, inputs: Inputs, methods: Sequence[MethodResult]) -> pd
             if frames:
                 assert pos is not None and quat is not None
                 e = _position_errors_mm(pos[:, i], inputs.truth_position[f])
-                for k, v in _stats(e).items():
-                    row[f"position_{k}_mm"] = v
+                for stat, v in _stats(e).items():
+                    row[f"position_{stat}_mm"] = v
                 tq = inputs.truth_orientation.get(f)
                 if tq is not None and np.isfinite(tq).any():
                     r = _rotation_errors_deg(quat[:, i], tq)
-                    for k, v in _stats(r).items():
-                        row[f"orientation_{k}_deg"] = v
+                    for stat, v in _stats(r).items():
+                        row[f"orientation_{stat}_deg"] = v
             row.update(joint_err)
             if mr.log_evidence is not None:
                 row["log_evidence"] = mr.log_evidence
@@ -555,8 +556,8 @@ def compare(config: Config, log: str | Path, out: str | Path, *, force: bool = F
 # --------------------------------------------------------------------------- sweep cells
 
 
-def evaluate_cell(config_path: str, base_overrides: Sequence[str], params: Sequence[tuple[str, Any]],
-                  log: str) -> dict[str, Any]:
+def evaluate_cell(config_path: str, base_overrides: Sequence[str],
+                  params: Sequence[tuple[str, Any]], log: str) -> dict[str, Any]:
     """One sweep cell: the filter with ``params`` on ``log``; the objective is the mean
     position error (mm) over the truth frames when the recording has truth, else −log evidence.
     A module-level function so that worker processes and Dask can run it."""
@@ -592,7 +593,8 @@ def simulate(config: Config, out: str | Path, *, duration: float | None = None,
     from dataclasses import replace
 
     from deflect_cli.io.writer import write_recording
-    from deflect_cli.simulate import SimImu, SimMarker, simulate as sim_run, waypoints_from_csv
+    from deflect_cli.simulate import SimImu, SimMarker, waypoints_from_csv
+    from deflect_cli.simulate import simulate as sim_run
 
     robot = load_robot(config)
     settings = config.simulate
@@ -633,3 +635,73 @@ def file_sha256(path: Path) -> str:
 
 
 __all__ = ["prepare", "run", "compare", "evaluate_cell", "simulate", "ModelError"]
+
+
+# --------------------------------------------------------------------------- sweep
+
+
+def sweep_evaluate(config_path: str, base_overrides: Sequence[str], cell: Any) -> dict[str, Any]:
+    """The sweep engine's ``evaluate(cell)``: picklable through functools.partial."""
+    return evaluate_cell(config_path, base_overrides, list(cell.params), cell.log)
+
+
+@dataclass
+class SweepOutcome:
+    out: Path
+    csv: Path
+    table: pd.DataFrame
+    files: list[Path]
+
+
+def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: Sequence[str],
+          base_overrides: Sequence[str], *, random_n: int | None = None, seed: int = 0,
+          workers: int | None = None, scheduler: str | None = None,
+          on_row: Callable[[dict[str, Any], int, int], None] | None = None) -> SweepOutcome:
+    """``deflect sweep``: every cell validated first, then evaluated in parallel, resumably."""
+    import functools
+
+    from deflect_cli.config import load_config
+    from deflect_cli.io.reader import detect_format
+    from deflect_cli.sweep import completed_keys, grid_cells, parse_grid, random_cells, run_sweep
+
+    cfg = load_config(config_path, base_overrides)
+    grid = parse_grid(grids)
+    for log in logs:
+        detect_format(log)
+    cells = (random_cells(grid, random_n, seed, logs) if random_n is not None
+             else grid_cells(grid, logs))
+    checked: set[str] = set()
+    for c in cells:  # a bad key or value fails now, before any work, with exit status 2
+        k = c.key.split("|", 1)[0]
+        if k not in checked:
+            build_config(cfg.raw, cfg.source, list(c.params))
+            checked.add(k)
+    out_dir = Path(out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError(f"-o {out_dir}: exists and is not a directory")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv = out_dir / "sweep.csv"
+    todo = len(cells) - len(completed_keys(csv) & {c.key for c in cells}) if csv.exists() \
+        else len(cells)
+    counter = {"done": 0}
+
+    def row_cb(row: dict[str, Any]) -> None:
+        counter["done"] += 1
+        if on_row is not None:
+            on_row(row, counter["done"], todo)
+
+    evaluate = functools.partial(sweep_evaluate, str(Path(config_path).resolve()),
+                                 list(base_overrides))
+    table = run_sweep(cells, evaluate, csv, workers=workers, scheduler=scheduler, on_row=row_cb)
+    files = [csv]
+    if cfg.report.plots and len(table):
+        from deflect_cli.io.plots import plot_sweep
+
+        kinds = table.get("objective_kind")
+        label = str(kinds.dropna().iloc[0]) if kinds is not None and kinds.notna().any() \
+            else "objective"
+        label = {"position_mean_mm": "mean truth position error (mm)",
+                 "-log_evidence": "−log evidence"}.get(label, label)
+        ok = table[table["status"] == "ok"] if "status" in table.columns else table
+        files += plot_sweep(ok, [k for k, _ in grid], label, out_dir / "plots")
+    return SweepOutcome(out_dir, csv, table, files)

@@ -175,6 +175,24 @@ def _finish_legend(ax: Axes, **kwargs: Any) -> None:
         ax.legend(handles, labels, **kwargs)
 
 
+def _figure_legend(fig: Figure, axes: Sequence[Axes], right: bool = False) -> None:
+    """One legend for the whole figure, outside the axes so it never hides data, from the
+    labelled artists of all ``axes`` (first occurrence of each label): in one row above the top
+    axes (next to its left-aligned title), or with ``right`` in a column right of the axes."""
+    entries: dict[str, Any] = {}
+    for ax in axes:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(label, handle)
+    if not entries:
+        return
+    handles, labels = list(entries.values()), list(entries)
+    if right:
+        fig.legend(handles, labels, loc="outside right upper", fontsize="small", frameon=False)
+    else:
+        axes[0].legend(handles, labels, loc="lower right", bbox_to_anchor=(1.0, 1.0),
+                       ncols=len(labels), fontsize="small", frameon=False, borderaxespad=0.1)
+
+
 # --------------------------------------------------------------------------------------------
 # Run figures
 # --------------------------------------------------------------------------------------------
@@ -211,9 +229,9 @@ def _plot_joints(estimate: pd.DataFrame, t: _FloatArray, joints: Sequence[str]) 
         ax.set_title(joint, loc="left", fontsize="medium")
         ax.set_ylabel("angle (deg)")
         ax.grid(True, alpha=0.3)
-        _finish_legend(ax, loc="upper right", fontsize="small")
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Effective joint angles θeff (95% interval) and encoder angles θref")
+    _figure_legend(fig, list(axes))
     return fig
 
 
@@ -231,7 +249,7 @@ def _plot_frames(estimate: pd.DataFrame, t: _FloatArray, frames: Sequence[str]) 
         row[0].set_ylabel("position (mm)")
     for ax in grid[-1]:
         ax.set_xlabel("time (s)")
-    fig.suptitle("Report frame positions from θeff (base frame, mm)")
+    fig.suptitle("Report frame positions from θeff (mm)")
     return fig
 
 
@@ -363,7 +381,7 @@ def plot_compare(
     ax.set_ylabel("position error (mm)")
     ax.set_title(f"{frame} position error per method")
     ax.grid(True, alpha=0.3)
-    _finish_legend(ax, loc="upper right", fontsize="small")
+    _figure_legend(fig, [ax], right=True)
     paths.append(_save(fig, out_dir / "position_error.png"))
 
     m = len(joints)
@@ -384,9 +402,9 @@ def plot_compare(
         ax.set_title(joint, loc="left", fontsize="medium")
         ax.set_ylabel("angle (deg)")
         ax.grid(True, alpha=0.3)
-        _finish_legend(ax, loc="upper right", fontsize="small")
     axes[-1].set_xlabel("time (s)")
     fig.suptitle("Joint angle estimates per method")
+    _figure_legend(fig, list(axes))
     paths.append(_save(fig, out_dir / "joints_compare.png"))
     return paths
 

@@ -1,0 +1,206 @@
+"""The particle filter against independent references: known truth (static pose), an exact grid
+Bayes filter (log evidence), scipy's von Mises CDF (system noise), distributions.py's weighted
+interval (summary), and the resampling schemes' unbiasedness."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from deflect_cli import quat
+from deflect_cli.distributions import bingham_sample, circular_interval, vonmises_logpdf
+from deflect_cli.filter import (
+    FilterSettings,
+    ParticleFilter,
+    VonMisesNoise,
+    _summarise,
+)
+from deflect_cli.kinematics import RobotModel
+from deflect_cli.resampling import SCHEMES
+from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles, SensorTerm
+
+TRUTH = np.radians([30.0, 60.0, 20.0, -10.0])
+REF = TRUTH + np.radians([3.0, -4.0, 3.0, 2.0])
+LAM = np.array([-2e4, -2e4, -2e4, 0.0])
+
+
+def _static_run(arm4, state: str, seed: int, steps: int = 200, **kw):
+    rng = np.random.default_rng(1000 + seed)
+    q2 = arm4.frame_pose(TRUTH, "link2_imu")[1]
+    q3 = arm4.frame_pose(TRUTH, "link3_imu")[1]
+    pe = arm4.frame_pose(TRUTH, "grasp_point")[0]
+    n2 = bingham_sample(np.eye(4), LAM, steps, rng)
+    n3 = bingham_sample(np.eye(4), LAM, steps, rng)
+    sigma = 0.001
+    terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", "link2_imu", LAM),
+             FrameOrientation("imu3", "link3_imu", LAM),
+             FramePosition("ee", "grasp_point", [sigma**2] * 3)]
+    settings = FilterSettings(particles=2048, state=state, seed=seed, **kw)
+    pf = ParticleFilter(arm4, terms, settings)
+    for t in range(steps):
+        obs = [REF, quat.mul(n2[t], q2), quat.mul(n3[t], q3), pe + rng.normal(0, sigma, 3)]
+        res = pf.step(REF, obs)
+    return res
+
+
+def test_static_pose_recovers_truth(arm4):
+    # known truth: observations made from the model at TRUTH (IMUs with 0.6° Bingham noise, a
+    # 1 mm end-effector marker); the reference is off by 2-4°. The wrist is seen only through
+    # the end-effector position, so it is the least determined joint.
+    res = _static_run(arm4, "offset", seed=0, kappa_initial=10.0, kappa_system=3e5)
+    err = np.degrees(np.abs(res.mean - TRUTH))
+    assert np.all(err < 0.5), err
+    assert np.all((res.lo <= TRUTH) & (TRUTH <= res.hi)), (res.lo, res.hi)
+    # and the naive reference is worse than the estimate on every joint
+    assert np.all(err < np.degrees(np.abs(REF - TRUTH)))
+
+
+def test_deterministic_for_a_seed(arm4):
+    a = _static_run(arm4, "offset", seed=3, steps=20, kappa_initial=10.0, kappa_system=1e5)
+    b = _static_run(arm4, "offset", seed=3, steps=20, kappa_initial=10.0, kappa_system=1e5)
+    c = _static_run(arm4, "offset", seed=4, steps=20, kappa_initial=10.0, kappa_system=1e5)
+    np.testing.assert_array_equal(a.mean, b.mean)
+    assert not np.array_equal(a.mean, c.mean)
+
+
+@pytest.mark.parametrize("kappa", [0.1, 5.0, 15.0, 1e3, 1e5])
+def test_system_noise_is_von_mises(kappa):
+    # reference: scipy.stats.vonmises CDF, Kolmogorov-Smirnov on 200k draws
+    x = np.zeros((1, 200_000))
+    VonMisesNoise(kappa).add_to(x, np.random.default_rng(0))
+    d = stats.kstest(x[0], stats.vonmises(kappa).cdf).statistic
+    assert d < 0.005
+    assert np.all((x >= -np.pi) & (x < np.pi))
+
+
+def test_log_evidence_matches_exact_grid_filter():
+    # one joint, reference term only: an exact Bayes filter on a fine circular grid gives
+    # log p(u_1:T); the particle estimate with many particles must agree
+    robot = RobotModel("arm4", ["link2_pitch_joint"])
+    k0, kv, kw = 2.0, 30.0, 15.0
+    us = np.array([0.5, 0.55, 0.4, 0.7, 0.6])
+    G = 4096
+    grid = np.linspace(-np.pi, np.pi, G, endpoint=False)
+    h = 2 * np.pi / G
+    prior = np.exp(vonmises_logpdf(grid, k0))
+    kern = np.exp(vonmises_logpdf(grid, kv))
+    logz = 0.0
+    p = prior
+    for u in us:
+        # predict: circular convolution with the system noise (FFT on the periodic grid)
+        p = np.real(np.fft.ifft(np.fft.fft(p) * np.fft.fft(np.fft.ifftshift(kern)))) * h
+        lik = np.exp(vonmises_logpdf(u - grid, kw))
+        z = np.sum(p * lik) * h
+        logz += np.log(z)
+        p = p * lik / z
+    pf = ParticleFilter(robot, [ReferenceAngles(1, kw)],
+                        FilterSettings(particles=400_000, kappa_initial=k0, kappa_system=kv,
+                                       state="absolute", seed=0))
+    total = sum(pf.step(np.array([u]), [np.array([u])]).log_evidence_step for u in us)
+    assert total == pytest.approx(logz, abs=0.01)
+
+
+def test_summary_matches_distributions_circular_interval():
+    # reference: distributions.circular_interval (sort-based), continuous random weights
+    rng = np.random.default_rng(5)
+    theta = np.empty((3, 3000))
+    theta[0] = rng.vonmises(3.0, 4.0, 3000)        # straddles ±π
+    theta[1] = rng.normal(0.2, 0.05, 3000)
+    theta[2] = rng.uniform(-np.pi, np.pi, 3000)
+    w = rng.random(3000)
+    w /= w.sum()
+    mean, lo, hi = np.empty(3), np.empty(3), np.empty(3)
+    _summarise(theta, w, 0.95, mean, lo, hi)
+    m_ref, lo_ref, hi_ref = circular_interval(theta.T, weights=w, level=0.95)
+    np.testing.assert_allclose(mean, m_ref, atol=1e-12)
+    np.testing.assert_allclose(lo, lo_ref, atol=1e-12)
+    np.testing.assert_allclose(hi, hi_ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(SCHEMES))
+def test_resampling_is_unbiased(name):
+    rng = np.random.default_rng(6)
+    N = 64
+    w = rng.random(N) ** 3
+    w /= w.sum()
+    counts = np.zeros(N)
+    R = 4000
+    for _ in range(R):
+        idx = SCHEMES[name](w, rng)
+        assert idx.shape == (N,) and idx.min() >= 0 and idx.max() < N
+        counts += np.bincount(idx, minlength=N)
+    # E[count_i] = N w_i; the standard error is at most sqrt(N w_i / R)
+    np.testing.assert_allclose(counts / R, N * w, atol=5 * np.sqrt(N * w.max() / R) + 1e-9)
+
+
+class _Broken(SensorTerm):
+    """A sensor whose log-likelihood is NaN for every particle (a bad model, not bad data)."""
+
+    name = "broken"
+    obs_size = 1
+
+    def loglik(self, ctx, obs, out):
+        out[:] = np.nan
+
+
+def test_collapse_rule_drops_the_term_and_counts_it(arm4):
+    terms = [ReferenceAngles(4, 15.0), _Broken()]
+    pf = ParticleFilter(arm4, terms, FilterSettings(particles=256, seed=0))
+    ref = np.zeros((30, 4))
+    res = pf.run(ref, [ref, np.zeros((30, 1))])
+    assert res.dropped_terms["broken"] == 30
+    assert np.all(np.isfinite(res.mean)) and np.all(np.isfinite(res.log_evidence_step))
+
+
+def test_missing_observation_contributes_zero(arm4):
+    # a marker with NaN at a step changes nothing: same draws, same evidence as without it
+    mk = lambda extra: ParticleFilter(  # noqa: E731
+        arm4, [ReferenceAngles(4, 15.0), *extra], FilterSettings(particles=512, seed=9))
+    a = mk([FramePosition("ee", "grasp_point", [1e-4] * 3)])
+    b = mk([])
+    for _ in range(5):
+        ra = a.step(REF, [REF, np.full(3, np.nan)])
+        rb = b.step(REF, [REF])
+        assert ra.log_evidence_step == pytest.approx(rb.log_evidence_step, abs=1e-12)
+        np.testing.assert_allclose(ra.mean, rb.mean, atol=1e-12)
+
+
+def test_offset_state_follows_the_reference(arm4):
+    # with the offset state, a jump of the reference moves every particle with it
+    pf = ParticleFilter(arm4, [ReferenceAngles(4, 15.0)],
+                        FilterSettings(particles=1024, kappa_initial=100.0,
+                                       kappa_system=1e6, state="offset", seed=1))
+    r1 = pf.step(REF, [REF])
+    moved = REF + 0.5
+    r2 = pf.step(moved, [moved])
+    np.testing.assert_allclose(r2.mean - r1.mean, 0.5, atol=0.02)
+
+
+def test_memory_does_not_grow_with_steps(arm4):
+    terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", "link2_imu", LAM),
+             FramePosition("ee", "grasp_point", [1e-4] * 3)]
+    pf = ParticleFilter(arm4, terms, FilterSettings(particles=1024, seed=0))
+    obs = [REF, arm4.frame_pose(TRUTH, "link2_imu")[1], arm4.frame_pose(TRUTH, "grasp_point")[0]]
+    for _ in range(50):
+        pf.step(REF, obs)
+    tracemalloc.start()
+    for _ in range(100):
+        pf.step(REF, obs)
+    after_100 = tracemalloc.get_traced_memory()[0]
+    for _ in range(1000):
+        pf.step(REF, obs)
+    after_1100 = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    assert after_1100 - after_100 < 64 * 1024
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="'particles'"):
+        FilterSettings(particles=1)
+    with pytest.raises(ValueError, match="'resampling'"):
+        FilterSettings(resampling="bogus")
+    with pytest.raises(ValueError, match="'state'"):
+        FilterSettings(state="relative")
