@@ -6,12 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from io_fixtures import T0, synthetic_streams
 
 from deflect_cli.errors import RecordingError, TopicError
 from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
 from deflect_cli.io.writer import OutStream, typestore_for, write_recording
 from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+
+from .io_fixtures import T0, synthetic_streams
 
 JS = StreamRequest("reference", "/joint_states", "joint_states")
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from io_fixtures import synthetic_streams
-
 from deflect_cli.io.inspect import config_skeleton, format_topics
 from deflect_cli.io.reader import list_topics
 from deflect_cli.io.writer import write_recording
+
+from .io_fixtures import synthetic_streams
 
 
 def test_table_and_skeleton(tmp_path: Path) -> None:

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from io_fixtures import JOINTS, T0, synthetic_series, synthetic_streams, write_all_formats
 from rosbags.highlevel import AnyReader
 
 from deflect_cli import quat
@@ -14,6 +13,8 @@ from deflect_cli.io.align import align, tick_stamps
 from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
 from deflect_cli.io.writer import OutStream, typestore_for, write_recording
 from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+
+from .io_fixtures import JOINTS, T0, synthetic_series, synthetic_streams, write_all_formats
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -7,12 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from io_fixtures import JOINTS, synthetic_series, synthetic_streams, write_all_formats
 from rosbags.highlevel import AnyReader
 
 from deflect_cli.errors import RecordingError
 from deflect_cli.io.writer import OutStream, write_recording
 from deflect_cli.series import ImuSeries, PoseSeries
+
+from .io_fixtures import JOINTS, synthetic_series, synthetic_streams, write_all_formats
 
 
 @pytest.fixture(scope="module")
