@@ -117,14 +117,26 @@ def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
             out[j, n] = v - two_pi * np.floor((v + np.pi) / two_pi)
 
 
+@numba.njit(cache=True, fastmath=True)
+def _sum_active(terms_ll, use, logw_prev, total):  # type: ignore[no-untyped-def]
+    K, N = terms_ll.shape
+    for n in range(N):
+        total[n] = logw_prev[n]
+    for k in range(K):
+        if use[k]:
+            for n in range(N):
+                total[n] += terms_ll[k, n]
+
+
 @numba.njit(cache=True)
 def _weigh(terms_ll, active, logw_prev, w):  # type: ignore[no-untyped-def]
-    """Combine term log-likelihoods, apply the collapse rule, normalise.
+    """Combine term log-likelihoods, apply the collapse rule, normalise in place into ``w``.
 
     Returns (log-evidence increment, ESS, dropped-term flags, collapsed).
     """
     K, N = terms_ll.shape
     dropped = np.zeros(K, dtype=np.bool_)
+    use = active.copy()
     for k in range(K):
         if not active[k]:
             continue
@@ -137,35 +149,29 @@ def _weigh(terms_ll, active, logw_prev, w):  # type: ignore[no-untyped-def]
                 anyfinite = True
         if not anyfinite:
             dropped[k] = True
-    # total = Σ active terms + log w_prev (the predictive weights)
+            use[k] = False
+    # total = Σ used terms + log w_prev (the predictive weights)
+    _sum_active(terms_ll, use, logw_prev, w)
     mx = -np.inf
     for n in range(N):
-        s = logw_prev[n]
-        for k in range(K):
-            if active[k] and not dropped[k]:
-                s += terms_ll[k, n]
-        w[n] = s
-        if s > mx:
-            mx = s
-    if not (mx > -np.inf) or mx != mx:
-        # collapse: keep the predictive weights
-        tot = 0.0
+        if w[n] > mx:
+            mx = w[n]
+    collapsed = not (mx > -np.inf)
+    if collapsed:  # keep the predictive weights
         for n in range(N):
-            w[n] = np.exp(logw_prev[n])
-            tot += w[n]
-        ss = 0.0
-        for n in range(N):
-            w[n] /= tot
-            ss += w[n] * w[n]
-        return 0.0, 1.0 / ss, dropped, True
+            w[n] = logw_prev[n]
+        mx = np.max(w)
     tot = 0.0
     for n in range(N):
         w[n] = np.exp(w[n] - mx)
         tot += w[n]
     ss = 0.0
+    inv = 1.0 / tot
     for n in range(N):
-        w[n] /= tot
+        w[n] *= inv
         ss += w[n] * w[n]
+    if collapsed:
+        return 0.0, 1.0 / ss, dropped, True
     # log Σ_i w_prev,i ℓ_i with Σ w_prev = 1 (logw_prev normalised)
     return mx + np.log(tot), 1.0 / ss, dropped, False
 
@@ -314,6 +320,9 @@ class ParticleFilter:
         self.N = N
         frames = frames_needed(self.terms)
         self._fk = robot.batched_fk(frames) if frames else None
+        if self._fk is not None:
+            self._fk.only([f for t in self.terms for f in t.position_frames],
+                          [f for t in self.terms for f in t.orientation_frames])
         index = {f: i for i, f in enumerate(frames)}
         for t in self.terms:
             t.bind(index)

@@ -224,31 +224,41 @@ class BatchedFK:
         chain = sorted(needed)
         pos_in_chain = {j: k for k, j in enumerate(chain)}
         J = len(chain)
-        self._parent = np.full(J, -1, dtype=np.int64)
+        self._parent = np.full(J, J, dtype=np.int64)  # row J of the work arrays is the root
         self._col = np.full(J, -1, dtype=np.int64)
+        self._kind = np.zeros(J, dtype=np.int64)  # 0 held, 1/2/3 axis x/y/z, 4 general
         self._axis = np.zeros((J, 3))
         self._q = np.zeros((J, 4))
         self._t = np.zeros((J, 3))
         for k, j in enumerate(chain):
-            self._parent[k] = pos_in_chain.get(model.parents[j], -1)
+            self._parent[k] = pos_in_chain.get(model.parents[j], J)
             if j in col_of:
                 c = col_of[j]
                 self._col[k] = c
                 self._axis[k] = robot._axis[c]
+                aligned = [i for i in range(3) if self._axis[k, i] == 1.0]
+                others_zero = np.count_nonzero(self._axis[k]) == 1
+                self._kind[k] = 1 + aligned[0] if (aligned and others_zero) else 4
                 M = model.jointPlacements[j]
             else:  # held joint: its whole motion is a constant placement
                 M = data.liMi[j]
             self._q[k] = pin.Quaternion(M.rotation).coeffs()
             self._t[k] = M.translation
+        self._ident = np.array([np.array_equal(q, [0.0, 0.0, 0.0, 1.0]) for q in self._q],
+                               dtype=np.bool_)
         F = len(fids)
-        self._fparent = np.full(F, -1, dtype=np.int64)
+        self._fparent = np.full(F, J, dtype=np.int64)
         self._fq = np.zeros((F, 4))
         self._ft = np.zeros((F, 3))
         for i, fid in enumerate(fids):
             fr = model.frames[fid]
-            self._fparent[i] = pos_in_chain.get(fr.parentJoint, -1)
+            self._fparent[i] = pos_in_chain.get(fr.parentJoint, J)
             self._fq[i] = pin.Quaternion(fr.placement.rotation).coeffs()
             self._ft[i] = fr.placement.translation
+        self._fident = np.array([np.array_equal(q, [0.0, 0.0, 0.0, 1.0]) for q in self._fq],
+                                dtype=np.bool_)
+        self.need_position = np.ones(F, dtype=np.bool_)
+        self.need_orientation = np.ones(F, dtype=np.bool_)
         # Root transform: inverse pose of the base frame, which must not move with the state.
         self._q0 = np.array([0.0, 0.0, 0.0, 1.0])
         self._t0 = np.zeros(3)
@@ -279,87 +289,121 @@ class BatchedFK:
         self.evaluate_soa(np.ascontiguousarray(x.T), pos, quat)
         return pos.transpose(2, 0, 1), quat.transpose(2, 0, 1)
 
+    def only(self, positions: Sequence[str], orientations: Sequence[str]) -> None:
+        """Compute only these frames' positions and orientations (the rest is left as is)."""
+        self.need_position = np.array([f in positions for f in self.frames], dtype=np.bool_)
+        self.need_orientation = np.array([f in orientations for f in self.frames],
+                                         dtype=np.bool_)
+
     def evaluate_soa(self, xT: FloatArray, pos: FloatArray, quat: FloatArray) -> None:
         """FK for particles ``xT (m, N)`` into ``pos (F, 3, N)`` and ``quat (F, 4, N)``."""
         N = xT.shape[1]
         work = self._work.get(N)
         if work is None:
             J = self._parent.shape[0]
-            work = (np.empty((J, 4, N)), np.empty((J, 3, N)))
+            Q = np.empty((J + 1, 4, N))
+            T = np.empty((J + 1, 3, N))
+            Q[J] = self._q0[:, None]
+            T[J] = self._t0[:, None]
+            work = (Q, T)
             self._work = {N: work}
-        _fk_kernel(xT, self._parent, self._col, self._axis, self._q, self._t, self._fparent,
-                   self._fq, self._ft, self._q0, self._t0, work[0], work[1], pos, quat)
+        _fk_kernel(xT, self._parent, self._col, self._kind, self._axis, self._q, self._t,
+                   self._ident, self._fparent, self._fq, self._ft, self._fident,
+                   self.need_position, self.need_orientation, work[0], work[1], pos, quat)
+
+
+@numba.njit(inline="always", fastmath=True)
+def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-untyped-def]
+    # a ⊙ (axis·sin(θ/2), cos(θ/2)); axis-aligned joints (the common URDF case) need half the
+    # multiplications of the general product
+    if kind == 1:
+        return aw * s + a0 * cw, a1 * cw + a2 * s, a2 * cw - a1 * s, aw * cw - a0 * s
+    if kind == 2:
+        return a0 * cw - a2 * s, aw * s + a1 * cw, a0 * s + a2 * cw, aw * cw - a1 * s
+    if kind == 3:
+        return a0 * cw + a1 * s, a1 * cw - a0 * s, aw * s + a2 * cw, aw * cw - a2 * s
+    cx, cy, cz = ax * s, ay * s, az * s
+    return (aw * cx + a0 * cw + a1 * cz - a2 * cy, aw * cy - a0 * cz + a1 * cw + a2 * cx,
+            aw * cz + a0 * cy - a1 * cx + a2 * cw, aw * cw - a0 * cx - a1 * cy - a2 * cz)
 
 
 @numba.njit(cache=True, fastmath=True)
-def _fk_kernel(xT, parent, col, axis, qj, tj, fparent, fq, ft, q0, t0, Q, T, pos, quat):  # type: ignore[no-untyped-def]
+def _fk_kernel(xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
+               need_pos, need_quat, Q, T, pos, quat):
     # Pose of joint k in the root: oMi[k] = oMi[parent] * placement[k] * exp(axis_k * theta),
-    # kept as a quaternion Q[k] and translation T[k]; then each frame oMf = oMi[parent] * fM.
+    # kept as a quaternion Q[k] and translation T[k]; row J of Q and T holds the root transform
+    # (the parent of top-level joints). Then each frame oMf = oMi[parent] * fM.
     N = xT.shape[1]
+    B = 256  # particles per block: a block's joint poses stay in cache between joints
+    for b0 in range(0, N, B):
+        b1 = min(b0 + B, N)
+        _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,
+                  need_pos, need_quat, Q, T, pos, quat)
+
+
+@numba.njit(cache=True, fastmath=True)
+def _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
+              need_pos, need_quat, Q, T, pos, quat):
     J = parent.shape[0]
     F = fparent.shape[0]
     for k in range(J):
         p = parent[k]
         c = col[k]
+        kd = kind[k]
         ax, ay, az = axis[k, 0], axis[k, 1], axis[k, 2]
         bx, by, bz, bw = qj[k, 0], qj[k, 1], qj[k, 2], qj[k, 3]
         tx, ty, tz = tj[k, 0], tj[k, 1], tj[k, 2]
-        for n in range(N):
-            if p < 0:
-                px, py, pz, pw = q0[0], q0[1], q0[2], q0[3]
-                ox, oy, oz = t0[0], t0[1], t0[2]
-            else:
-                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-                ox, oy, oz = T[p, 0, n], T[p, 1, n], T[p, 2, n]
+        idn = ident[k]
+        for n in range(b0, b1):
+            px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
             # translation: parent origin + parent rotation applied to the placement offset
             ux = 2.0 * (py * tz - pz * ty)
             uy = 2.0 * (pz * tx - px * tz)
             uz = 2.0 * (px * ty - py * tx)
-            T[k, 0, n] = ox + tx + pw * ux + (py * uz - pz * uy)
-            T[k, 1, n] = oy + ty + pw * uy + (pz * ux - px * uz)
-            T[k, 2, n] = oz + tz + pw * uz + (px * uy - py * ux)
-            # parent ⊙ placement
-            aw = pw * bw - px * bx - py * by - pz * bz
-            a0 = pw * bx + px * bw + py * bz - pz * by
-            a1 = pw * by - px * bz + py * bw + pz * bx
-            a2 = pw * bz + px * by - py * bx + pz * bw
-            if c >= 0:
-                s, cw = sincos_half(xT[c, n])
-                cx, cy, cz = ax * s, ay * s, az * s
-                Q[k, 0, n] = aw * cx + a0 * cw + a1 * cz - a2 * cy
-                Q[k, 1, n] = aw * cy - a0 * cz + a1 * cw + a2 * cx
-                Q[k, 2, n] = aw * cz + a0 * cy - a1 * cx + a2 * cw
-                Q[k, 3, n] = aw * cw - a0 * cx - a1 * cy - a2 * cz
+            T[k, 0, n] = T[p, 0, n] + tx + pw * ux + (py * uz - pz * uy)
+            T[k, 1, n] = T[p, 1, n] + ty + pw * uy + (pz * ux - px * uz)
+            T[k, 2, n] = T[p, 2, n] + tz + pw * uz + (px * uy - py * ux)
+            if idn:
+                a0, a1, a2, aw = px, py, pz, pw
+            else:  # parent ⊙ placement
+                aw = pw * bw - px * bx - py * by - pz * bz
+                a0 = pw * bx + px * bw + py * bz - pz * by
+                a1 = pw * by - px * bz + py * bw + pz * bx
+                a2 = pw * bz + px * by - py * bx + pz * bw
+            if kd == 0:
+                Q[k, 0, n], Q[k, 1, n], Q[k, 2, n], Q[k, 3, n] = a0, a1, a2, aw
             else:
-                Q[k, 0, n] = a0
-                Q[k, 1, n] = a1
-                Q[k, 2, n] = a2
-                Q[k, 3, n] = aw
+                s, cw = sincos_half(xT[c, n])
+                r0, r1, r2, r3 = _joint_rot(kd, a0, a1, a2, aw, ax, ay, az, s, cw)
+                Q[k, 0, n], Q[k, 1, n], Q[k, 2, n], Q[k, 3, n] = r0, r1, r2, r3
     for f in range(F):
         p = fparent[f]
         bx, by, bz, bw = fq[f, 0], fq[f, 1], fq[f, 2], fq[f, 3]
         tx, ty, tz = ft[f, 0], ft[f, 1], ft[f, 2]
-        for n in range(N):
-            if p < 0:
-                px, py, pz, pw = q0[0], q0[1], q0[2], q0[3]
-                ox, oy, oz = t0[0], t0[1], t0[2]
-            else:
+        idn = fident[f]
+        if need_pos[f]:
+            for n in range(b0, b1):
                 px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-                ox, oy, oz = T[p, 0, n], T[p, 1, n], T[p, 2, n]
-            ux = 2.0 * (py * tz - pz * ty)
-            uy = 2.0 * (pz * tx - px * tz)
-            uz = 2.0 * (px * ty - py * tx)
-            pos[f, 0, n] = ox + tx + pw * ux + (py * uz - pz * uy)
-            pos[f, 1, n] = oy + ty + pw * uy + (pz * ux - px * uz)
-            pos[f, 2, n] = oz + tz + pw * uz + (px * uy - py * ux)
-            aw = pw * bw - px * bx - py * by - pz * bz
-            a0 = pw * bx + px * bw + py * bz - pz * by
-            a1 = pw * by - px * bz + py * bw + pz * bx
-            a2 = pw * bz + px * by - py * bx + pz * bw
-            # the paper's Rot: the representative with w >= 0; renormalise rounding drift
-            sg = 1.0 if aw >= 0.0 else -1.0
-            inv = sg / np.sqrt(aw * aw + a0 * a0 + a1 * a1 + a2 * a2)
-            quat[f, 0, n] = a0 * inv
-            quat[f, 1, n] = a1 * inv
-            quat[f, 2, n] = a2 * inv
-            quat[f, 3, n] = aw * inv
+                ux = 2.0 * (py * tz - pz * ty)
+                uy = 2.0 * (pz * tx - px * tz)
+                uz = 2.0 * (px * ty - py * tx)
+                pos[f, 0, n] = T[p, 0, n] + tx + pw * ux + (py * uz - pz * uy)
+                pos[f, 1, n] = T[p, 1, n] + ty + pw * uy + (pz * ux - px * uz)
+                pos[f, 2, n] = T[p, 2, n] + tz + pw * uz + (px * uy - py * ux)
+        if need_quat[f]:
+            for n in range(b0, b1):
+                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
+                if idn:
+                    a0, a1, a2, aw = px, py, pz, pw
+                else:
+                    aw = pw * bw - px * bx - py * by - pz * bz
+                    a0 = pw * bx + px * bw + py * bz - pz * by
+                    a1 = pw * by - px * bz + py * bw + pz * bx
+                    a2 = pw * bz + px * by - py * bx + pz * bw
+                # the paper's Rot: the representative with w >= 0 (products of unit
+                # quaternions stay unit to rounding, ~1e-15: no renormalisation needed)
+                sg = 1.0 if aw >= 0.0 else -1.0
+                quat[f, 0, n] = sg * a0
+                quat[f, 1, n] = sg * a1
+                quat[f, 2, n] = sg * a2
+                quat[f, 3, n] = sg * aw

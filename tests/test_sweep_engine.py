@@ -2,11 +2,13 @@
 
 No mocks: the evaluate functions are real module-level functions of this module, run in this
 process (``workers=1``), in spawned worker processes (``workers=2``) and on a real local Dask
-cluster on loopback. Worker processes import them as ``test_sweep_engine``: pytest puts
-``tests/`` on ``sys.path`` (rootdir-relative "prepend" import mode, as for ``io_fixtures``)
-and spawned children, including Dask's nanny-spawned workers, inherit the parent's
-``sys.path``. Calls are recorded by marker files in a directory passed through
-:func:`functools.partial`, so the tests see what workers computed.
+cluster on loopback (``processes=True``: real worker processes, about 2 s to start). They are
+pickled by reference and imported by the workers as ``tests.test_sweep_engine`` (``tests/`` is
+a package; pytest puts the rootdir on ``sys.path``) or, without ``tests/__init__.py``, as
+``test_sweep_engine`` (pytest puts ``tests/`` there); spawned children, Dask's nanny-spawned
+workers included, inherit the parent's ``sys.path`` either way. Calls are recorded by marker
+files in a directory passed through :func:`functools.partial`, so the tests see what the
+workers computed.
 """
 
 from __future__ import annotations
@@ -412,3 +414,11 @@ def test_dask_bad_address_is_a_usage_error(tmp_path: Path, cells: list[Cell]) ->
     with pytest.raises(UsageError, match=r"^--scheduler tcp://127\.0\.0\.1:9: cannot connect: "):
         run_sweep(cells, quadratic, tmp_path / "s.csv", scheduler="tcp://127.0.0.1:9")
     assert time.monotonic() - start < 15
+
+
+@pytest.mark.parametrize("address", ["nonsense://host:1", ""])
+def test_dask_malformed_address_is_a_usage_error(
+    tmp_path: Path, cells: list[Cell], address: str
+) -> None:
+    with pytest.raises(UsageError, match=r"expected a scheduler address such as tcp://"):
+        run_sweep(cells, quadratic, tmp_path / "s.csv", scheduler=address)

@@ -1,0 +1,144 @@
+"""Filter steps per second on the sample arm: 2 orientation sensors, 1 position sensor, the
+reference term; N = 256, 2048, 16384. In the same run, the same work done the straightforward
+way (a per-particle loop over pinocchio.framesForwardKinematics, numpy for the rest) at N = 2048.
+
+Run by hand (never a test): ``make bench`` or ``.venv/bin/python benchmarks/bench_filter.py``.
+Prints figures; single-threaded BLAS so that the numbers are one core's.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pinocchio as pin  # noqa: E402
+
+from deflect_cli import quat  # noqa: E402
+from deflect_cli.angles import wrap  # noqa: E402
+from deflect_cli.distributions import (  # noqa: E402
+    bingham_log_normalizer,
+    circular_interval,
+    vonmises_logpdf,
+)
+from deflect_cli.filter import FilterSettings, ParticleFilter  # noqa: E402
+from deflect_cli.kinematics import RobotModel  # noqa: E402
+from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles  # noqa: E402
+
+JOINTS = ["link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_pitch_joint"]
+FRAMES = ["link2_imu", "link3_imu", "grasp_point"]
+LAM = np.array([-800.0, -800.0, 0.0, 0.0])
+TRUTH = np.radians([30.0, 60.0, 20.0, -10.0])
+
+
+def observations(robot: RobotModel) -> list[np.ndarray]:
+    ref = TRUTH + np.radians([3.0, -4.0, 3.0, 2.0])
+    return [ref, robot.frame_pose(TRUTH, FRAMES[0])[1], robot.frame_pose(TRUTH, FRAMES[1])[1],
+            robot.frame_pose(TRUTH, FRAMES[2])[0]]
+
+
+def bench_deflect(robot: RobotModel, N: int, seconds: float) -> tuple[float, float, float]:
+    terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", FRAMES[0], LAM),
+             FrameOrientation("imu3", FRAMES[1], LAM), FramePosition("ee", FRAMES[2], [1e-4] * 3)]
+    pf = ParticleFilter(robot, terms, FilterSettings(particles=N, seed=0))
+    obs = observations(robot)
+    for _ in range(20):  # warm-up (JIT from the on-disk cache, buffers)
+        pf.step(obs[0], obs)
+    # chunks of 20 steps; this VM's timing is noisy, so report the best and the median chunk
+    chunk_rates = []
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        for _ in range(20):
+            pf.step(obs[0], obs)
+        chunk_rates.append(20 / (time.perf_counter() - t0))
+    tracemalloc.start()
+    for _ in range(50):
+        pf.step(obs[0], obs)
+    a = tracemalloc.get_traced_memory()[0]
+    for _ in range(500):
+        pf.step(obs[0], obs)
+    b = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    return float(np.max(chunk_rates)), float(np.median(chunk_rates)), (b - a) / 500
+
+
+class LoopFilter:
+    """The same filter written the straightforward way: one Pinocchio call per particle."""
+
+    def __init__(self, robot: RobotModel, N: int, seed: int = 0) -> None:
+        self.robot = robot
+        self.model = robot.model
+        self.data = robot.model.createData()
+        self.fids = [robot.model.getFrameId(f) for f in FRAMES]
+        self.rng = np.random.default_rng(seed)
+        self.N = N
+        self.x = wrap(self.rng.vonmises(0.0, 0.1, size=(N, 4)))
+        self.logc = float(bingham_log_normalizer(LAM))
+
+    def step(self, obs: list[np.ndarray]) -> None:
+        N = self.N
+        self.x = wrap(self.x + self.rng.vonmises(0.0, 5.0, size=self.x.shape))
+        pos = np.empty((N, 3))
+        q2 = np.empty((N, 4))
+        q3 = np.empty((N, 4))
+        for i in range(N):
+            pin.framesForwardKinematics(self.model, self.data, self.robot.q_full(self.x[i]))
+            q2[i] = pin.Quaternion(self.data.oMf[self.fids[0]].rotation).coeffs()
+            q3[i] = pin.Quaternion(self.data.oMf[self.fids[1]].rotation).coeffs()
+            pos[i] = self.data.oMf[self.fids[2]].translation
+        ll = vonmises_logpdf(obs[0] - self.x, 15.0).sum(axis=1)
+        for q_obs, q in ((obs[1], q2), (obs[2], q3)):
+            r = quat.mul(q_obs, quat.conj(q))
+            ll += (r**2 @ LAM) - self.logc
+        d = obs[3] - pos
+        ll += -0.5 * np.sum(d**2, axis=1) / 1e-4
+        w = np.exp(ll - ll.max())
+        w /= w.sum()
+        circular_interval(self.x, weights=w, level=0.95)
+        u = (np.arange(N) + self.rng.random(N)) / N
+        idx = np.minimum(np.searchsorted(np.cumsum(w), u), N - 1)
+        self.x = self.x[idx]
+
+
+def bench_loop(robot: RobotModel, N: int, steps: int) -> float:
+    lf = LoopFilter(robot, N)
+    obs = observations(robot)
+    lf.step(obs)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        lf.step(obs)
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=3.0, help="time per N")
+    ap.add_argument("--loop-steps", type=int, default=5)
+    args = ap.parse_args()
+    robot = RobotModel("arm4", JOINTS)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}, numpy {np.__version__}")
+    print("deflect ParticleFilter.step, arm4, 2 Bingham + 1 Gaussian + reference terms")
+    rates = {}
+    for N in (256, 2048, 16384):
+        best, median, growth = bench_deflect(robot, N, args.seconds)
+        rates[N] = median
+        print(f"  N = {N:6d}: {median:9.0f} steps/s median, {best:9.0f} best "
+              f"({1e6 / median:8.1f} µs/step; memory growth {growth:+.1f} B/step)")
+    loop = bench_loop(robot, 2048, args.loop_steps)
+    print("per-particle loop over pinocchio.framesForwardKinematics (same work, numpy rest)")
+    print(f"  N =   2048: {loop:9.1f} steps/s  ({1e6 / loop:8.1f} µs/step)")
+    print(f"speed-up at N = 2048 (median): {rates[2048] / loop:.0f}x")
+
+
+if __name__ == "__main__":
+    main()
