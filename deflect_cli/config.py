@@ -142,6 +142,12 @@ def any_table(key: str, v: Any) -> Any:
     return dict(v)
 
 
+def boolean(key: str, v: Any) -> Any:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{key}: expected true or false, got {v!r}")
+    return v
+
+
 def covariance(key: str, v: Any) -> Any:
     if isinstance(v, list) and v and isinstance(v[0], list):
         return matrix(3, 3)(key, v)
@@ -207,6 +213,7 @@ class ImuConfig:
     max_age: float | None = None
     interpolation: str = "latest"
     time_source: str | None = None
+    align_yaw: bool = True
 
 
 @dataclass(frozen=True)
@@ -255,7 +262,12 @@ class Config:
     simulate_waypoints_csv: str | None
     variant: tuple[VariantConfig, ...]
     source: Path | None = None  # the config file, for relative paths and messages
-    raw: Mapping[str, Any] = field(default_factory=dict)  # the resolved TOML tree
+    raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
+    tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
+
+    def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
+        """This config with more dotted-key overrides, validated again."""
+        return build_config(self.tree, self.source, overrides)
 
     def to_toml(self) -> str:
         return tomli_w.dumps(_plain(self.raw))
@@ -330,6 +342,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_age": Key(optional(number(0.0, lo_open=True))),
         "interpolation": Key(string(("latest", "slerp")), "latest"),
         "time_source": Key(optional(string(("header", "log")))),
+        "align_yaw": Key(boolean, True),
     },
     "marker": {
         "name": Key(string(), required=True),
@@ -349,7 +362,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "report": {
         "frames": Key(strings(), ()),
-        "plots": Key(lambda k, v: v if isinstance(v, bool) else _bad_bool(k, v), True),
+        "plots": Key(boolean, True),
     },
     "simulate": _simulate_schema(),
     "variant": {
@@ -359,10 +372,6 @@ SCHEMA: dict[str, dict[str, Key]] = {
 }
 ARRAYS = ("imu", "marker", "variant")
 REQUIRED_SECTIONS = ("robot", "reference")
-
-
-def _bad_bool(key: str, v: Any) -> Any:
-    raise ConfigError(f"{key}: expected true or false, got {v!r}")
 
 
 def _dym(word: str, options: Sequence[str] | Mapping[str, Any]) -> str:
@@ -563,7 +572,8 @@ def build_config(
         simulate_waypoints_csv=csv,
         variant=tuple(VariantConfig(**v) for v in sec["variant"]),
         source=source,
-        raw=resolved,
+        raw=_plain(resolved),
+        tree=copy.deepcopy(raw),
     )
 
 

@@ -107,6 +107,30 @@ def _held(reference: np.ndarray) -> np.ndarray:
     return out
 
 
+def align_yaw(robot: RobotModel, pose: PoseSeries, frame: str, ref: JointStateSeries,
+              col: Mapping[str, int]) -> tuple[PoseSeries, float]:
+    """Rotate an IMU's orientations about the world z axis so that, at its first sample with a
+    complete reference, it matches the model's frame at θref.
+
+    A 6-axis IMU has no absolute yaw: its world frame's heading is wherever its filter started.
+    After this alignment, any yaw left between the IMU and the model is drift. The rotation
+    qz(δ) minimising the angle to the model is δ = 2·atan2(r_z, r_w), r = q_model ⊙ q_imu⁻¹.
+    """
+    from deflect_cli import quat
+
+    valid = ~np.isnan(ref.position[:, [col[j] for j in robot.joints]]).any(axis=1)
+    if not valid.any() or len(pose) == 0:
+        return pose, 0.0
+    i_ref = int(np.flatnonzero(valid)[0])
+    t0 = ref.stamp_ns[i_ref]
+    i = int(min(np.searchsorted(pose.stamp_ns, t0), len(pose) - 1))
+    q_model = robot.frame_pose(ref.position[i_ref, [col[j] for j in robot.joints]], frame)[1]
+    r = quat.mul(q_model, quat.conj(pose.quat_xyzw[i]))
+    delta = 2.0 * np.arctan2(r[2], r[3])
+    qz = np.array([0.0, 0.0, np.sin(delta / 2), np.cos(delta / 2)])
+    return PoseSeries(pose.stamp_ns, pose.position, quat.mul(qz, pose.quat_xyzw)), float(delta)
+
+
 def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
     """Read ``log`` for ``config``: decode, Madgwick stage, relative markers, align on ticks."""
     robot = load_robot(config)
@@ -155,6 +179,10 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
                 streams[imu.name]["madgwick_reinitialised"] = events
             orientations[imu.name] = pose
         interp[imu.name] = imu.interpolation
+        if imu.align_yaw:
+            orientations[imu.name], yaw = align_yaw(robot, orientations[imu.name], imu.frame,
+                                                    ref, col)
+            streams[imu.name]["yaw_alignment_deg"] = round(float(np.degrees(yaw)), 3)
 
     positions: dict[str, PoseSeries] = {}
     truth_poses: dict[str, PoseSeries] = {}
@@ -437,7 +465,7 @@ def run(config: Config, log: str | Path, out: str | Path, *, force: bool = False
 def variant_configs(config: Config) -> list[tuple[str, Config]]:
     out = [("filter", config)]
     for v in config.variant:
-        out.append((v.name, build_config(config.raw, config.source, list(v.set.items()))))
+        out.append((v.name, config.with_overrides(list(v.set.items()))))
     return out
 
 
@@ -565,7 +593,7 @@ def evaluate_cell(config_path: str, base_overrides: Sequence[str],
 
     t0 = time.perf_counter()
     cfg = load_config(config_path, base_overrides)
-    cfg = build_config(cfg.raw, cfg.source, list(params))
+    cfg = cfg.with_overrides(list(params))
     inputs = prepare(cfg, log, truth=True)
     res = run_filter(cfg, inputs)
     metrics = score(cfg, inputs, [MethodResult("filter", res.mean, res.log_evidence)])
@@ -674,7 +702,7 @@ def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: 
     for c in cells:  # a bad key or value fails now, before any work, with exit status 2
         k = c.key.split("|", 1)[0]
         if k not in checked:
-            build_config(cfg.raw, cfg.source, list(c.params))
+            cfg.with_overrides(list(c.params))
             checked.add(k)
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():

@@ -267,7 +267,8 @@ def _write_mcap(path: Path, streams: Sequence[OutStream], msgtypes: Sequence[str
 
     ts = typestore_for(False)
     with path.open("xb") as f:
-        w = Writer(f, compression=CompressionType.NONE, chunk_size=256 * 1024)
+        # zstd chunks: the usual MCAP choice; rosbags and the mcap reader both decompress them
+        w = Writer(f, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
         w.start(profile="ros2", library="deflect")
         schema_ids: dict[str, int] = {}
         chans: list[int] = []
