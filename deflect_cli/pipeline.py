@@ -27,7 +27,7 @@ import pandas as pd
 from deflect_cli import __version__
 from deflect_cli.angles import wrap
 from deflect_cli.baselines import direct_fusion
-from deflect_cli.config import Config, build_config
+from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, DeflectError, ModelError, TopicError, UsageError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.imu import MadgwickSettings, madgwick
