@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 export MPLBACKEND := Agg
 
-.PHONY: demo test lint install clean bench
+.PHONY: demo test lint install clean bench sample-logs
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +19,20 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 install: $(STAMP)
 
+DEMO_LOG := sample_logs/arm4.mcap
 demo: $(STAMP)
-	$(BIN)/python -m deflect_cli.demo
+	$(BIN)/deflect run configs/arm4_imu_ee.toml $(DEMO_LOG) -o demo_out/run --force
+	$(BIN)/deflect compare configs/arm4_ee_truth.toml $(DEMO_LOG) -o demo_out/compare --force
+	@echo
+	@echo "report: $(CURDIR)/demo_out/run (estimate.csv, summary.json, plots/)"
+	@echo "        $(CURDIR)/demo_out/compare (metrics.csv, plots/)"
+
+# The sample recordings, deterministic: the same 40 s of the sample arm in three formats.
+SIM := $(BIN)/deflect simulate configs/arm4_imu_ee.toml --seed 7 --force
+sample-logs: $(STAMP)
+	$(SIM) -o sample_logs/arm4.bag
+	$(SIM) -o sample_logs/arm4.mcap
+	$(SIM) -o sample_logs/arm4_ros2
 
 lint: $(STAMP)
 	$(BIN)/ruff check deflect_cli tests benchmarks
@@ -31,6 +43,7 @@ test: $(STAMP) lint
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_filter.py
+	$(BIN)/python benchmarks/bench_reader.py
 
 clean:
 	rm -rf $(VENV) .numba_cache demo_out

@@ -142,6 +142,13 @@ def any_table(key: str, v: Any) -> Any:
     return dict(v)
 
 
+def number_or_numbers(key: str, v: Any) -> Any:
+    """κ for every joint, or one per state joint (checked against robot.joints later)."""
+    if isinstance(v, list):
+        return numbers(None, lo=0.0)(key, v)
+    return number(0.0)(key, v)
+
+
 def boolean(key: str, v: Any) -> Any:
     if not isinstance(v, bool):
         raise ConfigError(f"{key}: expected true or false, got {v!r}")
@@ -186,8 +193,8 @@ class FilterConfig:
     preset: str = "deflect"
     particles: int = 2048
     seed: int = 0
-    kappa_initial: float = 10.0
-    kappa_system: float = 1e5
+    kappa_initial: float = 1.0
+    kappa_system: float = 1000.0
     state: str = "offset"
     resampling: str = "stratified"
     resample_below: float = 1.0
@@ -197,7 +204,7 @@ class FilterConfig:
 @dataclass(frozen=True)
 class ReferenceConfig:
     topic: str
-    kappa: float = 15.0
+    kappa: float | tuple[float, ...] = 15.0
     max_age: float | None = None
 
 
@@ -318,8 +325,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "preset": Key(string(("deflect", "paper")), "deflect"),
         "particles": Key(number(2, 10_000_000, integer=True), 2048),
         "seed": Key(number(0, integer=True), 0),
-        "kappa_initial": Key(number(0.0), 10.0),
-        "kappa_system": Key(number(0.0), 1e5),
+        # deflect's defaults: best mean truth error on simulated arm4, UR5 and Panda
+        # recordings (benchmarks/tune_defaults.py; figures in the README)
+        "kappa_initial": Key(number(0.0), 1.0),
+        "kappa_system": Key(number(0.0), 1000.0),
         "state": Key(string(("absolute", "offset")), "offset"),
         "resampling": Key(string(("stratified", "systematic", "multinomial", "residual")),
                           "stratified"),
@@ -328,7 +337,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "reference": {
         "topic": Key(string(), required=True),
-        "kappa": Key(number(0.0), 15.0),
+        "kappa": Key(number_or_numbers, 15.0),
         "max_age": Key(optional(number(0.0, lo_open=True))),
     },
     "imu": {
@@ -525,6 +534,12 @@ def build_config(
     if t["tick"] is None and t["rate_hz"] is None:
         t["tick"] = sec["reference"]["topic"]
     joints = sec["robot"]["joints"]
+    kw = sec["reference"]["kappa"]
+    if isinstance(kw, tuple) and len(kw) != len(joints):
+        raise ConfigError(
+            f"reference.kappa: {len(kw)} values for {len(joints)} joints (give one number, "
+            "or one per robot.joints entry)"
+        )
     for j in sec["direct_fusion"]["joints"]:
         if j not in joints:
             raise ConfigError(

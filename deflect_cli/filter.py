@@ -36,10 +36,13 @@ STATES = ("absolute", "offset")
 
 @dataclass(frozen=True)
 class FilterSettings:
+    """Hyperparameters; the defaults are deflect's (see ``config.py``), not the paper's
+    Table I (absolute state, κ0 = 0.1, κv = 5), which the ``paper`` preset selects."""
+
     particles: int = 2048
-    kappa_initial: float = 0.1
-    kappa_system: float = 5.0
-    state: str = "absolute"
+    kappa_initial: float = 1.0
+    kappa_system: float = 1000.0
+    state: str = "offset"
     resampling: str = "stratified"
     resample_below: float = 1.0
     seed: int = 0

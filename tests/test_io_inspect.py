@@ -34,4 +34,4 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     markers = {m["topic"]: m for m in cfg["marker"]}
     assert set(markers) == {"/marker/ee", "/tf"}
     assert markers["/marker/ee"]["frame"] == "ee" and markers["/marker/ee"]["role"] == "observe"
-    assert cfg["report"]["frames"] == ["link2_imu", "ee"]
+    assert cfg["report"]["frames"] == ["ee"]  # the tracked frames, not every frame

@@ -79,7 +79,11 @@ def config_skeleton(
     per Imu topic, one [[marker]] per pose topic, [report]. Frames that cannot be guessed from
     the topic names are left as ``TODO`` strings for the user.
     """
-    refs = [t for t in topics if "reference" in t.roles]
+    # topics under /ground_truth/ (deflect simulate writes them) are truth, never fused
+    def is_truth(t: TopicInfo) -> bool:
+        return t.topic.startswith("/ground_truth/")
+
+    refs = [t for t in topics if "reference" in t.roles and not is_truth(t)]
     imus = [t for t in topics if "imu-raw" in t.roles or "imu-orientation" in t.roles]
     markers = [t for t in topics if "marker" in t.roles]
     ref = max(refs, key=lambda t: t.count) if refs else None
@@ -123,16 +127,22 @@ def config_skeleton(
             f"orientation = {_q(mode)}",
             "bingham = [-800.0, -800.0, 0.0, 0.0]",
         ]
+    report: list[str] = []
     for t in markers:
-        frame = _match_frame(t.topic, frames) or "TODO: URDF frame of this marker"
+        mframe = _match_frame(t.topic, frames)
+        if mframe is not None and mframe not in report:
+            report.append(mframe)
+        truth = is_truth(t)
         out += [
             "",
             "[[marker]]",
             f"name = {_q(unique(_name_of(t.topic)))}",
             f"topic = {_q(t.topic)}",
-            f"frame = {_q(frame)}",
+            f"frame = {_q(mframe or 'TODO: URDF frame of this marker')}",
             "covariance = [0.01, 0.01, 0.01]",
-            'role = "observe"',
+            f"role = {_q('truth' if truth else 'observe')}",
         ]
-    out += ["", "[report]", f"frames = {_qlist(frames)}", ""]
+    if not report and frames:
+        report = [frames[-1]]
+    out += ["", "[report]", f"frames = {_qlist(report)}", ""]
     return "\n".join(out)

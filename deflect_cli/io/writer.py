@@ -238,7 +238,10 @@ def _write_ros1(path: Path, streams: Sequence[OutStream], msgtypes: Sequence[str
     from rosbags.rosbag1 import Writer
 
     ts = typestore_for(True)
-    with Writer(path) as w:
+    writer = Writer(path)
+    # lz4 chunks, as `rosbag record --lz4` writes them: a third of the size, read by every tool
+    writer.set_compression(Writer.CompressionFormat.LZ4)
+    with writer as w:
         conns = [
             w.add_connection(st.topic, mt, typestore=ts, callerid="/deflect")
             for st, mt in zip(streams, msgtypes, strict=True)

@@ -1,0 +1,253 @@
+"""End-to-end: the commands on simulated recordings of the sample arm, scored against the
+simulator's known truth (ground-truth θeff and marker poses), through the real CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from deflect_cli import pipeline
+from deflect_cli.angles import wrap
+from deflect_cli.cli import main
+from deflect_cli.config import load_config
+
+from .conftest import ARM4_JOINTS, ROOT, shared_data
+
+CONFIGS = ROOT / "configs"
+
+
+def deflect(*args: str) -> tuple[int, str, str]:
+    res = CliRunner().invoke(main, list(args), catch_exceptions=False)
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.fixture(scope="session")
+def recording(tmp_path_factory) -> Path:
+    """30 s of the sample arm, with truth, as a bare MCAP."""
+    path = tmp_path_factory.mktemp("rec") / "arm4.mcap"
+    code, _, err = deflect("simulate", str(CONFIGS / "arm4_imu_ee.toml"), "-o", str(path),
+                           "--duration", "30", "--seed", "11", "-q")
+    assert code == 0, err
+    return path
+
+
+@pytest.fixture(scope="session")
+def drift_recording(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("drift") / "drift.bag"
+    code, _, err = deflect("simulate", str(CONFIGS / "arm4_drift.toml"), "-o", str(path),
+                           "--duration", "40", "--seed", "5", "-q")
+    assert code == 0, err
+    return path
+
+
+def metrics(out: Path) -> dict[str, dict[str, float]]:
+    with (out / "metrics.csv").open() as fh:
+        return {r["method"]: {k: float(v) for k, v in r.items() if k not in ("method", "frame")
+                              and v != ""} for r in csv.DictReader(fh)}
+
+
+def test_run_writes_the_contract(recording, tmp_path):
+    out = tmp_path / "run"
+    code, stdout, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(recording),
+                                "-o", str(out))
+    assert code == 0, err
+    assert "report:" in stdout
+    est = pd.read_csv(out / "estimate.csv")
+    expected = ["stamp_ns", "t"]
+    for j in ARM4_JOINTS:
+        expected += [j, f"{j}_lo", f"{j}_hi", f"{j}_ref"]
+    expected += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess", "log_evidence_step"]
+    assert list(est.columns) == expected
+    assert est["stamp_ns"].dtype == np.int64 and est["t"].iloc[0] == 0.0
+    assert np.isfinite(est.to_numpy(dtype=float)).all()
+    for j in ARM4_JOINTS:
+        assert (est[f"{j}_lo"] <= est[j]).all() and (est[j] <= est[f"{j}_hi"]).all()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ticks"] == len(est)
+    assert summary["log_evidence"] == pytest.approx(est["log_evidence_step"].sum(), rel=1e-9)
+    assert summary["input"]["format"] == "mcap" and len(summary["input"]["sha256"]) == 64
+    assert summary["streams"]["ee"]["missing_at_tick"] > 0  # the simulator's dropout bursts
+    assert set(summary["versions"]) >= {"deflect", "numpy", "pin", "rosbags", "mcap"}
+    cfg = (out / "config.toml").read_text()
+    assert "kappa_system" in cfg and "[[imu]]" in cfg
+    for png in ("joints.png", "frames.png", "ess.png"):
+        assert (out / "plots" / png).stat().st_size > 10_000
+    # the estimate's end effector is FK at the estimate: check against the truth joints
+    inputs = pipeline.prepare(load_config(CONFIGS / "arm4_imu_ee.toml"), recording, truth=True)
+    truth = inputs.truth_position["grasp_point"]
+    est_p = est[["grasp_point_x", "grasp_point_y", "grasp_point_z"]].to_numpy()
+    ok = np.isfinite(truth).all(axis=1)
+    err_filter = np.linalg.norm(est_p[ok] - truth[ok], axis=1).mean()
+    naive_p, _ = inputs.robot.batched_fk(["grasp_point"])(inputs.reference_held)
+    err_naive = np.linalg.norm(naive_p[ok, 0] - truth[ok], axis=1).mean()
+    assert err_filter < 0.5 * err_naive
+
+
+def test_run_refuses_non_empty_out_and_errors_are_one_line(recording, tmp_path):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "x").write_text("keep me")
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(out))
+    assert code == 2 and "--force" in err and err.count("\n") == 1
+    assert (out / "x").read_text() == "keep me"
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(tmp_path / "no.bag"),
+                           "-o", str(tmp_path / "o2"))
+    assert code == 1 and "no.bag" in err and "Traceback" not in err
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "o3"), "--set", "filter.partcles=10")
+    assert code == 2 and "did you mean 'particles'" in err
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "o4"), "--set", "imu.link2.topic=/nope")
+    assert code == 2 and "/nope" in err and "/imu/link3" in err  # lists the topics present
+    assert not (tmp_path / "o4" / "estimate.csv").exists()
+
+
+def test_compare_filter_beats_naive_and_direct_fusion_is_between(recording, tmp_path):
+    # IMUs plus the fused end-effector marker; truth: the simulator's ground-truth joints
+    out = tmp_path / "cmp"
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_imu_ee.toml"), str(recording),
+                           "-o", str(out), "-q")
+    assert code == 0, err
+    m = metrics(out)
+    naive = m["naive_fk"]["position_mean_mm"]
+    filt = m["filter"]["position_mean_mm"]
+    df_yxz = m["direct_fusion_yxz"]["position_mean_mm"]
+    assert filt < 0.5 * naive
+    assert filt < df_yxz < naive  # the right Euler order for pitch joints
+    # 'xyz' meets the gimbal lock when the arm is horizontal: far worse at its peak
+    assert m["direct_fusion_xyz"]["position_max_mm"] > 5 * m["direct_fusion_yxz"][
+        "position_max_mm"]
+    for png in ("position_error.png", "joints_compare.png"):
+        assert (out / "plots" / png).stat().st_size > 10_000
+
+
+def test_imus_recover_pitch_joints_while_naive_is_off_by_the_deflection(recording, tmp_path):
+    out = tmp_path / "imus"
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_imus.toml"), str(recording),
+                           "-o", str(out), "-q")
+    assert code == 0, err
+    m = metrics(out)
+    for j in ("link2_pitch_joint", "link3_pitch_joint"):
+        assert m["filter"][f"{j}_rms_deg"] < 1.0
+    # the simulated deflection of link2 is several degrees when horizontal: naive FK keeps it
+    assert m["naive_fk"]["link2_pitch_joint_rms_deg"] > 2.0
+
+
+def _ee_error_over_time(config, inputs) -> np.ndarray:
+    res = pipeline.run_filter(config, inputs)
+    p, _ = inputs.robot.batched_fk(["grasp_point"])(wrap(res.mean))
+    return np.linalg.norm(p[:, 0] - inputs.truth_position["grasp_point"], axis=1) * 1000
+
+
+def test_axis_symmetric_bingham_absorbs_yaw_drift(drift_recording):
+    # the paper's Fig. 'driftcancel': a unimodal Bingham trusts the drifting 6-axis yaw
+    cfg = load_config(CONFIGS / "arm4_drift.toml")
+    inputs = pipeline.prepare(cfg, drift_recording, truth=True)
+    symmetric = _ee_error_over_time(cfg, inputs)
+    unimodal_cfg = cfg.with_overrides(list(cfg.variant[0].set.items()))
+    unimodal = _ee_error_over_time(unimodal_cfg, inputs)
+    q = len(symmetric) // 4
+    first = slice(q // 4, q)  # after the initial convergence
+    last = slice(3 * q, None)
+    assert np.nanmean(unimodal[last]) > 3 * np.nanmean(unimodal[first])  # grows with drift
+    assert np.nanmean(unimodal[last]) > 5 * np.nanmean(symmetric[last])
+    assert np.nanmean(symmetric[last]) < 2 * np.nanmean(symmetric[first]) + 5.0  # does not
+
+
+def test_sweep_ranks_particles_and_resumes(recording, tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o", str(out),
+            "--grid", "filter.particles=64,2048", "--grid", "filter.kappa_system=100.0,1000.0",
+            "--workers", "2"]
+    code, _, err = deflect(*args)
+    assert code == 0, err
+    table = pd.read_csv(out / "sweep.csv")
+    assert len(table) == 4 and (table["status"] == "ok").all()
+    assert list(table["objective"]) == sorted(table["objective"])
+    assert set(table["filter.particles"].iloc[:2]) == {2048}  # 2048 ranked above 64
+    assert {"log_evidence", "position_mean_mm", "run_time_s"} <= set(table.columns)
+    assert (out / "plots" / "sweep_filter_particles.png").exists()
+    # delete one row: a rerun recomputes exactly that one
+    dropped = table.iloc[[2]]
+    table.drop(index=2).to_csv(out / "sweep.csv", index=False)
+    code, _, err = deflect(*args)
+    assert code == 0, err
+    assert err.count("[1/1] ok") == 1 and "[2/" not in err
+    again = pd.read_csv(out / "sweep.csv")
+    assert len(again) == 4
+    row = again[again["cell_key"] == dropped["cell_key"].iloc[0]]
+    assert row["objective"].iloc[0] == pytest.approx(dropped["objective"].iloc[0], rel=1e-12)
+
+
+def test_sweep_bad_grid_key_fails_before_work(recording, tmp_path):
+    code, _, err = deflect("sweep", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "s"), "--grid", "filter.kapa_system=1,2")
+    assert code == 2 and "kapa_system" in err and "did you mean" in err
+    assert not (tmp_path / "s" / "sweep.csv").exists()
+
+
+def test_sample_logs_give_the_same_estimate_in_every_format(tmp_path):
+    logs = [ROOT / "sample_logs" / n for n in ("arm4.bag", "arm4.mcap", "arm4_ros2")]
+    cfg = load_config(CONFIGS / "arm4_imu_ee.toml", ["report.plots=false", "filter.particles=256"])
+    ests = []
+    for log in logs:
+        out = pipeline.run(cfg, log, tmp_path / log.name)
+        ests.append(out.estimate)
+    for e in ests[1:]:
+        pd.testing.assert_frame_equal(ests[0], e)
+
+
+def test_simulate_refuses_existing_output_and_writes_each_format(tmp_path):
+    cfg = str(CONFIGS / "arm4_imus.toml")
+    for name, fmt in (("a.bag", "ros1"), ("b.mcap", "mcap"), ("c", "ros2-mcap")):
+        code, _, err = deflect("simulate", cfg, "-o", str(tmp_path / name), "--duration", "2",
+                               "-q")
+        assert code == 0, err
+        from deflect_cli.io.reader import detect_format
+
+        assert detect_format(tmp_path / name) == fmt
+    code, _, err = deflect("simulate", cfg, "-o", str(tmp_path / "d"), "--duration", "2",
+                           "--storage", "sqlite3", "-q")
+    assert code == 0 and detect_format(tmp_path / "d") == "ros2-sqlite3"
+    code, _, err = deflect("simulate", cfg, "-o", str(tmp_path / "a.bag"), "--duration", "2")
+    assert code == 2 and "--force" in err
+
+
+@pytest.mark.parametrize("rel", ["robot_localization/test1.bag", "robot_localization/test2.bag",
+                                 "robot_calibration/ubr1_calibration_poses.bag"])
+def test_inspect_real_recordings(rel):
+    path = shared_data(*rel.split("/"))
+    code, stdout, err = deflect("inspect", str(path))
+    assert code == 0, err
+    if "calibration" in rel:
+        assert "calibration_joint_states" in stdout and "reference" in stdout
+    else:
+        assert "/imu/data" in stdout and "imu-orientation" in stdout
+
+
+def test_inspect_config_skeleton_is_a_valid_config(recording, tmp_path):
+    code, stdout, err = deflect("inspect", str(recording), "--config-skeleton", "--urdf", "arm4")
+    assert code == 0, err
+    assert "TODO" in stdout  # what it cannot guess, it says so
+    path = tmp_path / "skeleton.toml"
+    path.write_text(stdout.replace("TODO: URDF frame of this marker", "grasp_point"))
+    cfg = load_config(path)
+    assert cfg.reference.topic == "/joint_states"  # not the ground truth
+    assert {i.topic for i in cfg.imu} == {"/imu/link2", "/imu/link3"}
+    assert {m.topic: m.role for m in cfg.marker} == {"/marker/ee": "observe",
+                                                    "/ground_truth/ee": "truth"}
+    pipeline.load_robot(cfg)  # every frame it names exists in the URDF
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    res = CliRunner().invoke(main, ["inspect", str(tmp_path / "missing.bag"), "--debug"])
+    assert res.exit_code != 0 and res.exception is not None
+    shutil.rmtree(tmp_path, ignore_errors=True)
