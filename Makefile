@@ -22,7 +22,7 @@ install: $(STAMP)
 DEMO_LOG := sample_logs/arm4.mcap
 demo: $(STAMP)
 	$(BIN)/deflect run configs/arm4_imu_ee.toml $(DEMO_LOG) -o demo_out/run --force
-	$(BIN)/deflect compare configs/arm4_ee_truth.toml $(DEMO_LOG) -o demo_out/compare --force
+	$(BIN)/deflect compare configs/arm4_imu_ee.toml $(DEMO_LOG) -o demo_out/compare --force
 	@echo
 	@echo "report: $(CURDIR)/demo_out/run (estimate.csv, summary.json, plots/)"
 	@echo "        $(CURDIR)/demo_out/compare (metrics.csv, plots/)"
