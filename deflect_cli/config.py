@@ -23,6 +23,8 @@ from typing import Any
 import tomli_w
 
 from deflect_cli.errors import ConfigError
+from deflect_cli.filter import STATES, FilterSettings
+from deflect_cli.resampling import SCHEMES
 from deflect_cli.simulate import SimulateSettings
 
 # --------------------------------------------------------------------------- key checks
@@ -190,15 +192,17 @@ class TimeConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
-    preset: str = "deflect"
-    particles: int = 2048
-    seed: int = 0
-    kappa_initial: float = 1.0
-    kappa_system: float = 1000.0
-    state: str = "offset"
-    resampling: str = "stratified"
-    resample_below: float = 1.0
-    level: float = 0.95
+    """``[filter]``; defaults are :class:`~deflect_cli.filter.FilterSettings`'s."""
+
+    preset: str
+    particles: int
+    seed: int
+    kappa_initial: float
+    kappa_system: float
+    state: str
+    resampling: str
+    resample_below: float
+    level: float
 
 
 @dataclass(frozen=True)
@@ -308,6 +312,7 @@ def _simulate_schema() -> dict[str, Key]:
     return out
 
 
+_FILTER = FilterSettings()  # the one place the filter's defaults are written
 SCHEMA: dict[str, dict[str, Key]] = {
     "robot": {
         "urdf": Key(string(), required=True, path=True),
@@ -323,17 +328,14 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "filter": {
         "preset": Key(string(("deflect", "paper")), "deflect"),
-        "particles": Key(number(2, 10_000_000, integer=True), 2048),
-        "seed": Key(number(0, integer=True), 0),
-        # deflect's defaults: best mean truth error on simulated arm4, UR5 and Panda
-        # recordings (benchmarks/tune_defaults.py; figures in the README)
-        "kappa_initial": Key(number(0.0), 1.0),
-        "kappa_system": Key(number(0.0), 1000.0),
-        "state": Key(string(("absolute", "offset")), "offset"),
-        "resampling": Key(string(("stratified", "systematic", "multinomial", "residual")),
-                          "stratified"),
-        "resample_below": Key(number(0.0, 1.0), 1.0),
-        "level": Key(number(0.0, 1.0, lo_open=True), 0.95),
+        "particles": Key(number(2, 10_000_000, integer=True), _FILTER.particles),
+        "seed": Key(number(0, integer=True), _FILTER.seed),
+        "kappa_initial": Key(number(0.0), _FILTER.kappa_initial),
+        "kappa_system": Key(number(0.0), _FILTER.kappa_system),
+        "state": Key(string(STATES), _FILTER.state),
+        "resampling": Key(string(tuple(SCHEMES)), _FILTER.resampling),
+        "resample_below": Key(number(0.0, 1.0), _FILTER.resample_below),
+        "level": Key(number(0.0, 1.0, lo_open=True), _FILTER.level),
     },
     "reference": {
         "topic": Key(string(), required=True),

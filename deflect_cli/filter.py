@@ -36,8 +36,10 @@ STATES = ("absolute", "offset")
 
 @dataclass(frozen=True)
 class FilterSettings:
-    """Hyperparameters; the defaults are deflect's (see ``config.py``), not the paper's
-    Table I (absolute state, κ0 = 0.1, κv = 5), which the ``paper`` preset selects."""
+    """Hyperparameters. The defaults are deflect's: the best mean truth error on simulated
+    arm4, UR5 and Panda recordings (benchmarks/tune_defaults.py; figures in the README), not
+    the paper's Table I (absolute state, κ0 = 0.1, κv = 5), which the ``paper`` preset selects.
+    """
 
     particles: int = 2048
     kappa_initial: float = 1.0

@@ -45,14 +45,16 @@ __all__ = [
     "KIND_TYPES",
 ]
 
-JOINT_STATE = "sensor_msgs/msg/JointState"
-IMU = "sensor_msgs/msg/Imu"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
-TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
-ODOMETRY = "nav_msgs/msg/Odometry"
-TFMESSAGE = "tf2_msgs/msg/TFMessage"
-POSE_TYPES = (POSE_STAMPED, POSE_COV_STAMPED, TRANSFORM_STAMPED, ODOMETRY, TFMESSAGE)
+from .msgtypes import (
+    IMU,
+    JOINT_STATE,
+    ODOMETRY,
+    POSE_COV_STAMPED,
+    POSE_STAMPED,
+    POSE_TYPES,
+    TFMESSAGE,
+    TRANSFORM_STAMPED,
+)
 
 #: message types each request kind accepts
 KIND_TYPES: dict[str, tuple[str, ...]] = {

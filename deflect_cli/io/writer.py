@@ -26,14 +26,16 @@ from ..series import ImuSeries, JointStateSeries, PoseSeries
 
 __all__ = ["OutStream", "write_recording", "typestore_for", "TFMESSAGE_MSG"]
 
-JOINT_STATE = "sensor_msgs/msg/JointState"
-IMU = "sensor_msgs/msg/Imu"
-POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
-POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
-TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
-ODOMETRY = "nav_msgs/msg/Odometry"
-TFMESSAGE = "tf2_msgs/msg/TFMessage"
-POSE_TYPES = (POSE_STAMPED, POSE_COV_STAMPED, TRANSFORM_STAMPED, ODOMETRY, TFMESSAGE)
+from .msgtypes import (
+    IMU,
+    JOINT_STATE,
+    ODOMETRY,
+    POSE_COV_STAMPED,
+    POSE_STAMPED,
+    POSE_TYPES,
+    TFMESSAGE,
+    TRANSFORM_STAMPED,
+)
 
 #: ROS1 Noetic's store in rosbags lacks tf2_msgs; this is its definition.
 TFMESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
