@@ -556,13 +556,9 @@ def build_config(
                     f"direct_fusion.joints.{j}: '{n}' is not an IMU name{_dym(n, imu_names)} "
                     "(or \"base\")"
                 )
-    marker_topics = {m["topic"] for m in sec["marker"]}
     for m in sec["marker"]:
-        rel = m["relative_to"]
-        if rel is not None and rel == m["topic"]:
+        if m["relative_to"] == m["topic"]:
             raise ConfigError(f"marker.{m['name']}.relative_to: cannot be its own topic")
-        del rel
-    del marker_topics
     for v in sec["variant"]:
         for k, val in v["set"].items():
             try:

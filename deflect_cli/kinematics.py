@@ -58,6 +58,27 @@ def resolve_urdf(urdf: str | Path) -> Path:
     )
 
 
+def _load(urdf: str | Path) -> pin.Model:
+    path = resolve_urdf(urdf)
+    try:
+        return pin.buildModelFromUrdf(str(path))
+    except (RuntimeError, ValueError) as err:
+        raise ModelError(f"{path}: Pinocchio cannot load this URDF: {err}") from err
+
+
+def revolute_joints(urdf: str | Path) -> list[str]:
+    """The joints of a URDF that can be state joints (revolute and continuous), in order."""
+    model = _load(urdf)
+    kinds = set(_REVOLUTE) | set(_CONTINUOUS) | _UNALIGNED
+    return [n for n in list(model.names)[1:]
+            if model.joints[model.getJointId(n)].shortname() in kinds]
+
+
+def urdf_frames(urdf: str | Path) -> list[str]:
+    """Every frame of a URDF but the universe."""
+    return [f.name for f in _load(urdf).frames][1:]
+
+
 class RobotModel:
     """A Pinocchio model with a chosen ordered state of revolute joints.
 
@@ -77,10 +98,7 @@ class RobotModel:
         base_frame: str | None = None,
     ) -> None:
         self.urdf_path = resolve_urdf(urdf)
-        try:
-            self.model = pin.buildModelFromUrdf(str(self.urdf_path))
-        except (RuntimeError, ValueError) as err:
-            raise ModelError(f"{self.urdf_path}: Pinocchio cannot load this URDF: {err}") from err
+        self.model = _load(self.urdf_path)
         self.data = self.model.createData()
         self.joints = tuple(joints)
         if not self.joints:

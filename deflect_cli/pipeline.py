@@ -8,7 +8,6 @@ names given to the reader: ``reference``, ``imu:NAME``, ``marker:NAME``, ``base:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -28,7 +27,7 @@ from deflect_cli import __version__
 from deflect_cli.angles import wrap
 from deflect_cli.baselines import direct_fusion
 from deflect_cli.config import Config
-from deflect_cli.errors import ConfigError, DeflectError, ModelError, TopicError, UsageError
+from deflect_cli.errors import ConfigError, DeflectError, TopicError, UsageError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.imu import MadgwickSettings, madgwick
 from deflect_cli.io.align import AlignedTable, align, relative_pose, tick_stamps
@@ -654,15 +653,6 @@ def simulate(config: Config, out: str | Path, *, duration: float | None = None,
     return write_recording(out_p, sim.streams, storage)
 
 
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
-__all__ = ["prepare", "run", "compare", "evaluate_cell", "simulate", "ModelError"]
 
 
 # --------------------------------------------------------------------------- sweep
