@@ -96,7 +96,8 @@ def progress_bar(label: str, quiet: bool) -> Iterator[Callable[[int, int], None]
 
     def update(done: int, total: int) -> None:
         bar = state.get("bar")
-        if bar is None or state.get("total") != total:
+        # a new bar for each filter run (compare runs several): the count starts again
+        if bar is None or state.get("total") != total or done < state.get("done", 0):
             if bar is not None:
                 bar.render_finish()
             bar = click.progressbar(length=total, label=label, file=sys.stderr)
@@ -216,9 +217,15 @@ def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...
 
     if not grids:
         raise UsageError("sweep: give at least one --grid KEY=V1,V2,...")
-    outcome = pipeline.sweep(config, [str(p) for p in logs], out, grids, list(overrides),
-                             random_n=random_n, seed=seed, workers=workers,
-                             scheduler=scheduler, on_row=None if quiet else _sweep_row)
+    try:
+        outcome = pipeline.sweep(config, [str(p) for p in logs], out, grids, list(overrides),
+                                 random_n=random_n, seed=seed, workers=workers,
+                                 scheduler=scheduler, on_row=None if quiet else _sweep_row)
+    except KeyboardInterrupt as err:
+        done = "; ".join(getattr(err, "__notes__", [])) or "finished cells are kept"
+        click.echo(f"deflect: interrupted ({done}); the rows are in {out / 'sweep.csv'}: "
+                   "rerun the same command to continue", err=True)
+        sys.exit(130)
     if not quiet:
         t = outcome.table
         click.echo(f"{len(t)} rows in {outcome.csv}; best objective "

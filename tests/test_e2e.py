@@ -251,3 +251,46 @@ def test_debug_shows_the_traceback(tmp_path):
     res = CliRunner().invoke(main, ["inspect", str(tmp_path / "missing.bag"), "--debug"])
     assert res.exit_code != 0 and res.exception is not None
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_marker_relative_to_a_base_marker_equals_base_frame_marker(tmp_path):
+    # the paper's AR markers: the camera sees the end effector and a marker on the base; the
+    # observation is inv(T_cam_base)·T_cam_marker. Recorded in a camera frame that way, the
+    # aligned observations must equal the base-frame marker's (reference: the simulator's).
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    from deflect_cli import quat
+    from deflect_cli.io.writer import OutStream, write_recording
+    from deflect_cli.series import PoseSeries
+    from deflect_cli.simulate import SimImu, SimMarker, SimulateSettings, simulate
+
+    cfg = load_config(CONFIGS / "arm4_imu_ee.toml", ["report.plots=false"])
+    robot = pipeline.load_robot(cfg)
+    sim = simulate(robot, "/joint_states", [SimImu("link2", "/imu/link2", "link2_imu"),
+                                            SimImu("link3", "/imu/link3", "link3_imu")],
+                   [SimMarker("ee", "/marker/ee", "grasp_point")],
+                   SimulateSettings(duration_s=6.0), seed=2)
+    R_cb = Rotation.from_euler("xyz", [0.3, -0.2, 1.1])
+    t_cb = np.array([1.5, -0.4, 0.8])  # T_cam_base: the base marker seen from the camera
+    streams = []
+    for st in sim.streams:
+        if st.topic == "/marker/ee":
+            s = st.series
+            cam = PoseSeries(s.stamp_ns, R_cb.apply(s.position) + t_cb,
+                             quat.mul(R_cb.as_quat(), s.quat_xyzw))
+            streams.append(replace(st, topic="/camera/ee", series=cam, frame_id="camera"))
+            base = PoseSeries(s.stamp_ns, np.tile(t_cb, (len(s), 1)),
+                              np.tile(R_cb.as_quat(), (len(s), 1)))
+            streams.append(replace(st, topic="/camera/base", series=base, frame_id="camera"))
+        streams.append(st)
+    log = write_recording(tmp_path / "cam.mcap", streams)
+    direct = pipeline.prepare(cfg, log)
+    rel_cfg = cfg.with_overrides([("marker.ee.topic", "/camera/ee"),
+                                  ("marker.ee.relative_to", "/camera/base")])
+    relative = pipeline.prepare(rel_cfg, log)
+    a, b = direct.table.position["ee"], relative.table.position["ee"]
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    np.testing.assert_allclose(b[~np.isnan(b)], a[~np.isnan(a)], atol=1e-9)
+    assert relative.streams["ee"]["dropped_no_base_pose"] == 0
