@@ -271,3 +271,50 @@ def test_real_recordings(rel: str) -> None:
     for q in reqs:
         want = {"imu": "imu-orientation", "pose": "marker", "joint_states": "reference"}[q.kind]
         assert want in roles[q.topic]
+
+
+def test_old_sqlite_bag_without_definitions_uses_the_default_typestore(tmp_path):
+    # a Foxy-era bag (format 5): no message_definitions table, no type hashes; the reader
+    # falls back to rosbags' default ROS2 types for its connections
+    import shutil
+    import sqlite3
+
+    import yaml
+
+    from deflect_cli.io.reader import StreamRequest, read_streams
+    from deflect_cli.io.writer import OutStream, write_recording
+    from deflect_cli.series import JointStateSeries
+
+    bag = tmp_path / "old"
+    js = JointStateSeries(np.arange(1, 21, dtype=np.int64) * 10_000_000, ("a", "b"),
+                          np.random.default_rng(0).random((20, 2)))
+    write_recording(bag, [OutStream("/joint_states", js)], storage="sqlite3")
+    db = next(bag.glob("*.db3"))
+    old = tmp_path / "old_v5"
+    old.mkdir()
+    with sqlite3.connect(db) as con:
+        con.execute("DROP TABLE message_definitions")
+        con.execute("DROP TABLE schema")
+        con.execute("DROP TABLE metadata")
+        con.execute("CREATE TABLE t2 AS SELECT id, name, type, serialization_format, "
+                    "offered_qos_profiles FROM topics")
+        con.execute("DROP TABLE topics")
+        con.execute("ALTER TABLE t2 RENAME TO topics")
+    shutil.copy(db, old / "old_v5_0.db3")
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())
+    info = meta["rosbag2_bagfile_information"]
+    info["version"] = 5
+    info["relative_file_paths"] = ["old_v5_0.db3"]
+    info["files"][0]["path"] = "old_v5_0.db3"
+    for t in info["topics_with_message_count"]:
+        t["topic_metadata"].pop("type_description_hash", None)
+        t["topic_metadata"]["offered_qos_profiles"] = ""
+    info.pop("custom_data", None)
+    info.pop("ros_distro", None)
+    (old / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    res = read_streams(old, [StreamRequest("reference", "/joint_states", "joint_states")])
+    got = res.series["reference"]
+    np.testing.assert_array_equal(got.stamp_ns, js.stamp_ns)
+    np.testing.assert_array_equal(got.position, js.position)
+    assert any("no message definitions for sensor_msgs/msg/JointState" in w
+               for w in res.warnings)

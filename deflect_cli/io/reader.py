@@ -235,12 +235,17 @@ class _AnySource:
         except Exception as err:  # rosbags raises several unrelated classes
             raise RecordingError(f"{path}: cannot open {fmt} recording: {_one_line(err)}") from err
         ts = self.reader.typestore
+        # connections recorded without a definition (old ROS2 bags): rosbags takes the default
+        # store's; missing entirely: register them. Either way, say so.
         missing = sorted(
-            {c.msgtype for c in self.reader.connections if c.msgtype not in ts.fielddefs}
+            {c.msgtype for c in self.reader.connections
+             if c.msgtype not in ts.fielddefs or not c.msgdef.data}
         )
         if missing:
             default = _default_typestore(self.ros1)
-            ts.register({k: v for k, v in default.fielddefs.items() if k not in ts.fielddefs})
+            absent = {k: v for k, v in default.fielddefs.items() if k not in ts.fielddefs}
+            if absent:
+                ts.register(absent)
             self.warnings.append(
                 f"{path}: no message definitions for {', '.join(missing)}; used the default "
                 f"{'ROS1 Noetic' if self.ros1 else 'ROS2 Humble'} definitions"
