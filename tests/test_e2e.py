@@ -262,7 +262,7 @@ def test_marker_relative_to_a_base_marker_equals_base_frame_marker(tmp_path):
     from scipy.spatial.transform import Rotation
 
     from deflect_cli import quat
-    from deflect_cli.io.writer import OutStream, write_recording
+    from deflect_cli.io.writer import write_recording
     from deflect_cli.series import PoseSeries
     from deflect_cli.simulate import SimImu, SimMarker, SimulateSettings, simulate
 
