@@ -531,9 +531,9 @@ def build_config(
             if k not in given:
                 sec["filter"][k] = v
     t = sec["time"]
-    if t["tick"] is not None and t["rate_hz"] is not None:
-        raise ConfigError("time: give either 'tick' (a topic) or 'rate_hz', not both")
-    if t["tick"] is None and t["rate_hz"] is None:
+    if t["rate_hz"] is not None:  # a fixed rate replaces the tick stream (even via --set)
+        t["tick"] = None
+    elif t["tick"] is None:
         t["tick"] = sec["reference"]["topic"]
     joints = sec["robot"]["joints"]
     kw = sec["reference"]["kappa"]

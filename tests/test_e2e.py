@@ -294,3 +294,62 @@ def test_marker_relative_to_a_base_marker_equals_base_frame_marker(tmp_path):
     np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
     np.testing.assert_allclose(b[~np.isnan(b)], a[~np.isnan(a)], atol=1e-9)
     assert relative.streams["ee"]["dropped_no_base_pose"] == 0
+
+
+def test_message_orientation_equals_the_madgwick_stage(tmp_path):
+    # an IMU that publishes its own orientation: here deflect's Madgwick output written into
+    # the messages, so `orientation = "message"` must reproduce the Madgwick path exactly
+    from dataclasses import replace
+
+    from deflect_cli.imu import MadgwickSettings, madgwick
+    from deflect_cli.io.writer import write_recording
+    from deflect_cli.series import ImuSeries
+    from deflect_cli.simulate import SimImu, SimulateSettings, simulate
+
+    cfg = load_config(CONFIGS / "arm4_imus.toml", ["report.plots=false"])
+    robot = pipeline.load_robot(cfg)
+    sim = simulate(robot, "/joint_states", [SimImu("link2", "/imu/link2", "link2_imu"),
+                                            SimImu("link3", "/imu/link3", "link3_imu")],
+                   [], SimulateSettings(duration_s=6.0), seed=4)
+    streams = []
+    for st in sim.streams:
+        if st.topic.startswith("/imu/"):
+            s = st.series
+            q = madgwick(s, MadgwickSettings(gain=0.033))[0].quat_xyzw
+            st = replace(st, series=ImuSeries(s.stamp_ns, s.gyro, s.accel, q))
+        streams.append(st)
+    log = write_recording(tmp_path / "with_orientation.bag", streams)
+    via_madgwick = pipeline.prepare(cfg, log)
+    msg_cfg = cfg.with_overrides([("imu.link2.orientation", "message"),
+                                  ("imu.link3.orientation", "message")])
+    via_message = pipeline.prepare(msg_cfg, log)
+    for name in ("link2", "link3"):
+        np.testing.assert_allclose(via_message.table.orientation[name],
+                                   via_madgwick.table.orientation[name], atol=1e-12)
+    # a raw IMU has no orientation to use: a one-line error that says what to do
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imus.toml"),
+                           str(ROOT / "sample_logs" / "arm4.mcap"), "-o", str(tmp_path / "o"),
+                           "--set", "imu.link2.orientation=message")
+    assert code == 2 and "madgwick" in err and "/imu/link2" in err
+
+
+@pytest.mark.parametrize("override,check", [
+    (("time.source", "log"), "log"),
+    (("time.tick", "/imu/link2"), "imu_ticks"),
+    (("time.rate_hz", 20.0), "rate"),  # replaces the config's tick stream
+])
+def test_tick_and_time_options(recording, override, check):
+    base = load_config(CONFIGS / "arm4_imu_ee.toml")
+    ref = pipeline.prepare(base, recording)
+    cfg = base.with_overrides([override])
+    got = pipeline.prepare(cfg, recording)
+    dt = np.diff(got.table.stamp_ns) * 1e-9
+    if check == "log":
+        # record times lag the header stamps by the simulated latency (4-10 ms)
+        lag = got.table.stamp_ns[:50] - ref.table.stamp_ns[:50]
+        assert np.all((lag > 3e6) & (lag < 1.2e7))
+    elif check == "imu_ticks":
+        assert np.median(dt) == pytest.approx(0.01, rel=0.05)  # the 100 Hz IMU clocks it
+    else:
+        np.testing.assert_allclose(dt, 0.05, atol=1e-9)
+    assert not np.isnan(got.reference_held).any()
