@@ -556,6 +556,15 @@ def build_config(
                     f"direct_fusion.joints.{j}: '{n}' is not an IMU name{_dym(n, imu_names)} "
                     "(or \"base\")"
                 )
+    stream_names = ["reference"]
+    for kind in ("imu", "marker"):
+        for item in sec[kind]:
+            if item["name"] in stream_names:
+                raise ConfigError(
+                    f"{kind}.{item['name']}.name: already used by another stream (IMU and "
+                    "marker names must be unique, and not 'reference')"
+                )
+            stream_names.append(item["name"])
     for m in sec["marker"]:
         if m["relative_to"] == m["topic"]:
             raise ConfigError(f"marker.{m['name']}.relative_to: cannot be its own topic")

@@ -403,7 +403,8 @@ class ParticleFilter:
             self._w.fill(1.0 / self.N)
             self._logw.fill(-np.log(self.N))
         else:
-            np.log(self._w, out=self._logw)
+            with np.errstate(divide="ignore"):  # a zero weight is log-weight −inf, by design
+                np.log(self._w, out=self._logw)
         return StepResult(mean, lo, hi, float(ess), float(inc), bool(collapsed))
 
     def run(
