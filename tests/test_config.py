@@ -67,7 +67,8 @@ def test_defaults_presets_and_values():
     assert (paper.filter.state, paper.filter.kappa_system, paper.filter.kappa_initial) == (
         "absolute", 5.0, 0.1)
     # a preset fills only the keys the config leaves unset
-    mixed = build_config(BASE, overrides=[("filter.preset", "paper"), ("filter.kappa_system", 50.0)])
+    mixed = build_config(BASE, overrides=[("filter.preset", "paper"),
+                                          ("filter.kappa_system", 50.0)])
     assert mixed.filter.kappa_system == 50.0 and mixed.filter.state == "absolute"
     assert parse_value("[-800,-800,0,0]") == [-800, -800, 0, 0]
     assert parse_value("512") == 512 and parse_value("abc") == "abc"
