@@ -113,6 +113,22 @@ def progress_bar(label: str, quiet: bool) -> Iterator[Callable[[int, int], None]
             state["bar"].render_finish()
 
 
+def _report_losses(summary: dict[str, Any]) -> None:
+    """Never silently wrong: dropped samples and collapsed steps are said, not only logged."""
+    for name, c in summary["streams"].items():
+        dropped = c.get("dropped") or {}
+        if dropped:
+            why = ", ".join(f"{k}: {v}" for k, v in sorted(dropped.items()))
+            click.echo(f"deflect: note: {name}: {sum(dropped.values())} of {c.get('read', '?')} "
+                       f"samples dropped ({why})", err=True)
+    if summary["collapsed_steps"]:
+        click.echo(f"deflect: note: {summary['collapsed_steps']} steps with no usable "
+                   "likelihood (weights kept)", err=True)
+    terms = {k: v for k, v in summary["dropped_terms"].items() if v}
+    if terms:
+        click.echo(f"deflect: note: likelihood terms dropped at some steps: {terms}", err=True)
+
+
 def _say(quiet: bool, text: str) -> None:
     if not quiet:
         click.echo(text)
@@ -158,6 +174,7 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
                 f"mean ESS {s['ess_mean']:.0f}, {s['run_time_s']:.1f} s")
     for w in s["warnings"]:
         click.echo(f"deflect: warning: {w}", err=True)
+    _report_losses(s)
     _say(quiet, f"report: {outcome.out}")
 
 
