@@ -22,10 +22,6 @@ from deflect_cli.errors import DeflectError, UsageError
 F = TypeVar("F", bound=Callable[..., Any])
 
 
-class _State:
-    debug = False
-
-
 def _fail(message: str, code: int) -> None:
     click.echo(f"deflect: error: {message}", err=True)
     sys.exit(code)
@@ -36,8 +32,7 @@ def guarded(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        debug = bool(kwargs.get("debug")) or _State.debug
-        _State.debug = debug
+        debug = bool(kwargs.get("debug"))  # per invocation: no state kept between calls
         try:
             return fn(*args, **kwargs)
         except UsageError as err:

@@ -31,7 +31,7 @@ from deflect_cli.errors import ConfigError, DeflectError, TopicError, UsageError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.imu import MadgwickSettings, madgwick
 from deflect_cli.io.align import AlignedTable, align, relative_pose, tick_stamps
-from deflect_cli.io.reader import RecordingInfo, StreamRequest, list_topics, read_streams
+from deflect_cli.io.reader import RecordingInfo, StreamRequest, read_streams
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles, SensorTerm
 from deflect_cli.series import JointStateSeries, PoseSeries
@@ -80,7 +80,7 @@ def _time_source(cfg_source: str | None, default: str) -> Any:
     return cfg_source or default
 
 
-def _requests(config: Config, truth: bool, topics: set[str]) -> list[StreamRequest]:
+def _requests(config: Config, truth: bool) -> list[StreamRequest]:
     src: Any = config.time.source
     reqs = [StreamRequest("reference", config.reference.topic, "joint_states", src)]
     for imu in config.imu:
@@ -95,8 +95,9 @@ def _requests(config: Config, truth: bool, topics: set[str]) -> list[StreamReque
         if m.relative_to is not None:
             reqs.append(StreamRequest(f"base:{m.name}", m.relative_to, "pose",
                                       _time_source(m.time_source, src)))
-    if truth and GROUND_TRUTH_JOINTS in topics:
-        reqs.append(StreamRequest("truth:joints", GROUND_TRUTH_JOINTS, "joint_states", src))
+    if truth:  # the simulator's truth, when the recording has it
+        reqs.append(StreamRequest("truth:joints", GROUND_TRUTH_JOINTS, "joint_states", src,
+                                  optional=True))
     return reqs
 
 
@@ -133,9 +134,7 @@ def align_yaw(robot: RobotModel, pose: PoseSeries, frame: str, ref: JointStateSe
 def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
     """Read ``log`` for ``config``: decode, Madgwick stage, relative markers, align on ticks."""
     robot = load_robot(config)
-    # listing topics is a pass over the file: only needed to look for the truth streams
-    topics = {t.topic for t in list_topics(log)[1]} if truth else set()
-    res = read_streams(log, _requests(config, truth, topics))
+    res = read_streams(log, _requests(config, truth))  # one pass over the file
     info = res.info
     series = res.series
     streams: dict[str, dict[str, Any]] = {}

@@ -318,3 +318,18 @@ def test_old_sqlite_bag_without_definitions_uses_the_default_typestore(tmp_path)
     np.testing.assert_array_equal(got.position, js.position)
     assert any("no message definitions for sensor_msgs/msg/JointState" in w
                for w in res.warnings)
+
+
+def test_optional_request_for_an_absent_topic_is_skipped(tmp_path):
+    from deflect_cli.errors import TopicError
+    from deflect_cli.io.reader import StreamRequest, read_streams
+    from deflect_cli.io.writer import OutStream, write_recording
+    from deflect_cli.series import JointStateSeries
+
+    js = JointStateSeries(np.arange(1, 6, dtype=np.int64) * 10**7, ("a",), np.zeros((5, 1)))
+    log = write_recording(tmp_path / "x.mcap", [OutStream("/joint_states", js)])
+    res = read_streams(log, [StreamRequest("r", "/joint_states", "joint_states"),
+                             StreamRequest("t", "/truth", "joint_states", optional=True)])
+    assert set(res.series) == {"r"} and len(res.series["r"]) == 5
+    with pytest.raises(TopicError, match="/truth not in"):
+        read_streams(log, [StreamRequest("t", "/truth", "joint_states")])

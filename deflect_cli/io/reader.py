@@ -77,6 +77,7 @@ class StreamRequest:
     kind : ``"joint_states"``, ``"imu"`` or ``"pose"``
     time_source : ``"header"`` stamps (default) or ``"log"`` (record) time
     parent_frame, child_frame : frame selection for transforms, odometry and /tf chains
+    optional : an absent topic is skipped (no series) instead of an error
     """
 
     name: str
@@ -85,6 +86,7 @@ class StreamRequest:
     time_source: Literal["header", "log"] = "header"
     parent_frame: str | None = None
     child_frame: str | None = None
+    optional: bool = False
 
 
 @dataclass
@@ -773,6 +775,7 @@ def read_streams(path: str | Path, requests: Sequence[StreamRequest]) -> ReadRes
     src = _open_source(p, fmt)
     try:
         warnings = list(src.warnings)
+        requests = [r for r in requests if not (r.optional and r.topic not in src.topics)]
         _check_requests(p, src.topics, requests)
         accs: dict[str, list[Any]] = {}
         tf_reqs = [r for r in requests if src.topics[r.topic] == TFMESSAGE]
