@@ -238,10 +238,17 @@ def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...
         click.echo(f"deflect: interrupted ({done}); the rows are in {out / 'sweep.csv'}: "
                    "rerun the same command to continue", err=True)
         sys.exit(130)
+    t = outcome.table
+    failed = t[t["status"] == "error"] if "status" in t.columns else t.iloc[:0]
+    if len(t) and len(failed) == len(t):
+        raise DeflectError(f"sweep: every cell failed, e.g. {failed['error'].iloc[0]} "
+                           f"(rows in {outcome.csv})")
     if not quiet:
-        t = outcome.table
         click.echo(f"{len(t)} rows in {outcome.csv}; best objective "
                    f"{t['objective'].iloc[0]:.4g}" if len(t) else f"no rows in {outcome.csv}")
+        if len(failed):
+            click.echo(f"deflect: note: {len(failed)} cells failed (status 'error' in "
+                       f"{outcome.csv.name}; rerun to retry them)", err=True)
 
 
 def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:

@@ -353,3 +353,37 @@ def test_tick_and_time_options(recording, override, check):
     else:
         np.testing.assert_allclose(dt, 0.05, atol=1e-9)
     assert not np.isnan(got.reference_held).any()
+
+
+def test_sweep_without_truth_ranks_by_log_evidence(tmp_path):
+    # no truth streams: the objective is −log evidence, which still prefers the model that
+    # matches the data (the simulated encoders are far better than κw = 0.5 claims)
+    from deflect_cli.io.writer import write_recording
+    from deflect_cli.simulate import SimImu, SimulateSettings, simulate
+
+    cfg = load_config(CONFIGS / "arm4_imus.toml")
+    robot = pipeline.load_robot(cfg)
+    sim = simulate(robot, "/joint_states", [SimImu("link2", "/imu/link2", "link2_imu"),
+                                            SimImu("link3", "/imu/link3", "link3_imu")],
+                   [], SimulateSettings(duration_s=5.0), seed=8)
+    log = write_recording(tmp_path / "no_truth.bag",
+                          [s for s in sim.streams if not s.topic.startswith("/ground_truth")])
+    out = tmp_path / "sweep"
+    args = ["--grid", "reference.kappa=0.5,15.0", "--workers", "1", "-q",
+            "--set", "filter.particles=512"]
+    # the config's truth marker is not in this recording: every cell fails, and it says so
+    code, _, err = deflect("sweep", str(CONFIGS / "arm4_imus.toml"), str(log), "-o",
+                           str(tmp_path / "failing"), *args)
+    assert code == 1 and "every cell failed" in err and "/marker/ee" in err
+    import tomli_w
+
+    tree = {k: v for k, v in cfg.tree.items() if k != "marker"}
+    tree["robot"] = {**tree["robot"], "urdf": "arm4"}
+    no_marker = tmp_path / "imus_no_marker.toml"
+    no_marker.write_text(tomli_w.dumps(tree))
+    code, _, err = deflect("sweep", str(no_marker), str(log), "-o", str(out), *args)
+    assert code == 0, err
+    t = pd.read_csv(out / "sweep.csv")
+    assert set(t["objective_kind"]) == {"-log_evidence"}
+    np.testing.assert_allclose(t["objective"], -t["log_evidence"])
+    assert t["reference.kappa"].iloc[0] == 15.0
