@@ -140,7 +140,7 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 log_path = click.Path(path_type=Path)
 
 
-@main.command()
+@main.command(short_help="Run the filter on one recording.")
 @click.argument("config", type=existing_file)
 @click.argument("log", type=log_path)
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
@@ -173,10 +173,11 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
     _say(quiet, f"report: {outcome.out}")
 
 
-@main.command()
+@main.command(short_help="Score naive FK, direct fusion and the filter against truth.")
 @click.argument("config", type=existing_file)
 @click.argument("log", type=log_path)
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+              help="Output directory.")
 @set_option
 @click.option("--seed", type=int, help="Filter seed (filter.seed).")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")
@@ -203,10 +204,11 @@ def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed
         click.echo(f"report: {outcome.out}")
 
 
-@main.command()
+@main.command(short_help="Sweep hyperparameters over recordings, in parallel.")
 @click.argument("config", type=existing_file)
 @click.argument("logs", nargs=-1, required=True, type=log_path)
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+              help="Output directory (reused to resume).")
 @click.option("--grid", "grids", multiple=True, metavar="KEY=V1,V2,...",
               help="A swept key and its values; the grid is the product of all --grid.")
 @click.option("--random", "random_n", type=click.IntRange(min=1), metavar="N",
@@ -258,7 +260,7 @@ def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:
     click.echo(f"[{done}/{total}] {status} {row.get('cell_key', '')}: {text}", err=True)
 
 
-@main.command()
+@main.command(short_help="Write a recording of a deflected robot with known truth.")
 @click.argument("config", type=existing_file)
 @click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
               help="Recording to write: .bag (ROS1), .mcap (MCAP), a directory (ROS2 bag).")
@@ -286,7 +288,7 @@ def simulate(config: Path, out: Path, duration: float | None, seed: int | None,
     _say(quiet, f"wrote {path}")
 
 
-@main.command()
+@main.command(short_help="List a recording's topics and what they can serve as.")
 @click.argument("log", type=log_path)
 @click.option("--config-skeleton", is_flag=True, help="Print a starting config for this log.")
 @click.option("--urdf", help="URDF path or shipped robot name (for --config-skeleton).")
