@@ -195,3 +195,14 @@ def test_joint_state_nan_value_dropped(tmp_path: Path) -> None:
     js = r.series["r"]
     assert isinstance(js, JointStateSeries)
     np.testing.assert_array_equal(js.position, [[1.0, 2.0], [3.0, 4.0]])
+
+
+def test_a_folder_of_mcap_files_is_not_a_bag(tmp_path: Path) -> None:
+    # /tmp-like folders hold unrelated recordings: without metadata.yaml, only rosbag2's own
+    # file naming (<dir>_<n>.mcap, as a crashed recording leaves it) makes a directory a bag
+    write_recording(tmp_path / "one.mcap", synthetic_streams(0.2))
+    with pytest.raises(RecordingError, match="not a ROS2 bag directory.*give its path"):
+        detect_format(tmp_path)
+    d = write_recording(tmp_path / "crashed", synthetic_streams(0.2))
+    (d / "metadata.yaml").unlink()
+    assert detect_format(d) == "ros2-mcap"

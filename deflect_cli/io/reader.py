@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 from array import array
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -143,7 +144,8 @@ def detect_format(path: str | Path) -> str:
         storage = _dir_storage(p)
         if storage is None:
             raise RecordingError(
-                f"{p}: not a ROS2 bag directory (no metadata.yaml, *.db3 or *.mcap files inside)"
+                f"{p}: not a ROS2 bag directory (no metadata.yaml, nor {p.name}_0.mcap or "
+                f"{p.name}_0.db3 inside); to read a .mcap or .bag file, give its path"
             )
         return f"ros2-{storage}"
     suffix = p.suffix.lower()
@@ -173,10 +175,14 @@ def _dir_storage(p: Path) -> str | None:
             return "mcap"
         if "storage_identifier: sqlite3" in text:
             return "sqlite3"
-    if any(p.glob("*.mcap")):
-        return "mcap"
-    if any(p.glob("*.db3")):
-        return "sqlite3"
+    # no metadata.yaml: rosbag2 writes it on close, so a crashed recording lacks it. Accept
+    # the directory only if its files follow rosbag2's naming, <dir>_<n>.mcap / .db3, so that
+    # a folder that merely holds some .mcap files is not read as one bag (rosbags writes
+    # <dir>.mcap, ros2 bag record <dir>_0.mcap).
+    for ext, storage in (("mcap", "mcap"), ("db3", "sqlite3")):
+        if any(re.fullmatch(rf"{re.escape(p.name)}(_\d+)?\.{ext}", f.name)
+               for f in p.glob(f"*.{ext}")):
+            return storage
     return None
 
 
