@@ -241,7 +241,8 @@ def test_inspect_config_skeleton_is_a_valid_config(recording, tmp_path):
     path.write_text(stdout.replace("TODO: URDF frame of this marker", "grasp_point"))
     cfg = load_config(path)
     assert cfg.reference.topic == "/joint_states"  # not the ground truth
-    assert {i.topic for i in cfg.imu} == {"/imu/link2", "/imu/link3"}
+    assert {i.topic: i.frame for i in cfg.imu} == {"/imu/link2": "link2_imu",
+                                                   "/imu/link3": "link3_imu"}  # header frames
     assert {m.topic: m.role for m in cfg.marker} == {"/marker/ee": "observe",
                                                     "/ground_truth/ee": "truth"}
     pipeline.load_robot(cfg)  # every frame it names exists in the URDF

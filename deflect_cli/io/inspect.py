@@ -116,7 +116,9 @@ def config_skeleton(
         return name
 
     for t in imus:
-        frame = _match_frame(t.topic, frames) or _TODO_FRAME
+        # the IMU's own header frame when the URDF has it, else a guess from the topic name
+        frame = (t.frame_id if t.frame_id in frames else None) or _match_frame(
+            t.topic, frames) or _TODO_FRAME
         mode = "message" if "imu-orientation" in t.roles else "madgwick"
         out += [
             "",
@@ -129,7 +131,7 @@ def config_skeleton(
         ]
     report: list[str] = []
     for t in markers:
-        mframe = _match_frame(t.topic, frames)
+        mframe = (t.frame_id if t.frame_id in frames else None) or _match_frame(t.topic, frames)
         if mframe is not None and mframe not in report:
             report.append(mframe)
         truth = is_truth(t)

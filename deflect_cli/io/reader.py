@@ -123,6 +123,10 @@ class TopicInfo:
     rate_hz: float
     max_gap_s: float
     roles: tuple[str, ...]
+    #: the frame the data belongs to, from the first message: an IMU's header.frame_id, a
+    #: TransformStamped's or Odometry's child_frame_id; empty for PoseStamped (whose header
+    #: names the frame the pose is expressed in, not the tracked one)
+    frame_id: str = ""
 
 
 # --------------------------------------------------------------------------------------------
@@ -896,7 +900,7 @@ def list_topics(path: str | Path) -> tuple[RecordingInfo, list[TopicInfo]]:
             ts = np.asarray(times[topic], dtype=np.int64)
             n = int(ts.shape[0])
             first = None
-            if n and mt in (IMU,):
+            if n and (mt == IMU or mt in POSE_TYPES) and mt != TFMESSAGE:
                 try:
                     first = src.first_message(topic)
                 except Exception:  # an undecodable topic simply gets no orientation role
@@ -906,7 +910,12 @@ def list_topics(path: str | Path) -> tuple[RecordingInfo, list[TopicInfo]]:
             span = (end - start) / 1e9
             rate = (n - 1) / span if n > 1 and span > 0 else 0.0
             gap = float(np.diff(np.sort(ts)).max()) / 1e9 if n > 1 else 0.0
-            out.append(TopicInfo(topic, mt, n, start, end, rate, gap, _roles(mt, first)))
+            frame_id = ""
+            if first is not None:
+                frame_id = str(first.header.frame_id if mt == IMU
+                               else getattr(first, "child_frame_id", ""))
+            out.append(TopicInfo(topic, mt, n, start, end, rate, gap, _roles(mt, first),
+                                 frame_id.lstrip("/")))
         info = recording_info(p, src.message_count)
         return info, out
     finally:
