@@ -165,6 +165,11 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
                    f"{out}", err=True)
         sys.exit(130)
     s = outcome.summary
+    if outcome.interrupted:
+        click.echo(f"deflect: interrupted after {s['ticks_done']} of {s['ticks']} ticks: the "
+                   f"report in {outcome.out} covers those (summary.json: \"interrupted\": true)",
+                   err=True)
+        sys.exit(130)
     _say(quiet, f"{s['ticks']} ticks, log evidence {s['log_evidence']:.1f}, "
                 f"mean ESS {s['ess_mean']:.0f}, {s['run_time_s']:.1f} s")
     for w in s["warnings"]:

@@ -295,6 +295,7 @@ class FilterResult:
     collapsed_steps: int = 0
     dropped_terms: dict[str, int] = field(default_factory=dict)
     steps: int = 0
+    interrupted: bool = False  # stopped by the user: the arrays hold the first ``steps`` ticks
 
     @property
     def log_evidence(self) -> float:
@@ -412,27 +413,39 @@ class ParticleFilter:
         reference: FloatArray,
         observations: Sequence[FloatArray],
         progress: Callable[[int], None] | None = None,
+        keep_on_interrupt: bool = False,
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
         reference : (T, m) θref per tick (NaN where missing)
         observations : one (T, k) array per term, NaN rows where missing
         progress : called with the number of steps done, every 100 steps
+        keep_on_interrupt : on KeyboardInterrupt, return the steps done so far (``interrupted``
+            set, arrays cut to ``steps`` rows) instead of raising
         """
         T = reference.shape[0]
         res = FilterResult(
             mean=np.empty((T, self.m)), lo=np.empty((T, self.m)), hi=np.empty((T, self.m)),
             reference=np.empty((T, self.m)), ess=np.empty(T), log_evidence_step=np.empty(T),
         )
-        for t in range(T):
-            r = self.step(reference[t], [o[t] for o in observations])
-            res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
-            res.reference[t] = self._ref
-            res.ess[t] = r.ess
-            res.log_evidence_step[t] = r.log_evidence_step
-            res.steps = t + 1
-            if progress is not None and (t + 1) % 100 == 0:
-                progress(t + 1)
+        try:
+            for t in range(T):
+                r = self.step(reference[t], [o[t] for o in observations])
+                res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
+                res.reference[t] = self._ref
+                res.ess[t] = r.ess
+                res.log_evidence_step[t] = r.log_evidence_step
+                res.steps = t + 1
+                if progress is not None and (t + 1) % 100 == 0:
+                    progress(t + 1)
+        except KeyboardInterrupt:
+            if not keep_on_interrupt:
+                raise
+            res.interrupted = True
+            k = res.steps
+            res.mean, res.lo, res.hi = res.mean[:k], res.lo[:k], res.hi[:k]
+            res.reference, res.ess = res.reference[:k], res.ess[:k]
+            res.log_evidence_step = res.log_evidence_step[:k]
         res.collapsed_steps = self.collapsed_steps
         res.dropped_terms = dict(self.dropped_terms)
         return res

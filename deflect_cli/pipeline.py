@@ -313,8 +313,9 @@ def filter_settings(config: Config) -> FilterSettings:
                           resample_below=f.resample_below, seed=f.seed, level=f.level)
 
 
-def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None) -> FilterResult:
-    """The particle filter over an aligned recording."""
+def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
+               keep_on_interrupt: bool = False) -> FilterResult:
+    """The particle filter over an aligned recording (see ParticleFilter.run)."""
     terms = build_terms(config, inputs.robot)
     table = inputs.table
     obs: list[np.ndarray] = [table.reference]
@@ -324,13 +325,14 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None)
     pf = ParticleFilter(inputs.robot, terms, filter_settings(config))
     T = table.stamp_ns.shape[0]
     cb = None if progress is None else (lambda k: progress(k, T))
-    return pf.run(table.reference, obs, progress=cb)
+    return pf.run(table.reference, obs, progress=cb, keep_on_interrupt=keep_on_interrupt)
 
 
 def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.DataFrame:
     """``estimate.csv``'s table, columns in DESIGN.md's order."""
     robot = inputs.robot
-    stamps = inputs.table.stamp_ns
+    n = result.steps  # all ticks, or those done before an interrupt
+    stamps = inputs.table.stamp_ns[:n]
     cols: dict[str, Any] = {"stamp_ns": stamps.astype(np.int64),
                             "t": (stamps - stamps[0]) * 1e-9}
     mean = wrap(result.mean)
@@ -338,7 +340,7 @@ def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.D
         cols[j] = mean[:, k]
         cols[f"{j}_lo"] = mean[:, k] + (result.lo[:, k] - result.mean[:, k])
         cols[f"{j}_hi"] = mean[:, k] + (result.hi[:, k] - result.mean[:, k])
-        cols[f"{j}_ref"] = wrap(inputs.reference_held[:, k])
+        cols[f"{j}_ref"] = wrap(inputs.reference_held[:n, k])
     if config.report.frames:
         pos, _ = robot.batched_fk(config.report.frames)(mean)
         for i, f in enumerate(config.report.frames):
@@ -368,6 +370,8 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         "input": {"path": str(info.path), "format": info.format, "size_bytes": info.size_bytes,
                   "sha256": info.sha256, "messages": info.message_count},
         "ticks": int(inputs.table.stamp_ns.shape[0]),
+        "ticks_done": result.steps,
+        "interrupted": result.interrupted,
         "ticks_before_reference": inputs.ticks_before_reference,
         "streams": inputs.streams,
         "warnings": inputs.warnings,
@@ -435,6 +439,10 @@ class RunOutcome:
     summary: dict[str, Any]
     estimate: pd.DataFrame
 
+    @property
+    def interrupted(self) -> bool:
+        return bool(self.summary["interrupted"])
+
 
 def run(config: Config, log: str | Path, out: str | Path, *, force: bool = False,
         progress: Progress | None = None) -> RunOutcome:
@@ -442,7 +450,10 @@ def run(config: Config, log: str | Path, out: str | Path, *, force: bool = False
     out_dir = prepare_out(out, force)
     t0 = time.perf_counter()
     inputs = prepare(config, log)
-    result = run_filter(config, inputs, progress)
+    # an interrupt during filtering keeps the ticks done: complete files for those, flagged
+    result = run_filter(config, inputs, progress, keep_on_interrupt=True)
+    if result.steps == 0:
+        raise KeyboardInterrupt
     est = estimate_frame(config, inputs, result)
     check_finite(est, "estimate.csv")
     summary = summary_dict(config, inputs, result, time.perf_counter() - t0)

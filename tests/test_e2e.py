@@ -388,3 +388,23 @@ def test_sweep_without_truth_ranks_by_log_evidence(tmp_path):
     assert set(t["objective_kind"]) == {"-log_evidence"}
     np.testing.assert_allclose(t["objective"], -t["log_evidence"])
     assert t["reference.kappa"].iloc[0] == 15.0
+
+
+def test_interrupted_run_keeps_the_ticks_it_finished(recording, tmp_path):
+    # Ctrl-C while filtering: complete files for the ticks done, flagged as interrupted
+    cfg = load_config(CONFIGS / "arm4_imu_ee.toml", ["report.plots=false"])
+
+    def interrupt_at_300(done: int, total: int) -> None:
+        if done >= 300:
+            raise KeyboardInterrupt
+
+    out = pipeline.run(cfg, recording, tmp_path / "o", progress=interrupt_at_300)
+    assert out.interrupted
+    est = pd.read_csv(tmp_path / "o" / "estimate.csv")
+    assert len(est) == 300 and np.isfinite(est.to_numpy(dtype=float)).all()
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert summary["interrupted"] and summary["ticks_done"] == 300 and summary["ticks"] > 300
+    # the ticks it did are the same as in a full run
+    pipeline.run(cfg, recording, tmp_path / "full")
+    full = pd.read_csv(tmp_path / "full" / "estimate.csv")
+    pd.testing.assert_frame_equal(est, full.iloc[:300])
