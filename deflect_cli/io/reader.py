@@ -442,12 +442,17 @@ class _Acc:
 
 
 class _JointAcc(_Acc):
+    """Joint positions packed flat: a layout id per message (one layout per distinct name list)
+    and the values in one ``array('d')``, so memory grows like the final (T, J) table, not
+    with a Python object per message."""
+
     def __init__(self, req: StreamRequest) -> None:
         super().__init__(req)
         self.names: dict[str, int] = {}
-        self.rows: list[tuple[np.ndarray, np.ndarray]] = []
-        self._last_names: tuple[str, ...] = ()
-        self._last_cols = np.zeros(0, dtype=np.int64)
+        self.layouts: list[np.ndarray] = []  # column indices of each distinct name list
+        self._layout_of: dict[tuple[str, ...], int] = {}
+        self.layout = array("q")  # per message: its layout, or -1 when unusable
+        self.flat = array("d")
 
     def add(self, msgtype: str, log_ns: int, m: Any) -> None:
         names = tuple(m.name)
@@ -456,26 +461,38 @@ class _JointAcc(_Acc):
                 f"topic {self.req.topic}: a sensor_msgs/JointState message with an empty name "
                 "list; the reference needs named joints"
             )
-        pos = np.asarray(m.position, dtype=np.float64)
-        if names != self._last_names:
+        pos = m.position
+        lay = self._layout_of.get(names)
+        if lay is None:
             for n in names:
                 self.names.setdefault(n, len(self.names))
-            self._last_names = names
-            self._last_cols = np.array([self.names[n] for n in names], dtype=np.int64)
+            lay = self._layout_of[names] = len(self.layouts)
+            self.layouts.append(np.array([self.names[n] for n in names], dtype=np.int64))
         reason = ""
-        if pos.shape[0] != len(names):
+        if len(pos) != len(names):
             reason = "bad_length"
-            pos = np.zeros(0)
         elif not np.isfinite(pos).all():
             reason = "nan"
         self._stamp(m.header, log_ns, reason)
-        self.rows.append((self._last_cols if not reason else np.zeros(0, np.int64), pos))
+        if reason:
+            self.layout.append(-1)
+        else:
+            self.layout.append(lay)
+            self.flat.frombytes(np.asarray(pos, dtype=np.float64).tobytes())
 
     def values(self) -> np.ndarray:
-        out = np.full((len(self.rows), len(self.names)), np.nan)
-        for i, (cols, pos) in enumerate(self.rows):
-            if cols.shape[0]:
-                out[i, cols] = pos
+        lay = np.frombuffer(self.layout, dtype=np.int64) if len(self.layout) else np.zeros(
+            0, np.int64)
+        flat = np.frombuffer(self.flat, dtype=np.float64) if len(self.flat) else np.zeros(0)
+        sizes = np.array([c.shape[0] for c in self.layouts] + [0], dtype=np.int64)
+        lengths = sizes[lay]  # layout -1 picks the trailing 0
+        offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]) if lay.size else lengths
+        out = np.full((lay.shape[0], len(self.names)), np.nan)
+        for k, cols in enumerate(self.layouts):
+            rows = np.flatnonzero(lay == k)
+            if rows.size:
+                out[rows[:, None], cols[None, :]] = flat[offsets[rows][:, None]
+                                                         + np.arange(cols.shape[0])]
         return out
 
 
