@@ -312,18 +312,9 @@ def inspect(log: Path, config_skeleton: bool, urdf: str | None, quiet: bool,
         return
     if urdf is None:
         raise UsageError("--config-skeleton needs --urdf PATH (or a shipped robot name)")
-    import pinocchio as pin
+    from deflect_cli.kinematics import revolute_joints, urdf_frames
 
-    from deflect_cli.kinematics import RobotModel, resolve_urdf
-
-    path = resolve_urdf(urdf)
-    model = pin.buildModelFromUrdf(str(path))
-    joints = [n for n in list(model.names)[1:]
-              if model.joints[model.getJointId(n)].shortname().startswith(
-                  ("JointModelR", "JointModelRevolute"))]
-    del RobotModel
-    frames = [f.name for f in model.frames][1:]
-    click.echo(skeleton(topics, urdf, joints, frames))
+    click.echo(skeleton(topics, urdf, revolute_joints(urdf), urdf_frames(urdf)))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -18,7 +18,7 @@ import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import tomli_w
 
@@ -42,7 +42,7 @@ def _is_number(v: Any) -> bool:
 
 
 def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
-           integer: bool = False) -> Check:
+           hi_open: bool = False, integer: bool = False) -> Check:
     def check(key: str, v: Any) -> Any:
         if integer:
             if not isinstance(v, int) or isinstance(v, bool):
@@ -53,8 +53,8 @@ def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = 
             raise ConfigError(f"{key}: must be finite, got {v!r}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
             raise ConfigError(f"{key}: must be {'>' if lo_open else '>='} {lo}, got {v!r}")
-        if hi is not None and v > hi:
-            raise ConfigError(f"{key}: must be <= {hi}, got {v!r}")
+        if hi is not None and (v > hi or (hi_open and v == hi)):
+            raise ConfigError(f"{key}: must be {'<' if hi_open else '<='} {hi}, got {v!r}")
         return int(v) if integer else float(v)
 
     return check
@@ -182,9 +182,12 @@ class RobotConfig:
     hold: Mapping[str, float] = field(default_factory=dict)
 
 
+TimeSource = Literal["header", "log"]
+
+
 @dataclass(frozen=True)
 class TimeConfig:
-    source: str = "header"
+    source: TimeSource = "header"
     tick: str | None = None
     rate_hz: float | None = None
     max_age: float = 0.1
@@ -223,7 +226,7 @@ class ImuConfig:
     bingham_M: tuple[tuple[float, ...], ...] | None = None
     max_age: float | None = None
     interpolation: str = "latest"
-    time_source: str | None = None
+    time_source: TimeSource | None = None
     align_yaw: bool = True
 
 
@@ -238,7 +241,7 @@ class MarkerConfig:
     parent_frame: str | None = None
     child_frame: str | None = None
     max_age: float | None = None
-    time_source: str | None = None
+    time_source: TimeSource | None = None
 
 
 @dataclass(frozen=True)
@@ -335,7 +338,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "state": Key(string(STATES), _FILTER.state),
         "resampling": Key(string(tuple(SCHEMES)), _FILTER.resampling),
         "resample_below": Key(number(0.0, 1.0), _FILTER.resample_below),
-        "level": Key(number(0.0, 1.0, lo_open=True), _FILTER.level),
+        "level": Key(number(0.0, 1.0, lo_open=True, hi_open=True), _FILTER.level),
     },
     "reference": {
         "topic": Key(string(), required=True),
@@ -569,6 +572,12 @@ def build_config(
         if m["relative_to"] == m["topic"]:
             raise ConfigError(f"marker.{m['name']}.relative_to: cannot be its own topic")
     for v in sec["variant"]:
+        for k in v["set"]:
+            if k.split(".", 1)[0] in ("robot", "time"):
+                raise ConfigError(
+                    f"variant.{v['name']}.set.{k}: variants cannot change robot.* or time.* "
+                    "(every method of a compare is scored on the same robot and ticks)"
+                )
         for k, val in v["set"].items():
             try:
                 probe = copy.deepcopy(raw)

@@ -101,25 +101,21 @@ class VonMisesNoise:
 def _add_noise_kernel(x, u, table):  # type: ignore[no-untyped-def]
     m, N = x.shape
     K = table.shape[0] - 1
-    two_pi = 2.0 * np.pi
     for j in range(m):
         for n in range(N):
             s = u[j, n] * K
             i = min(int(s), K - 1)
             f = s - i
-            v = x[j, n] + table[i] + f * (table[i + 1] - table[i])
-            x[j, n] = v - two_pi * np.floor((v + np.pi) / two_pi)
+            x[j, n] = fm_wrap(x[j, n] + table[i] + f * (table[i + 1] - table[i]))
 
 
 @numba.njit(cache=True, fastmath=True)
 def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
     m, N = x.shape
-    two_pi = 2.0 * np.pi
     for j in range(m):
         r = ref[j]
         for n in range(N):
-            v = x[j, n] + r
-            out[j, n] = v - two_pi * np.floor((v + np.pi) / two_pi)
+            out[j, n] = fm_wrap(x[j, n] + r)
 
 
 @numba.njit(cache=True, fastmath=True)
@@ -185,7 +181,9 @@ def _weigh(terms_ll, active, logw_prev, w):  # type: ignore[no-untyped-def]
 def _weighted_quantiles(d, w, p_lo, p_hi, bins):  # type: ignore[no-untyped-def]
     """Inverted-CDF weighted quantiles of ``d (N,)``: the smallest d whose cumulative weight
     (in ascending d) reaches p. Exact, in O(N): a histogram pass finds the bin that holds each
-    quantile, and only that bin's few values are sorted."""
+    quantile, and only that bin's few values are sorted. ``distributions.circular_interval``
+    (sort-based, the reference in the tests) also averages with the next value when the
+    cumulative weight hits p exactly; with continuous particle weights the two are equal."""
     N = d.shape[0]
     lo_v = np.inf
     hi_v = -np.inf
@@ -289,7 +287,6 @@ class FilterResult:
     mean: FloatArray  # (T, m)
     lo: FloatArray
     hi: FloatArray
-    reference: FloatArray  # (T, m) θref used (held over gaps)
     ess: FloatArray  # (T,)
     log_evidence_step: FloatArray  # (T,)
     collapsed_steps: int = 0
@@ -426,13 +423,12 @@ class ParticleFilter:
         T = reference.shape[0]
         res = FilterResult(
             mean=np.empty((T, self.m)), lo=np.empty((T, self.m)), hi=np.empty((T, self.m)),
-            reference=np.empty((T, self.m)), ess=np.empty(T), log_evidence_step=np.empty(T),
+            ess=np.empty(T), log_evidence_step=np.empty(T),
         )
         try:
             for t in range(T):
                 r = self.step(reference[t], [o[t] for o in observations])
                 res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
-                res.reference[t] = self._ref
                 res.ess[t] = r.ess
                 res.log_evidence_step[t] = r.log_evidence_step
                 res.steps = t + 1
@@ -444,7 +440,7 @@ class ParticleFilter:
             res.interrupted = True
             k = res.steps
             res.mean, res.lo, res.hi = res.mean[:k], res.lo[:k], res.hi[:k]
-            res.reference, res.ess = res.reference[:k], res.ess[:k]
+            res.ess = res.ess[:k]
             res.log_evidence_step = res.log_evidence_step[:k]
         res.collapsed_steps = self.collapsed_steps
         res.dropped_terms = dict(self.dropped_terms)

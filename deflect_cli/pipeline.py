@@ -75,30 +75,31 @@ def _age_ns(seconds: float | None, default: float) -> int:
     return int(round((default if seconds is None else seconds) * 1e9))
 
 
-def _time_source(cfg_source: str | None, default: str) -> Any:
-    """The stream's own time source, else the config's (validated as "header" or "log")."""
-    return cfg_source or default
-
-
 def _requests(config: Config, truth: bool) -> list[StreamRequest]:
-    src: Any = config.time.source
+    src = config.time.source
     reqs = [StreamRequest("reference", config.reference.topic, "joint_states", src)]
     for imu in config.imu:
         reqs.append(StreamRequest(f"imu:{imu.name}", imu.topic, "imu",
-                                  _time_source(imu.time_source, src)))
+                                  imu.time_source or src))
     for m in config.marker:
         if m.role == "truth" and not truth:
             continue
         reqs.append(StreamRequest(f"marker:{m.name}", m.topic, "pose",
-                                  _time_source(m.time_source, src), m.parent_frame,
+                                  m.time_source or src, m.parent_frame,
                                   m.child_frame))
         if m.relative_to is not None:
             reqs.append(StreamRequest(f"base:{m.name}", m.relative_to, "pose",
-                                      _time_source(m.time_source, src)))
+                                      m.time_source or src))
     if truth:  # the simulator's truth, when the recording has it
         reqs.append(StreamRequest("truth:joints", GROUND_TRUTH_JOINTS, "joint_states", src,
                                   optional=True))
     return reqs
+
+
+def _drops(c: Any) -> str:
+    """'N read, dropped: reason: n, ...' for an error message."""
+    why = ", ".join(f"{k}: {v}" for k, v in sorted(c.dropped.items())) or "none"
+    return f"{c.read} read, dropped: {why}"
 
 
 def _held(reference: np.ndarray) -> np.ndarray:
@@ -145,6 +146,9 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
 
     ref = series["reference"]
     assert isinstance(ref, JointStateSeries)
+    if len(ref) == 0:
+        raise TopicError(f"reference.topic {config.reference.topic}: no usable messages "
+                         f"({_drops(res.counts['reference'])})")
     col = {n: i for i, n in enumerate(ref.names)}
     for j in robot.joints:
         if j not in col:
@@ -152,8 +156,6 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
                 f"reference.topic {config.reference.topic}: joint '{j}' never appears "
                 f"(joints in the messages: {', '.join(ref.names)})"
             )
-    if len(ref) == 0:
-        raise TopicError(f"reference.topic {config.reference.topic}: no usable messages")
 
     # IMU orientations: Madgwick on raw data, or the messages' own
     orientations: dict[str, PoseSeries] = {}
@@ -170,7 +172,8 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
                                                 s.quat_xyzw)  # type: ignore[union-attr,arg-type]
         else:
             if len(s) == 0:
-                raise TopicError(f"imu.{imu.name}.topic {imu.topic}: no usable samples")
+                raise TopicError(f"imu.{imu.name}.topic {imu.topic}: no usable samples "
+                                 f"({_drops(res.counts[f'imu:{imu.name}'])})")
             pose, counts = madgwick(s, MadgwickSettings(gain=imu.madgwick_gain))  # type: ignore[arg-type]
             events = {k: v for k, v in counts.dropped.items() if k.startswith("reinit")}
             if events:
@@ -190,6 +193,9 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
             continue
         pose = series[key]  # type: ignore[assignment]
         assert isinstance(pose, PoseSeries)
+        if len(pose) == 0:
+            raise TopicError(f"marker.{m.name}.topic {m.topic}: no usable samples "
+                             f"({_drops(res.counts[key])})")
         if m.relative_to is not None:
             base = series[f"base:{m.name}"]
             assert isinstance(base, PoseSeries)
@@ -308,9 +314,13 @@ def build_terms(config: Config, robot: RobotModel) -> list[SensorTerm]:
 
 def filter_settings(config: Config) -> FilterSettings:
     f = config.filter
-    return FilterSettings(particles=f.particles, kappa_initial=f.kappa_initial,
-                          kappa_system=f.kappa_system, state=f.state, resampling=f.resampling,
-                          resample_below=f.resample_below, seed=f.seed, level=f.level)
+    try:
+        return FilterSettings(particles=f.particles, kappa_initial=f.kappa_initial,
+                              kappa_system=f.kappa_system, state=f.state,
+                              resampling=f.resampling, resample_below=f.resample_below,
+                              seed=f.seed, level=f.level)
+    except ValueError as err:  # the schema should have caught it; still a config error
+        raise ConfigError(f"filter: {err}") from err
 
 
 def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
@@ -542,18 +552,54 @@ class CompareOutcome:
     metrics: pd.DataFrame
 
 
-def compare_methods(config: Config, inputs: Inputs,
+# keys that only change a likelihood, not what is read: variants that change nothing else reuse
+# the base config's aligned inputs
+_LIKELIHOOD_ONLY = {"imu": {"bingham", "bingham_M"}, "marker": {"covariance"},
+                    "reference": {"kappa"}}
+
+
+def _reading(cfg: Config) -> Any:
+    """The parts of a config that decide what is read and how it is aligned."""
+    out: dict[str, Any] = {}
+    for sec in ("imu", "marker", "reference"):
+        v = cfg.raw.get(sec)
+        drop = _LIKELIHOOD_ONLY[sec]
+        if isinstance(v, list):
+            out[sec] = [{k: x for k, x in t.items() if k not in drop} for t in v]
+        else:
+            out[sec] = {k: x for k, x in (v or {}).items() if k not in drop}
+    return out
+
+
+def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = None,
                     progress: Progress | None = None) -> list[MethodResult]:
+    """Naive FK, direct fusion in both Euler orders, the filter and its variants.
+
+    A variant that changes what is read (an IMU's Madgwick gain, a marker's role, ...) reads
+    the recording again; one that changes only likelihoods reuses ``inputs``. Variants cannot
+    change ``robot.*`` or ``time.*``: every method is scored on the same ticks.
+    """
     methods = [MethodResult("naive_fk", inputs.reference_held.copy())]
     df = config.direct_fusion
     if df.joints:
         frames = {i.name: i.frame for i in config.imu}
         for order in dict.fromkeys([df.euler, "xyz", "yxz"]):
-            theta = direct_fusion(inputs.robot, inputs.reference_held, inputs.table.orientation,
-                                  frames, df.joints, order)  # type: ignore[arg-type]
+            try:
+                theta = direct_fusion(inputs.robot, inputs.reference_held,
+                                      inputs.table.orientation, frames, df.joints,
+                                      order)  # type: ignore[arg-type]
+            except ValueError as err:
+                raise ConfigError(f"direct_fusion.joints: {err}") from err
             methods.append(MethodResult(f"direct_fusion_{order}", theta))
+    base_reading = _reading(config)
     for name, cfg in variant_configs(config):
-        res = run_filter(cfg, inputs, progress)
+        own = inputs
+        if _reading(cfg) != base_reading and log is not None:
+            own = prepare(cfg, log)
+            if not np.array_equal(own.table.stamp_ns, inputs.table.stamp_ns):
+                raise ConfigError(f"variant.{name}.set: changes the ticks; variants must keep "
+                                  "the base config's tick stream")
+        res = run_filter(cfg, own, progress)
         methods.append(MethodResult(name, res.mean.copy(), res.log_evidence))
     return methods
 
@@ -568,7 +614,7 @@ def compare(config: Config, log: str | Path, out: str | Path, *, force: bool = F
             f"{log}: no truth to score against: add a [[marker]] with role = \"truth\" "
             f"or record {GROUND_TRUTH_JOINTS}"
         )
-    methods = compare_methods(config, inputs, progress)
+    methods = compare_methods(config, inputs, log, progress)
     metrics = score(config, inputs, methods)
     files = [out_dir / "metrics.csv"]
     write_atomic(files[0], metrics.to_csv(index=False, float_format="%.6g"))

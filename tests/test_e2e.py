@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -249,9 +248,15 @@ def test_inspect_config_skeleton_is_a_valid_config(recording, tmp_path):
 
 
 def test_debug_shows_the_traceback(tmp_path):
-    res = CliRunner().invoke(main, ["inspect", str(tmp_path / "missing.bag"), "--debug"])
-    assert res.exit_code != 0 and res.exception is not None
-    shutil.rmtree(tmp_path, ignore_errors=True)
+    from deflect_cli.errors import RecordingError
+
+    missing = str(tmp_path / "missing.bag")
+    res = CliRunner().invoke(main, ["inspect", missing, "--debug"])
+    assert isinstance(res.exception, RecordingError)  # raised, not turned into an exit
+    # and --debug is per invocation: the next call without it exits with one line
+    res = CliRunner().invoke(main, ["inspect", missing])
+    assert isinstance(res.exception, SystemExit) and res.exit_code == 1
+    assert "missing.bag" in res.stderr and res.stderr.count("\n") == 1
 
 
 def test_marker_relative_to_a_base_marker_equals_base_frame_marker(tmp_path):
@@ -408,3 +413,59 @@ def test_interrupted_run_keeps_the_ticks_it_finished(recording, tmp_path):
     pipeline.run(cfg, recording, tmp_path / "full")
     full = pd.read_csv(tmp_path / "full" / "estimate.csv")
     pd.testing.assert_frame_equal(est, full.iloc[:300])
+
+
+def test_compare_variants_that_change_reading_are_read_again(recording, tmp_path):
+    # a variant that changes how a stream is read (Madgwick gain, a marker's role) must not
+    # silently reuse the base config's inputs
+    sets = ["--set", "variant.imus_only.set.imu.link2.madgwick_gain=0.5",
+            "--set", "variant.paper_preset.set.filter.preset=deflect"]
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "c"), "-q", *sets)
+    assert code == 0, err
+    m = metrics(tmp_path / "c")
+    # imus_only drops the marker: different from the fused filter; paper_preset is now the
+    # base config again: identical to it
+    assert m["imus_only"]["position_mean_mm"] != m["filter"]["position_mean_mm"]
+    assert m["paper_preset"]["position_mean_mm"] == m["filter"]["position_mean_mm"]
+    # a truth marker observed in a variant (ee_truth config): read again, no crash, and the
+    # fused marker helps (scored against the base config's truth)
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_ee_truth.toml"), str(recording), "-o",
+                           str(tmp_path / "d"), "-q",
+                           "--set", "variant.paper_preset.set.marker.ee.role=observe",
+                           "--set", "variant.paper_preset.set.filter.preset=deflect")
+    assert code == 0, err
+    m = metrics(tmp_path / "d")
+    assert m["paper_preset"]["position_mean_mm"] < m["filter"]["position_mean_mm"]
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--set", "filter.level=1.0"], "filter.level: must be < 1.0"),
+    (["--set", "marker.ee.parent_frame=nosuch"], "marker.ee.topic /marker/ee: no usable samples"),
+    (["--set", "variant.x.set.time.max_age=1.0"], None),  # no variant x: a config error
+])
+def test_bad_values_are_config_errors_not_crashes(recording, tmp_path, args, match):
+    code, _, err = deflect("run", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "o"), *args)
+    assert code == 2 and "internal error" not in err and err.count("\n") == 1, err
+    if match:
+        assert match in err
+
+
+def test_variants_cannot_change_the_ticks_and_bad_pairs_are_config_errors(recording, tmp_path):
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "a"), "--set",
+                           "variant.imus_only.set.time.max_age=1.0")
+    assert code == 2 and "cannot change robot.* or time.*" in err
+    code, _, err = deflect("compare", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "b"), "--set",
+                           'direct_fusion.joints.link4_pitch_joint=["base","link2"]')
+    assert code == 2 and err.startswith("deflect: error: direct_fusion.joints:"), err
+
+
+def test_skeleton_with_a_broken_urdf_is_a_model_error(recording, tmp_path):
+    bad = tmp_path / "bad.urdf"
+    bad.write_text('<robot name="x"><joint name="j" type="revolute"><parent link="a"/>'
+                   '</joint></robot>')
+    code, _, err = deflect("inspect", str(recording), "--config-skeleton", "--urdf", str(bad))
+    assert code == 2 and "bad.urdf" in err and "internal error" not in err

@@ -106,3 +106,17 @@ def test_relative_pose_against_matrices() -> None:
         want = np.linalg.inv(T(base.position[bi], base.quat_xyzw[bi])) @ T(
             marker.position[mi], marker.quat_xyzw[mi])
         np.testing.assert_allclose(T(rel.position[k], rel.quat_xyzw[k]), want, atol=1e-12)
+
+
+def test_an_empty_stream_is_missing_at_every_tick() -> None:
+    from deflect_cli.io.align import latest_index, relative_pose
+    from deflect_cli.series import PoseSeries
+
+    ticks = np.array([10, 20, 30], dtype=np.int64)
+    np.testing.assert_array_equal(latest_index(np.zeros(0, np.int64), ticks, 100), [-1, -1, -1])
+    empty = PoseSeries(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)))
+    t = align(ticks, ("a",), None, {"q": empty}, {"p": empty}, 100)
+    assert np.isnan(t.orientation["q"]).all() and np.isnan(t.position["p"]).all()
+    marker = PoseSeries(ticks, np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
+    rel, dropped = relative_pose(marker, empty, 100)
+    assert len(rel) == 0 and dropped == 3

@@ -142,6 +142,8 @@ def test_tf_chain_with_static(tmp_path: Path, name: str) -> None:
     assert isinstance(b, PoseSeries)
     np.testing.assert_allclose(_T(b.position, b.quat_xyzw), np.linalg.inv(want), atol=1e-12)
     assert r.counts["a"].kept == 10
+    for c in r.counts.values():  # the counts add up
+        assert c.kept + sum(c.dropped.values()) == c.read
 
 
 def test_pose_message_types_and_frame_selection(tmp_path: Path) -> None:

@@ -100,6 +100,8 @@ def latest_index(stamps: np.ndarray, ticks: np.ndarray, max_age_ns: int) -> np.n
     ``-1`` where there is none. stamps (N,) sorted int64, ticks (T,) int64 → (T,) int64."""
     stamps = np.asarray(stamps, dtype=np.int64)
     ticks = np.asarray(ticks, dtype=np.int64)
+    if stamps.size == 0:  # a stream with no usable sample is missing at every tick
+        return np.full(ticks.shape, -1, dtype=np.int64)
     j = np.searchsorted(stamps, ticks, side="right") - 1
     ok = j >= 0
     age = ticks - stamps[np.maximum(j, 0)]
@@ -118,6 +120,8 @@ def _age_for(max_age_ns: Mapping[str, int] | int, name: str) -> int:
 
 
 def _take(values: np.ndarray, j: np.ndarray) -> np.ndarray:
+    if values.shape[0] == 0:
+        return np.full((j.shape[0], *values.shape[1:]), np.nan)
     out = values[np.maximum(j, 0)].astype(np.float64, copy=True)
     out[j < 0] = np.nan
     return out

@@ -697,7 +697,8 @@ def _tf_chain(
     else:
         stamps = max(dyn, key=lambda s: s[1].shape[0])[1]
     n = stamps.shape[0]
-    counts.read += n
+    # read = the chain's stamps plus every edge's dropped samples, so kept + dropped == read
+    counts.read += n + sum(counts.dropped.values())
     P = np.zeros((n, 3))
     Q = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (n, 1))
     valid = np.ones(n, dtype=bool)
