@@ -140,14 +140,19 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 log_path = click.Path(path_type=Path)
 
 
+def config_log_out(fn: F) -> F:
+    """CONFIG LOG -o OUT, --set, --seed, --force: what run and compare share."""
+    fn = click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")(fn)
+    fn = click.option("--seed", type=int, help="Filter seed (filter.seed).")(fn)
+    fn = set_option(fn)
+    fn = click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
+                      help="Output directory.")(fn)
+    fn = click.argument("log", type=log_path)(fn)
+    return click.argument("config", type=existing_file)(fn)
+
+
 @main.command(short_help="Run the filter on one recording.")
-@click.argument("config", type=existing_file)
-@click.argument("log", type=log_path)
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
-              help="Output directory.")
-@set_option
-@click.option("--seed", type=int, help="Filter seed (filter.seed).")
-@click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")
+@config_log_out
 @common
 @guarded
 def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: int | None,
@@ -179,13 +184,7 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
 
 
 @main.command(short_help="Score naive FK, direct fusion and the filter against truth.")
-@click.argument("config", type=existing_file)
-@click.argument("log", type=log_path)
-@click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
-              help="Output directory.")
-@set_option
-@click.option("--seed", type=int, help="Filter seed (filter.seed).")
-@click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")
+@config_log_out
 @common
 @guarded
 def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: int | None,
