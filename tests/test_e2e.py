@@ -469,3 +469,23 @@ def test_skeleton_with_a_broken_urdf_is_a_model_error(recording, tmp_path):
                    '</joint></robot>')
     code, _, err = deflect("inspect", str(recording), "--config-skeleton", "--urdf", str(bad))
     assert code == 2 and "bad.urdf" in err and "internal error" not in err
+
+
+def test_sweep_on_a_local_dask_cluster_matches_local_processes(recording, tmp_path):
+    # a real dask.distributed cluster on loopback, started by the test: the same cells give
+    # the same objectives as local processes
+    distributed = pytest.importorskip("distributed")
+    grid = ["--grid", "filter.particles=128,512", "--set", "report.plots=false", "-q"]
+    code, _, err = deflect("sweep", str(CONFIGS / "arm4_imu_ee.toml"), str(recording), "-o",
+                           str(tmp_path / "local"), "--workers", "2", *grid)
+    assert code == 0, err
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        code, _, err = deflect("sweep", str(CONFIGS / "arm4_imu_ee.toml"), str(recording),
+                               "-o", str(tmp_path / "dask"), "--scheduler",
+                               cluster.scheduler_address, *grid)
+    assert code == 0, err
+    local = pd.read_csv(tmp_path / "local" / "sweep.csv")
+    dask = pd.read_csv(tmp_path / "dask" / "sweep.csv")
+    assert len(dask) == 2 and (dask["status"] == "ok").all()
+    np.testing.assert_allclose(dask["objective"], local["objective"], rtol=1e-12)
