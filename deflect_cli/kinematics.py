@@ -331,6 +331,16 @@ class BatchedFK:
 
 
 @numba.njit(inline="always", fastmath=True)
+def _translate(px, py, pz, pw, ox, oy, oz, tx, ty, tz):  # type: ignore[no-untyped-def]
+    # parent origin o + parent rotation p applied to the offset t (t + 2w(u×t) + 2u×(u×t))
+    ux = 2.0 * (py * tz - pz * ty)
+    uy = 2.0 * (pz * tx - px * tz)
+    uz = 2.0 * (px * ty - py * tx)
+    return (ox + tx + pw * ux + (py * uz - pz * uy), oy + ty + pw * uy + (pz * ux - px * uz),
+            oz + tz + pw * uz + (px * uy - py * ux))
+
+
+@numba.njit(inline="always", fastmath=True)
 def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-untyped-def]
     # a ⊙ (axis·sin(θ/2), cos(θ/2)); axis-aligned joints (the common URDF case) need half the
     # multiplications of the general product
@@ -374,13 +384,8 @@ def _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, f
         idn = ident[k]
         for n in range(b0, b1):
             px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-            # translation: parent origin + parent rotation applied to the placement offset
-            ux = 2.0 * (py * tz - pz * ty)
-            uy = 2.0 * (pz * tx - px * tz)
-            uz = 2.0 * (px * ty - py * tx)
-            T[k, 0, n] = T[p, 0, n] + tx + pw * ux + (py * uz - pz * uy)
-            T[k, 1, n] = T[p, 1, n] + ty + pw * uy + (pz * ux - px * uz)
-            T[k, 2, n] = T[p, 2, n] + tz + pw * uz + (px * uy - py * ux)
+            T[k, 0, n], T[k, 1, n], T[k, 2, n] = _translate(
+                px, py, pz, pw, T[p, 0, n], T[p, 1, n], T[p, 2, n], tx, ty, tz)
             if idn:
                 a0, a1, a2, aw = px, py, pz, pw
             else:  # parent ⊙ placement
@@ -402,12 +407,8 @@ def _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, f
         if need_pos[f]:
             for n in range(b0, b1):
                 px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-                ux = 2.0 * (py * tz - pz * ty)
-                uy = 2.0 * (pz * tx - px * tz)
-                uz = 2.0 * (px * ty - py * tx)
-                pos[f, 0, n] = T[p, 0, n] + tx + pw * ux + (py * uz - pz * uy)
-                pos[f, 1, n] = T[p, 1, n] + ty + pw * uy + (pz * ux - px * uz)
-                pos[f, 2, n] = T[p, 2, n] + tz + pw * uz + (px * uy - py * ux)
+                pos[f, 0, n], pos[f, 1, n], pos[f, 2, n] = _translate(
+                    px, py, pz, pw, T[p, 0, n], T[p, 1, n], T[p, 2, n], tx, ty, tz)
         if need_quat[f]:
             for n in range(b0, b1):
                 px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
