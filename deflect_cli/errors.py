@@ -1,7 +1,9 @@
 """The package's exception hierarchy.
 
-The CLI maps ``UsageError`` (bad config, bad option) to exit status 2 and every other
-``DeflectError`` to exit status 1, printing the message as one line.
+The CLI maps ``UsageError`` and its subclasses (``ConfigError``; ``TopicError``, a configured
+topic absent or of the wrong type; ``ModelError``, a URDF or joint/frame choice deflect cannot
+use) to exit status 2, and every other ``DeflectError`` (``RecordingError``, ...) to exit
+status 1, printing the message as one line.
 """
 
 

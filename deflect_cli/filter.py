@@ -344,7 +344,8 @@ class ParticleFilter:
         self._x = np.zeros((self.m, N))
         self._x_spare = np.empty((self.m, N))
         VonMisesNoise(settings.kappa_initial).add_to(self._x, self.rng)
-        self._ref = np.full(self.m, np.nan)
+        self._ref = np.full(self.m, np.nan)  # latest θref per joint, NaN until first seen
+        self._ref0 = np.zeros(self.m)  # the same, 0 until first seen: the offset state's shift
         self._ctx = StepContext(self._theta, self._pos, self._quat)
         self.dropped_terms = {t.name: 0 for t in self.terms}
         self.collapsed_steps = 0
@@ -366,11 +367,11 @@ class ParticleFilter:
         """
         fresh = ~np.isnan(reference)
         self._ref[fresh] = reference[fresh]
+        self._ref0[fresh] = reference[fresh]
         # predict: x ← wrap(x + v), v ~ VM(κv, 0)^m
         self._noise.add_to(self._x, self.rng)
         if self.settings.state == "offset":
-            ref = np.where(np.isnan(self._ref), 0.0, self._ref)
-            _shift_wrap(self._x, ref, self._theta)
+            _shift_wrap(self._x, self._ref0, self._theta)
         else:
             self._theta[...] = self._x
         if self._fk is not None:

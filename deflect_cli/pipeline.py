@@ -256,8 +256,6 @@ def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
 
     inputs = Inputs(robot, table, _held(table.reference), res.info, streams, warnings,
                     ticks_before_reference=before)
-    if np.isnan(inputs.reference_held).any():  # cannot happen after trimming, kept honest
-        raise DeflectError(f"{info.path}: reference has gaps before its first value")
     if truth:
         _attach_truth(config, inputs, series, truth_poses, max_age)
     return inputs

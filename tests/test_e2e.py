@@ -27,23 +27,24 @@ def deflect(*args: str) -> tuple[int, str, str]:
     return res.exit_code, res.stdout, res.stderr
 
 
+def _simulated(folder: Path, config: str, name: str, duration: float, seed: int) -> Path:
+    path = folder / name
+    code, _, err = deflect("simulate", str(CONFIGS / config), "-o", str(path),
+                           "--duration", str(duration), "--seed", str(seed), "-q")
+    assert code == 0, err
+    return path
+
+
 @pytest.fixture(scope="session")
 def recording(tmp_path_factory) -> Path:
     """30 s of the sample arm, with truth, as a bare MCAP."""
-    path = tmp_path_factory.mktemp("rec") / "arm4.mcap"
-    code, _, err = deflect("simulate", str(CONFIGS / "arm4_imu_ee.toml"), "-o", str(path),
-                           "--duration", "30", "--seed", "11", "-q")
-    assert code == 0, err
-    return path
+    return _simulated(tmp_path_factory.mktemp("rec"), "arm4_imu_ee.toml", "arm4.mcap", 30, 11)
 
 
 @pytest.fixture(scope="session")
 def drift_recording(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("drift") / "drift.bag"
-    code, _, err = deflect("simulate", str(CONFIGS / "arm4_drift.toml"), "-o", str(path),
-                           "--duration", "40", "--seed", "5", "-q")
-    assert code == 0, err
-    return path
+    """40 s with a strongly drifting gyro bias, as a ROS1 bag."""
+    return _simulated(tmp_path_factory.mktemp("drift"), "arm4_drift.toml", "drift.bag", 40, 5)
 
 
 def metrics(out: Path) -> dict[str, dict[str, float]]:
