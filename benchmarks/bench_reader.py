@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from deflect_cli.io.reader import StreamRequest, read_streams
-from deflect_cli.io.writer import OutStream, write_recording
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+from deflect_cli.io.writer import write_recording
+from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 T0 = 1_700_000_000_000_000_000
 

@@ -72,6 +72,26 @@ class PoseSeries:
 Series = JointStateSeries | ImuSeries | PoseSeries
 
 
+@dataclass(frozen=True)
+class OutStream:
+    """One topic to write.
+
+    topic : topic name
+    series : the samples; header stamps are ``series.stamp_ns``
+    frame_id : header frame (parent frame for transforms / odometry / tf)
+    record_ns : (T,) int64 record/log time, default the header stamps
+    child_frame_id : child frame for TransformStamped / Odometry / TFMessage
+    msgtype : message type override (one of the pose types for a PoseSeries)
+    """
+
+    topic: str
+    series: Series
+    frame_id: str = ""
+    record_ns: np.ndarray | None = None
+    child_frame_id: str = ""
+    msgtype: str | None = None
+
+
 @dataclass
 class StreamCounts:
     """What happened to one stream's messages: read, kept, and dropped with reasons."""

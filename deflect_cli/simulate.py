@@ -43,10 +43,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from deflect_cli.angles import wrap
 from deflect_cli.errors import ConfigError
-from deflect_cli.io.writer import OutStream
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.quat import canonical, mul
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 __all__ = [
     "GRAVITY",

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deflect_cli.io.writer import OutStream, write_recording
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+from deflect_cli.io.writer import write_recording
+from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 T0 = 1_700_000_000_000_000_000  # ns
 JOINTS = ("joint_a", "joint_b", "joint_c")

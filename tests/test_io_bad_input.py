@@ -9,8 +9,8 @@ import pytest
 
 from deflect_cli.errors import RecordingError, TopicError
 from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
-from deflect_cli.io.writer import OutStream, typestore_for, write_recording
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+from deflect_cli.io.writer import typestore_for, write_recording
+from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 from .io_fixtures import T0, synthetic_streams
 

@@ -11,8 +11,8 @@ from rosbags.highlevel import AnyReader
 from deflect_cli import quat
 from deflect_cli.io.align import align, tick_stamps
 from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
-from deflect_cli.io.writer import OutStream, typestore_for, write_recording
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries
+from deflect_cli.io.writer import typestore_for, write_recording
+from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 from .io_fixtures import JOINTS, T0, synthetic_series, synthetic_streams, write_all_formats
 
@@ -284,8 +284,8 @@ def test_old_sqlite_bag_without_definitions_uses_the_default_typestore(tmp_path)
     import yaml
 
     from deflect_cli.io.reader import StreamRequest, read_streams
-    from deflect_cli.io.writer import OutStream, write_recording
-    from deflect_cli.series import JointStateSeries
+    from deflect_cli.io.writer import write_recording
+    from deflect_cli.series import JointStateSeries, OutStream
 
     bag = tmp_path / "old"
     js = JointStateSeries(np.arange(1, 21, dtype=np.int64) * 10_000_000, ("a", "b"),
@@ -325,8 +325,8 @@ def test_old_sqlite_bag_without_definitions_uses_the_default_typestore(tmp_path)
 def test_optional_request_for_an_absent_topic_is_skipped(tmp_path):
     from deflect_cli.errors import TopicError
     from deflect_cli.io.reader import StreamRequest, read_streams
-    from deflect_cli.io.writer import OutStream, write_recording
-    from deflect_cli.series import JointStateSeries
+    from deflect_cli.io.writer import write_recording
+    from deflect_cli.series import JointStateSeries, OutStream
 
     js = JointStateSeries(np.arange(1, 6, dtype=np.int64) * 10**7, ("a",), np.zeros((5, 1)))
     log = write_recording(tmp_path / "x.mcap", [OutStream("/joint_states", js)])

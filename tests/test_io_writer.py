@@ -10,8 +10,8 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from deflect_cli.errors import RecordingError
-from deflect_cli.io.writer import OutStream, write_recording
-from deflect_cli.series import ImuSeries, PoseSeries
+from deflect_cli.io.writer import write_recording
+from deflect_cli.series import ImuSeries, OutStream, PoseSeries
 
 from .io_fixtures import JOINTS, synthetic_series, synthetic_streams, write_all_formats
 

@@ -13,11 +13,10 @@ from .reader import (
     list_topics,
     read_streams,
 )
-from .writer import OutStream, write_recording
+from .writer import write_recording
 
 __all__ = [
     "AlignedTable",
-    "OutStream",
     "ReadResult",
     "RecordingInfo",
     "StreamRequest",

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import RecordingError
-from ..series import ImuSeries, JointStateSeries, PoseSeries
+from ..series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 __all__ = ["OutStream", "write_recording", "typestore_for", "TFMESSAGE_MSG"]
 
@@ -39,26 +38,6 @@ from .msgtypes import (
 
 #: ROS1 Noetic's store in rosbags lacks tf2_msgs; this is its definition.
 TFMESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
-
-
-@dataclass(frozen=True)
-class OutStream:
-    """One topic to write.
-
-    topic : topic name
-    series : the samples; header stamps are ``series.stamp_ns``
-    frame_id : header frame (parent frame for transforms / odometry / tf)
-    record_ns : (T,) int64 record/log time, default the header stamps
-    child_frame_id : child frame for TransformStamped / Odometry / TFMessage
-    msgtype : message type override (one of the pose types for a PoseSeries)
-    """
-
-    topic: str
-    series: JointStateSeries | ImuSeries | PoseSeries
-    frame_id: str = ""
-    record_ns: np.ndarray | None = None
-    child_frame_id: str = ""
-    msgtype: str | None = None
 
 
 @cache

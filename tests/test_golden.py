@@ -1,0 +1,33 @@
+"""Refactors keep results: the same recording, config and seed give the same estimate.csv.
+
+The hash below was taken before the sensor-kind registry replaced the hard-wired reference,
+IMU and marker code (the architecture change), and must stay equal through any change that
+claims not to alter results. A change that alters results on purpose (new defaults, a new
+sampler, regenerated sample logs) updates it in the same commit and says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+from deflect_cli import pipeline
+from deflect_cli.config import load_config
+
+from .conftest import ROOT
+
+# the columns estimate.csv had when the pin was taken (later columns are not pinned)
+PINNED_COLUMNS = ["stamp_ns", "t"]
+for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_pitch_joint"):
+    PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
+PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
+                   "log_evidence_step"]
+PINNED_SHA256 = "377582a560b951cad0b5d0a5c969c16678704b3a8de6f91fff16e6e0324e443e"
+
+
+def test_estimate_is_bit_identical_to_the_pinned_one(tmp_path):
+    cfg = load_config(ROOT / "configs" / "arm4_imu_ee.toml",
+                      ["report.plots=false", "filter.particles=256", "filter.seed=3"])
+    out = pipeline.run(cfg, ROOT / "sample_logs" / "arm4.mcap", tmp_path / "o")
+    text = out.estimate[PINNED_COLUMNS].to_csv(index=False, float_format="%.17g")
+    assert len(out.estimate) == 2000
+    assert hashlib.sha256(text.encode()).hexdigest() == PINNED_SHA256
