@@ -31,7 +31,8 @@ from deflect_cli.errors import ConfigError, DeflectError, TopicError, UsageError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.imu import MadgwickSettings, madgwick
 from deflect_cli.io.align import AlignedTable, align, relative_pose, tick_stamps
-from deflect_cli.io.reader import RecordingInfo, StreamRequest, read_streams
+from deflect_cli.io.reader import StreamRequest, read_streams
+from deflect_cli.io.sources import RecordingInfo
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles, SensorTerm
 from deflect_cli.series import JointStateSeries, PoseSeries
@@ -733,7 +734,7 @@ def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: 
     import functools
 
     from deflect_cli.config import load_config
-    from deflect_cli.io.reader import detect_format
+    from deflect_cli.io.sources import detect_format
     from deflect_cli.sweep import completed_keys, grid_cells, parse_grid, random_cells, run_sweep
 
     cfg = load_config(config_path, base_overrides)

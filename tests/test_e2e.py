@@ -211,7 +211,7 @@ def test_simulate_refuses_existing_output_and_writes_each_format(tmp_path):
         code, _, err = deflect("simulate", cfg, "-o", str(tmp_path / name), "--duration", "2",
                                "-q")
         assert code == 0, err
-        from deflect_cli.io.reader import detect_format
+        from deflect_cli.io.sources import detect_format
 
         assert detect_format(tmp_path / name) == fmt
     code, _, err = deflect("simulate", cfg, "-o", str(tmp_path / "d"), "--duration", "2",

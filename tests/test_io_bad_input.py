@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from deflect_cli.errors import RecordingError, TopicError
-from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
+from deflect_cli.io.reader import StreamRequest, read_streams
+from deflect_cli.io.sources import detect_format
+from deflect_cli.io.topics import list_topics
 from deflect_cli.io.writer import typestore_for, write_recording
 from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 

@@ -6,7 +6,7 @@ import tomllib
 from pathlib import Path
 
 from deflect_cli.io.inspect import config_skeleton, format_topics
-from deflect_cli.io.reader import list_topics
+from deflect_cli.io.topics import list_topics
 from deflect_cli.io.writer import write_recording
 
 from .io_fixtures import synthetic_streams

@@ -10,7 +10,9 @@ from rosbags.highlevel import AnyReader
 
 from deflect_cli import quat
 from deflect_cli.io.align import align, tick_stamps
-from deflect_cli.io.reader import StreamRequest, detect_format, list_topics, read_streams
+from deflect_cli.io.reader import StreamRequest, read_streams
+from deflect_cli.io.sources import detect_format
+from deflect_cli.io.topics import list_topics
 from deflect_cli.io.writer import typestore_for, write_recording
 from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
@@ -257,7 +259,7 @@ def test_real_recordings(rel: str) -> None:
         s = r.series[q.name]
         assert np.all(np.diff(s.stamp_ns) >= 0)
         qq = s.quat_xyzw if isinstance(s, ImuSeries | PoseSeries) else None
-        if q.kind == "imu":
+        if q.decoder == "imu":
             assert qq is not None  # /imu/data carries orientation
         if qq is not None:
             np.testing.assert_allclose(np.linalg.norm(qq, axis=1), 1.0, atol=1e-9)
@@ -271,7 +273,7 @@ def test_real_recordings(rel: str) -> None:
     assert {t.topic: t.count for t in topics} == raw
     roles = {t.topic: t.roles for t in topics}
     for q in reqs:
-        want = {"imu": "imu-orientation", "pose": "marker", "joint_states": "reference"}[q.kind]
+        want = {"imu": "imu-orientation", "pose": "marker", "joint_states": "reference"}[q.decoder]
         assert want in roles[q.topic]
 
 

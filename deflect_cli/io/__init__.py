@@ -1,33 +1,12 @@
 """Recording I/O: ROS1 bags, ROS2 bags (sqlite3, mcap) and bare MCAP files to numeric series
-(:mod:`.reader`), series back to recordings (:mod:`.writer`), tick alignment (:mod:`.align`) and
-inspection helpers (:mod:`.inspect`)."""
+and back.
 
-from .align import AlignedTable, align, relative_pose, tick_stamps
-from .inspect import config_skeleton, format_topics
-from .reader import (
-    ReadResult,
-    RecordingInfo,
-    StreamRequest,
-    TopicInfo,
-    detect_format,
-    list_topics,
-    read_streams,
-)
-from .writer import write_recording
-
-__all__ = [
-    "AlignedTable",
-    "ReadResult",
-    "RecordingInfo",
-    "StreamRequest",
-    "TopicInfo",
-    "align",
-    "config_skeleton",
-    "detect_format",
-    "format_topics",
-    "list_topics",
-    "read_streams",
-    "relative_pose",
-    "tick_stamps",
-    "write_recording",
-]
+* :mod:`.sources` — format detection, file info, one message source per format;
+* :mod:`.decode` — messages to numbers (a decoder per kind of stream) and their cleaning;
+* :mod:`.tf` — ``/tf`` edges and chains;
+* :mod:`.reader` — :func:`~.reader.read_streams`: the requested streams in one pass;
+* :mod:`.topics` — :func:`~.topics.list_topics`: what a recording holds;
+* :mod:`.align` — series on the filter's tick clock;
+* :mod:`.writer` — series back into recordings;
+* :mod:`.inspect` — a topic table and a starting config.
+"""

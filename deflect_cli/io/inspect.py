@@ -1,6 +1,6 @@
 """Human-facing summaries of a recording: a topic table and a starting TOML config.
 
-Both take what :func:`deflect_cli.io.reader.list_topics` returns; neither reads files.
+Both take what :func:`deflect_cli.io.topics.list_topics` returns; neither reads files.
 """
 
 from __future__ import annotations
@@ -8,7 +8,8 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from .reader import RecordingInfo, TopicInfo
+from .sources import RecordingInfo
+from .topics import TopicInfo
 
 __all__ = ["format_topics", "config_skeleton"]
 
