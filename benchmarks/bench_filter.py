@@ -31,7 +31,9 @@ from deflect_cli.distributions import (  # noqa: E402
 )
 from deflect_cli.filter import FilterSettings, ParticleFilter  # noqa: E402
 from deflect_cli.kinematics import RobotModel  # noqa: E402
-from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles  # noqa: E402
+from deflect_cli.sensors.imu import FrameOrientation  # noqa: E402
+from deflect_cli.sensors.marker import FramePose  # noqa: E402
+from deflect_cli.sensors.reference import ReferenceAngles  # noqa: E402
 
 JOINTS = ["link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_pitch_joint"]
 FRAMES = ["link2_imu", "link3_imu", "grasp_point"]
@@ -47,7 +49,7 @@ def observations(robot: RobotModel) -> list[np.ndarray]:
 
 def bench_deflect(robot: RobotModel, N: int, seconds: float) -> tuple[float, float, float]:
     terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", FRAMES[0], LAM),
-             FrameOrientation("imu3", FRAMES[1], LAM), FramePosition("ee", FRAMES[2], [1e-4] * 3)]
+             FrameOrientation("imu3", FRAMES[1], LAM), FramePose("ee", FRAMES[2], [1e-4] * 3)]
     pf = ParticleFilter(robot, terms, FilterSettings(particles=N, seed=0))
     obs = observations(robot)
     for _ in range(20):  # warm-up (JIT from the on-disk cache, buffers)

@@ -18,8 +18,9 @@ from pathlib import Path
 
 import pandas as pd
 
-from deflect_cli import pipeline
 from deflect_cli.config import load_config
+from deflect_cli.pipeline.simulate import simulate, write_simulation
+from deflect_cli.pipeline.sweep import sweep
 
 
 def erd_urdf(rel: str) -> str:
@@ -92,9 +93,9 @@ def main() -> None:
             cfg_path = write_config(folder, name, args.duration)
             cfg = load_config(cfg_path)
             log = folder / f"{name}.mcap"
-            pipeline.simulate(cfg, log, seed=1)
-            out = pipeline.sweep(cfg_path, [str(log)], folder / f"sweep_{name}", grids,
-                                 [], workers=args.workers)
+            write_simulation(simulate(cfg, seed=1), log)
+            out = sweep(cfg_path, [str(log)], folder / f"sweep_{name}", grids, [],
+                        workers=args.workers)
             t = out.table.assign(robot=name)
             tables.append(t)
             print(f"{name}: {len(t)} cells, best "

@@ -9,8 +9,8 @@ gripper is the caller's (the comparison code's) business.
 
 Conventions: ``theta (T, m)`` in radians, columns in ``robot.joints`` order; quaternions xyzw
 (``deflect_cli.quat``); an IMU orientation is the orientation of its frame in a gravity-aligned
-world with arbitrary (drifting) yaw, as :func:`deflect_cli.imu.madgwick` produces; Euler
-sequences are scipy's, lowercase = extrinsic (rotations about the fixed world axes).
+world with arbitrary (drifting) yaw, as an attitude stage (:mod:`deflect_cli.attitude`) produces;
+Euler sequences are scipy's, lowercase = extrinsic (rotations about the fixed world axes).
 """
 
 from __future__ import annotations

@@ -1,10 +1,14 @@
-"""The TOML config: a schema, validation before any work starts, dotted-key overrides.
+"""The TOML config: validation before any work starts, dotted-key overrides, presets.
 
-A config is parsed into frozen dataclasses (:class:`Config` and its sections). Every key is
-declared once in ``SCHEMA`` with its type, default and allowed range; unknown keys are an error
-with a "did you mean". Relative paths are relative to the config file. Overrides use dotted
-keys, the same that ``deflect sweep --grid`` takes: ``filter.particles=512``; arrays of tables
-are addressed by their ``name``: ``imu.link2.bingham=[-800,-800,-800,0]``, ``marker.ee.role=truth``.
+A config is parsed into frozen dataclasses. Every table is a dataclass whose keys are declared
+once with :func:`deflect_cli.configkeys.key` (type check, default, path): the core sections
+below (``[robot]``, ``[time]``, ``[filter]``, ``[direct_fusion]``, ``[report]``,
+``[simulate]``, ``[[variant]]``) and one section per registered sensor kind
+(:data:`deflect_cli.sensors.KINDS`: ``[reference]``, ``[[imu]]``, ``[[marker]]``, ...). Unknown
+keys are an error with a "did you mean". Relative paths are relative to the config file.
+Overrides use dotted keys, the same that ``deflect sweep --grid`` takes:
+``filter.particles=512``; arrays of tables are addressed by their ``name``:
+``imu.link2.bingham=[-800,-800,-800,0]``, ``marker.ee.role=truth``.
 
 Presets: ``filter.preset = "deflect"`` (default) or ``"paper"`` (the paper's Table I: absolute
 state, κ0 = 0.1, κv = 5, resampling every step). A preset fills the filter keys that the config
@@ -13,292 +17,93 @@ does not set itself.
 
 from __future__ import annotations
 
-import difflib
+import copy
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import tomli_w
 
+from deflect_cli import sensors
+from deflect_cli.configkeys import (
+    Key,
+    any_table,
+    boolean,
+    did_you_mean,
+    key,
+    number,
+    numbers,
+    optional,
+    pairs_table,
+    schema_of,
+    string,
+    strings,
+    table_of_numbers,
+)
 from deflect_cli.errors import ConfigError
 from deflect_cli.filter import STATES, FilterSettings
 from deflect_cli.resampling import SCHEMES
+from deflect_cli.sensors.base import SensorKind
+from deflect_cli.series import TimeSource
 from deflect_cli.simulate import SimulateSettings
 
-# --------------------------------------------------------------------------- key checks
+# --------------------------------------------------------------------------- core sections
 
-Check = Callable[[str, Any], Any]
+_FILTER = FilterSettings()  # the one place the filter's defaults are written
 
-
-def _type_name(v: Any) -> str:
-    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-            list: "an array", dict: "a table"}.get(type(v), type(v).__name__)
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def number(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
-           hi_open: bool = False, integer: bool = False) -> Check:
-    def check(key: str, v: Any) -> Any:
-        if integer:
-            if not isinstance(v, int) or isinstance(v, bool):
-                raise ConfigError(f"{key}: expected an integer, got {v!r}")
-        elif not _is_number(v):
-            raise ConfigError(f"{key}: expected a number, got {v!r}")
-        if v != v or v in (float("inf"), float("-inf")):
-            raise ConfigError(f"{key}: must be finite, got {v!r}")
-        if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise ConfigError(f"{key}: must be {'>' if lo_open else '>='} {lo}, got {v!r}")
-        if hi is not None and (v > hi or (hi_open and v == hi)):
-            raise ConfigError(f"{key}: must be {'<' if hi_open else '<='} {hi}, got {v!r}")
-        return int(v) if integer else float(v)
-
-    return check
-
-
-def string(choices: Sequence[str] | None = None) -> Check:
-    def check(key: str, v: Any) -> Any:
-        if not isinstance(v, str):
-            raise ConfigError(f"{key}: expected a string, got {_type_name(v)} {v!r}")
-        if choices is not None and v not in choices:
-            hint = difflib.get_close_matches(v, choices, n=1)
-            dym = f" (did you mean '{hint[0]}'?)" if hint else ""
-            raise ConfigError(f"{key}: '{v}' is not one of {', '.join(choices)}{dym}")
-        return v
-
-    return check
-
-
-def optional(inner: Check) -> Check:
-    def check(key: str, v: Any) -> Any:
-        return None if v is None else inner(key, v)
-
-    return check
-
-
-def numbers(n: int | Sequence[int] | None = None, lo: float | None = None,
-            hi: float | None = None) -> Check:
-    lengths = (n,) if isinstance(n, int) else n
-
-    def check(key: str, v: Any) -> Any:
-        if not isinstance(v, list) or not all(_is_number(x) for x in v):
-            raise ConfigError(f"{key}: expected an array of numbers, got {v!r}")
-        if lengths is not None and len(v) not in lengths:
-            raise ConfigError(
-                f"{key}: expected {' or '.join(map(str, lengths))} numbers, got {len(v)}"
-            )
-        for x in v:
-            number(lo, hi)(key, x)
-        return tuple(float(x) for x in v)
-
-    return check
-
-
-def strings(nonempty: bool = False) -> Check:
-    def check(key: str, v: Any) -> Any:
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
-            raise ConfigError(f"{key}: expected an array of strings, got {v!r}")
-        if nonempty and not v:
-            raise ConfigError(f"{key}: must list at least one name")
-        return tuple(v)
-
-    return check
-
-
-def matrix(rows: int, cols: int) -> Check:
-    def check(key: str, v: Any) -> Any:
-        ok = (isinstance(v, list) and len(v) == rows
-              and all(isinstance(r, list) and len(r) == cols and all(map(_is_number, r))
-                      for r in v))
-        if not ok:
-            raise ConfigError(f"{key}: expected a {rows}x{cols} array of numbers")
-        return tuple(tuple(float(x) for x in r) for r in v)
-
-    return check
-
-
-def table_of_numbers(key: str, v: Any) -> Any:
-    if not isinstance(v, dict) or not all(_is_number(x) for x in v.values()):
-        raise ConfigError(f"{key}: expected a table of joint = value")
-    return {k: float(x) for k, x in v.items()}
-
-
-def pairs_table(key: str, v: Any) -> Any:
-    if not isinstance(v, dict):
-        raise ConfigError(f"{key}: expected a table of joint = [parent, child]")
-    out = {}
-    for j, pc in v.items():
-        if not (isinstance(pc, list) and len(pc) == 2 and all(isinstance(s, str) for s in pc)):
-            raise ConfigError(f"{key}.{j}: expected [parent, child] (IMU names or \"base\")")
-        out[j] = (pc[0], pc[1])
-    return out
-
-
-def any_table(key: str, v: Any) -> Any:
-    if not isinstance(v, dict):
-        raise ConfigError(f"{key}: expected a table of dotted keys and values")
-    return dict(v)
-
-
-def number_or_numbers(key: str, v: Any) -> Any:
-    """κ for every joint, or one per state joint (checked against robot.joints later)."""
-    if isinstance(v, list):
-        return numbers(None, lo=0.0)(key, v)
-    return number(0.0)(key, v)
-
-
-def boolean(key: str, v: Any) -> Any:
-    if not isinstance(v, bool):
-        raise ConfigError(f"{key}: expected true or false, got {v!r}")
-    return v
-
-
-def covariance(key: str, v: Any) -> Any:
-    if isinstance(v, list) and v and isinstance(v[0], list):
-        return matrix(3, 3)(key, v)
-    return numbers(3, lo=0.0)(key, v)
-
-
-@dataclass(frozen=True)
-class Key:
-    check: Check
-    default: Any = None
-    required: bool = False
-    path: bool = False  # a file path: relative to the config file
-
-
-# --------------------------------------------------------------------------- sections
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class RobotConfig:
-    urdf: str
-    joints: tuple[str, ...]
-    base_frame: str | None = None
-    hold: Mapping[str, float] = field(default_factory=dict)
+    urdf: str = key(string(), path=True)
+    joints: tuple[str, ...] = key(strings(nonempty=True))
+    base_frame: str | None = key(optional(string()), None)
+    hold: Mapping[str, float] = key(table_of_numbers, {})
 
 
-TimeSource = Literal["header", "log"]
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TimeConfig:
-    source: TimeSource = "header"
-    tick: str | None = None
-    rate_hz: float | None = None
-    max_age: float = 0.1
+    source: TimeSource = key(string(("header", "log")), "header")
+    tick: str | None = key(optional(string()), None)
+    rate_hz: float | None = key(optional(number(0.0, lo_open=True)), None)
+    max_age: float = key(number(0.0, lo_open=True), 0.1)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class FilterConfig:
     """``[filter]``; defaults are :class:`~deflect_cli.filter.FilterSettings`'s."""
 
-    preset: str
-    particles: int
-    seed: int
-    kappa_initial: float
-    kappa_system: float
-    state: str
-    resampling: str
-    resample_below: float
-    level: float
+    preset: str = key(string(("deflect", "paper")), "deflect")
+    particles: int = key(number(2, 10_000_000, integer=True), _FILTER.particles)
+    seed: int = key(number(0, integer=True), _FILTER.seed)
+    kappa_initial: float = key(number(0.0), _FILTER.kappa_initial)
+    kappa_system: float = key(number(0.0), _FILTER.kappa_system)
+    state: str = key(string(STATES), _FILTER.state)
+    resampling: str = key(string(tuple(SCHEMES)), _FILTER.resampling)
+    resample_below: float = key(number(0.0, 1.0), _FILTER.resample_below)
+    level: float = key(number(0.0, 1.0, lo_open=True, hi_open=True), _FILTER.level)
 
 
-@dataclass(frozen=True)
-class ReferenceConfig:
-    topic: str
-    kappa: float | tuple[float, ...] = 15.0
-    max_age: float | None = None
-
-
-@dataclass(frozen=True)
-class ImuConfig:
-    name: str
-    topic: str
-    frame: str
-    orientation: str = "madgwick"
-    madgwick_gain: float = 0.033
-    bingham: tuple[float, ...] = (-800.0, -800.0, 0.0, 0.0)
-    bingham_M: tuple[tuple[float, ...], ...] | None = None
-    max_age: float | None = None
-    interpolation: str = "latest"
-    time_source: TimeSource | None = None
-    align_yaw: bool = True
-
-
-@dataclass(frozen=True)
-class MarkerConfig:
-    name: str
-    topic: str
-    frame: str
-    covariance: tuple[Any, ...] = (0.01, 0.01, 0.01)
-    role: str = "observe"
-    relative_to: str | None = None
-    parent_frame: str | None = None
-    child_frame: str | None = None
-    max_age: float | None = None
-    time_source: TimeSource | None = None
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class DirectFusionConfig:
-    euler: str = "yxz"
-    joints: Mapping[str, tuple[str, str]] = field(default_factory=dict)
+    euler: str = key(string(("xyz", "yxz")), "yxz")
+    joints: Mapping[str, tuple[str, str]] = key(pairs_table, {})
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class ReportConfig:
-    frames: tuple[str, ...] = ()
-    plots: bool = True
+    frames: tuple[str, ...] = key(strings(), ())
+    plots: bool = key(boolean, True)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class VariantConfig:
-    name: str
-    set: Mapping[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class Config:
-    robot: RobotConfig
-    time: TimeConfig
-    filter: FilterConfig
-    reference: ReferenceConfig
-    imu: tuple[ImuConfig, ...]
-    marker: tuple[MarkerConfig, ...]
-    direct_fusion: DirectFusionConfig
-    report: ReportConfig
-    simulate: SimulateSettings
-    simulate_waypoints_csv: str | None
-    variant: tuple[VariantConfig, ...]
-    source: Path | None = None  # the config file, for relative paths and messages
-    raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
-    tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
-
-    def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
-        """This config with more dotted-key overrides, validated again."""
-        return build_config(self.tree, self.source, overrides)
-
-    def to_toml(self) -> str:
-        return tomli_w.dumps(_plain(self.raw))
-
-    @property
-    def observed_markers(self) -> tuple[MarkerConfig, ...]:
-        return tuple(m for m in self.marker if m.role == "observe")
-
-    @property
-    def truth_markers(self) -> tuple[MarkerConfig, ...]:
-        return tuple(m for m in self.marker if m.role == "truth")
+    name: str = key(string())
+    set: Mapping[str, Any] = key(any_table, {})
 
 
 PAPER_PRESET = {"kappa_initial": 0.1, "kappa_system": 5.0, "state": "absolute",
                 "particles": 2048, "resample_below": 1.0}
-
-_SIM_FIELDS = {f.name: f for f in fields(SimulateSettings)}
 
 
 def _simulate_schema() -> dict[str, Key]:
@@ -315,82 +120,86 @@ def _simulate_schema() -> dict[str, Key]:
     return out
 
 
-_FILTER = FilterSettings()  # the one place the filter's defaults are written
-SCHEMA: dict[str, dict[str, Key]] = {
-    "robot": {
-        "urdf": Key(string(), required=True, path=True),
-        "joints": Key(strings(nonempty=True), required=True),
-        "base_frame": Key(optional(string())),
-        "hold": Key(table_of_numbers, {}),
-    },
-    "time": {
-        "source": Key(string(("header", "log")), "header"),
-        "tick": Key(optional(string())),
-        "rate_hz": Key(optional(number(0.0, lo_open=True))),
-        "max_age": Key(number(0.0, lo_open=True), 0.1),
-    },
-    "filter": {
-        "preset": Key(string(("deflect", "paper")), "deflect"),
-        "particles": Key(number(2, 10_000_000, integer=True), _FILTER.particles),
-        "seed": Key(number(0, integer=True), _FILTER.seed),
-        "kappa_initial": Key(number(0.0), _FILTER.kappa_initial),
-        "kappa_system": Key(number(0.0), _FILTER.kappa_system),
-        "state": Key(string(STATES), _FILTER.state),
-        "resampling": Key(string(tuple(SCHEMES)), _FILTER.resampling),
-        "resample_below": Key(number(0.0, 1.0), _FILTER.resample_below),
-        "level": Key(number(0.0, 1.0, lo_open=True, hi_open=True), _FILTER.level),
-    },
-    "reference": {
-        "topic": Key(string(), required=True),
-        "kappa": Key(number_or_numbers, 15.0),
-        "max_age": Key(optional(number(0.0, lo_open=True))),
-    },
-    "imu": {
-        "name": Key(string(), required=True),
-        "topic": Key(string(), required=True),
-        "frame": Key(string(), required=True),
-        "orientation": Key(string(("madgwick", "message")), "madgwick"),
-        "madgwick_gain": Key(number(0.0), 0.033),
-        "bingham": Key(numbers(4, hi=0.0), (-800.0, -800.0, 0.0, 0.0)),
-        "bingham_M": Key(optional(matrix(4, 4))),
-        "max_age": Key(optional(number(0.0, lo_open=True))),
-        "interpolation": Key(string(("latest", "slerp")), "latest"),
-        "time_source": Key(optional(string(("header", "log")))),
-        "align_yaw": Key(boolean, True),
-    },
-    "marker": {
-        "name": Key(string(), required=True),
-        "topic": Key(string(), required=True),
-        "frame": Key(string(), required=True),
-        "covariance": Key(covariance, (0.01, 0.01, 0.01)),
-        "role": Key(string(("observe", "truth")), "observe"),
-        "relative_to": Key(optional(string())),
-        "parent_frame": Key(optional(string())),
-        "child_frame": Key(optional(string())),
-        "max_age": Key(optional(number(0.0, lo_open=True))),
-        "time_source": Key(optional(string(("header", "log")))),
-    },
-    "direct_fusion": {
-        "euler": Key(string(("xyz", "yxz")), "yxz"),
-        "joints": Key(pairs_table, {}),
-    },
-    "report": {
-        "frames": Key(strings(), ()),
-        "plots": Key(boolean, True),
-    },
-    "simulate": _simulate_schema(),
-    "variant": {
-        "name": Key(string(), required=True),
-        "set": Key(any_table, {}),
-    },
+#: core sections: name -> (table dataclass, array of named tables)
+_CORE: dict[str, tuple[type | None, bool]] = {
+    "robot": (RobotConfig, False),
+    "time": (TimeConfig, False),
+    "filter": (FilterConfig, False),
+    "direct_fusion": (DirectFusionConfig, False),
+    "report": (ReportConfig, False),
+    "simulate": (None, False),
+    "variant": (VariantConfig, True),
 }
-ARRAYS = ("imu", "marker", "variant")
-REQUIRED_SECTIONS = ("robot", "reference")
 
 
-def _dym(word: str, options: Sequence[str] | Mapping[str, Any]) -> str:
-    hint = difflib.get_close_matches(word, list(options), n=1)
-    return f" (did you mean '{hint[0]}'?)" if hint else ""
+def schema() -> dict[str, dict[str, Key]]:
+    """Every section's keys: the core sections and one per registered sensor kind."""
+    out: dict[str, dict[str, Key]] = {}
+    for name, (cls, _) in _CORE.items():
+        out[name] = _simulate_schema() if cls is None else schema_of(cls)
+    for k in sensors.KINDS.values():
+        out[k.section] = schema_of(k.settings)
+    return out
+
+
+def arrays() -> tuple[str, ...]:
+    """Sections that are arrays of named tables (``[[imu]]``), addressed by name in keys."""
+    out = [k.section for k in sensors.KINDS.values() if not k.single]
+    return (*out, *(n for n, (_, arr) in _CORE.items() if arr))
+
+
+def _required_sections() -> tuple[str, ...]:
+    return ("robot", *(k.section for k in sensors.KINDS.values() if k.required))
+
+
+# --------------------------------------------------------------------------- the config
+
+
+@dataclass(frozen=True)
+class Config:
+    robot: RobotConfig
+    time: TimeConfig
+    filter: FilterConfig
+    direct_fusion: DirectFusionConfig
+    report: ReportConfig
+    simulate: SimulateSettings
+    simulate_waypoints_csv: str | None
+    variant: tuple[VariantConfig, ...]
+    #: per sensor kind: its settings (a single table) or a tuple of them (named tables)
+    sensors: Mapping[str, Any] = field(default_factory=dict)
+    source: Path | None = None  # the config file, for relative paths and messages
+    raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
+    tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
+
+    def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
+        """This config with more dotted-key overrides, validated again."""
+        return build_config(self.tree, self.source, overrides)
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(_plain(self.raw))
+
+    def sensor_items(self) -> list[tuple[SensorKind, Any]]:
+        """Every configured sensor as (kind, settings), in registry order."""
+        out: list[tuple[SensorKind, Any]] = []
+        for section, k in sensors.KINDS.items():
+            v = self.sensors.get(section)
+            if v is None:
+                continue
+            out += [(k, v)] if k.single else [(k, item) for item in v]
+        return out
+
+    # the shipped kinds, by name (for the baselines and the simulator, which know them)
+    @property
+    def reference(self) -> Any:
+        return self.sensors["reference"]
+
+    @property
+    def imu(self) -> tuple[Any, ...]:
+        return tuple(self.sensors.get("imu", ()))
+
+    @property
+    def marker(self) -> tuple[Any, ...]:
+        return tuple(self.sensors.get("marker", ()))
 
 
 def _plain(v: Any) -> Any:
@@ -431,12 +240,14 @@ def apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
     if len(parts) < 2 or not all(parts):
         raise ConfigError(f"--set {dotted}: expected SECTION.KEY or imu/marker/variant.NAME.KEY")
     section = parts[0]
-    if section not in SCHEMA:
-        raise ConfigError(f"--set {dotted}: unknown section '{section}'{_dym(section, SCHEMA)}")
-    if section in ARRAYS:
+    known = schema()
+    if section not in known:
+        raise ConfigError(f"--set {dotted}: unknown section '{section}'"
+                          f"{did_you_mean(section, known)}")
+    if section in arrays():
         if len(parts) < 3:
             raise ConfigError(f"--set {dotted}: address a {section} by name: {section}.NAME.KEY")
-        name, key = parts[1], ".".join(parts[2:])
+        name, k = parts[1], ".".join(parts[2:])
         items = tree.setdefault(section, [])
         match = [t for t in items if isinstance(t, dict) and t.get("name") == name]
         if not match:
@@ -446,34 +257,34 @@ def apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
             )
         target = match[0]
     else:
-        key = ".".join(parts[1:])
+        k = ".".join(parts[1:])
         target = tree.setdefault(section, {})
         if not isinstance(target, dict):
             raise ConfigError(f"--set {dotted}: '{section}' is not a table")
-    if section == "variant" and key.startswith("set."):
-        target.setdefault("set", {})[key[4:]] = value
+    if section == "variant" and k.startswith("set."):
+        target.setdefault("set", {})[k[4:]] = value
         return
-    if "." in key and section != "direct_fusion":
-        raise ConfigError(f"--set {dotted}: '{key}' is not a key of [{section}]")
-    if section == "direct_fusion" and key.startswith("joints."):
-        target.setdefault("joints", {})[key[7:]] = value
+    if "." in k and section != "direct_fusion":
+        raise ConfigError(f"--set {dotted}: '{k}' is not a key of [{section}]")
+    if section == "direct_fusion" and k.startswith("joints."):
+        target.setdefault("joints", {})[k[7:]] = value
         return
-    target[key] = value
+    target[k] = value
 
 
-def _check_table(section: str, table: Any, where: str, base: Path | None) -> dict[str, Any]:
-    schema = SCHEMA[section]
+def _check_table(keys: Mapping[str, Key], table: Any, where: str, base: Path | None,
+                 urdf: bool = False) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise ConfigError(f"{where}: expected a table")
     out: dict[str, Any] = {}
     for k in table:
-        if k not in schema:
-            raise ConfigError(f"{where}.{k}: unknown key{_dym(k, schema)}")
-    for k, spec in schema.items():
+        if k not in keys:
+            raise ConfigError(f"{where}.{k}: unknown key{did_you_mean(k, keys)}")
+    for k, spec in keys.items():
         if k in table:
             v = spec.check(f"{where}.{k}", table[k])
             if spec.path and isinstance(v, str) and base is not None:
-                v = _resolve_path(v, base, urdf=(section == "robot"))
+                v = _resolve_path(v, base, urdf=urdf)
             out[k] = v
         elif spec.required:
             raise ConfigError(f"{where}.{k}: required key is missing")
@@ -490,43 +301,92 @@ def _resolve_path(v: str, base: Path, urdf: bool) -> str:
     return str(p if p.is_absolute() else (base / p).resolve())
 
 
+def _check_array(section: str, keys: Mapping[str, Key], items: Any, where: str,
+                 base: Path | None) -> list[dict[str, Any]]:
+    if not isinstance(items, list):
+        raise ConfigError(f"{where}: '{section}' must be an array of tables ([[{section}]])")
+    checked = []
+    seen: set[str] = set()
+    for i, t in enumerate(items):
+        label = f"{section}.{t.get('name', i) if isinstance(t, dict) else i}"
+        c = _check_table(keys, t, label, base)
+        if c["name"] in seen:
+            raise ConfigError(f"{label}: the name '{c['name']}' is used twice")
+        seen.add(c["name"])
+        checked.append(c)
+    return checked
+
+
+def _check_cross(sec: dict[str, Any], raw: dict[str, Any]) -> None:
+    """Checks across sections: direct fusion, unique stream names, variants."""
+    joints = sec["robot"]["joints"]
+    for j in sec["direct_fusion"]["joints"]:
+        if j not in joints:
+            raise ConfigError(
+                f"direct_fusion.joints.{j}: not a state joint{did_you_mean(j, joints)} "
+                f"(robot.joints: {', '.join(joints)})"
+            )
+    imu_names = [i["name"] for i in sec.get("imu", [])]
+    for j, (a, b) in sec["direct_fusion"]["joints"].items():
+        for n in (a, b):
+            if n != "base" and n not in imu_names:
+                raise ConfigError(
+                    f"direct_fusion.joints.{j}: '{n}' is not an IMU name"
+                    f"{did_you_mean(n, imu_names)} (or \"base\")"
+                )
+    # every sensor's name is its term's and its stream's name in the outputs
+    singles = [k.section for k in sensors.KINDS.values() if k.single and k.section in sec]
+    names = list(singles)
+    for k in sensors.KINDS.values():
+        if k.single:
+            continue
+        for item in sec.get(k.section, []):
+            if item["name"] in names:
+                raise ConfigError(
+                    f"{k.section}.{item['name']}.name: already used by another stream (sensor "
+                    f"names must be unique, and not {' or '.join(repr(n) for n in singles)})"
+                )
+            names.append(item["name"])
+    for v in sec["variant"]:
+        for k2 in v["set"]:
+            if k2.split(".", 1)[0] in ("robot", "time"):
+                raise ConfigError(
+                    f"variant.{v['name']}.set.{k2}: variants cannot change robot.* or time.* "
+                    "(every method of a compare is scored on the same robot and ticks)"
+                )
+        for k2, val in v["set"].items():
+            try:
+                probe = copy.deepcopy(raw)
+                apply_override(probe, k2, val)
+            except ConfigError as err:
+                raise ConfigError(f"variant.{v['name']}.set: {err}") from err
+
+
 def build_config(
     tree: Mapping[str, Any],
     source: Path | None = None,
     overrides: Sequence[tuple[str, Any]] = (),
 ) -> Config:
     """Validate a raw TOML tree (after overrides) into a :class:`Config`."""
-    import copy
-
     raw: dict[str, Any] = copy.deepcopy(dict(tree))
-    for key, value in overrides:
-        apply_override(raw, key, value)
+    for k, value in overrides:
+        apply_override(raw, k, value)
     base = source.parent if source is not None else Path.cwd()
     where = source.name if source is not None else "config"
+    keys = schema()
+    array_sections = arrays()
     for s in raw:
-        if s not in SCHEMA:
-            raise ConfigError(f"{where}: unknown section [{s}]{_dym(s, SCHEMA)}")
-    for s in REQUIRED_SECTIONS:
+        if s not in keys:
+            raise ConfigError(f"{where}: unknown section [{s}]{did_you_mean(s, keys)}")
+    for s in _required_sections():
         if s not in raw:
             raise ConfigError(f"{where}: the [{s}] section is required")
     sec: dict[str, Any] = {}
-    for s in SCHEMA:
-        if s in ARRAYS:
-            items = raw.get(s, [])
-            if not isinstance(items, list):
-                raise ConfigError(f"{where}: '{s}' must be an array of tables ([[{s}]])")
-            checked = []
-            seen: set[str] = set()
-            for i, t in enumerate(items):
-                label = f"{s}.{t.get('name', i) if isinstance(t, dict) else i}"
-                c = _check_table(s, t, label, base)
-                if c["name"] in seen:
-                    raise ConfigError(f"{label}: the name '{c['name']}' is used twice")
-                seen.add(c["name"])
-                checked.append(c)
-            sec[s] = checked
-        else:
-            sec[s] = _check_table(s, raw.get(s, {}), s, base)
+    for s, ks in keys.items():
+        if s in array_sections:
+            sec[s] = _check_array(s, ks, raw.get(s, []), where, base)
+        elif s in raw or s in _CORE:
+            sec[s] = _check_table(ks, raw.get(s, {}), s, base, urdf=(s == "robot"))
     # presets fill the filter keys the config leaves unset
     given = raw.get("filter", {}) if isinstance(raw.get("filter"), dict) else {}
     if sec["filter"]["preset"] == "paper":
@@ -538,70 +398,34 @@ def build_config(
         t["tick"] = None
     elif t["tick"] is None:
         t["tick"] = sec["reference"]["topic"]
-    joints = sec["robot"]["joints"]
-    kw = sec["reference"]["kappa"]
-    if isinstance(kw, tuple) and len(kw) != len(joints):
-        raise ConfigError(
-            f"reference.kappa: {len(kw)} values for {len(joints)} joints (give one number, "
-            "or one per robot.joints entry)"
-        )
-    for j in sec["direct_fusion"]["joints"]:
-        if j not in joints:
-            raise ConfigError(
-                f"direct_fusion.joints.{j}: not a state joint{_dym(j, joints)} "
-                f"(robot.joints: {', '.join(joints)})"
-            )
-    imu_names = [i["name"] for i in sec["imu"]]
-    for j, (a, b) in sec["direct_fusion"]["joints"].items():
-        for n in (a, b):
-            if n != "base" and n not in imu_names:
-                raise ConfigError(
-                    f"direct_fusion.joints.{j}: '{n}' is not an IMU name{_dym(n, imu_names)} "
-                    "(or \"base\")"
-                )
-    stream_names = ["reference"]
-    for kind in ("imu", "marker"):
-        for item in sec[kind]:
-            if item["name"] in stream_names:
-                raise ConfigError(
-                    f"{kind}.{item['name']}.name: already used by another stream (IMU and "
-                    "marker names must be unique, and not 'reference')"
-                )
-            stream_names.append(item["name"])
-    for m in sec["marker"]:
-        if m["relative_to"] == m["topic"]:
-            raise ConfigError(f"marker.{m['name']}.relative_to: cannot be its own topic")
-    for v in sec["variant"]:
-        for k in v["set"]:
-            if k.split(".", 1)[0] in ("robot", "time"):
-                raise ConfigError(
-                    f"variant.{v['name']}.set.{k}: variants cannot change robot.* or time.* "
-                    "(every method of a compare is scored on the same robot and ticks)"
-                )
-        for k, val in v["set"].items():
-            try:
-                probe = copy.deepcopy(raw)
-                apply_override(probe, k, val)
-            except ConfigError as err:
-                raise ConfigError(f"variant.{v['name']}.set: {err}") from err
+    # the sensors' settings objects, and their own cross-key checks
+    sensor_items: dict[str, Any] = {}
+    for kind in sensors.KINDS.values():
+        if kind.section not in sec:
+            continue
+        if kind.single:
+            sensor_items[kind.section] = item = kind.settings(**sec[kind.section])
+            kind.validate(item, sec)
+        else:
+            sensor_items[kind.section] = tuple(kind.settings(**i) for i in sec[kind.section])
+            for item in sensor_items[kind.section]:
+                kind.validate(item, sec)
+    _check_cross(sec, raw)
     sim = dict(sec["simulate"])
     csv = sim.pop("waypoints_csv")
-    simulate_settings = SimulateSettings(**sim)
-    resolved = {k: v for k, v in sec.items() if k not in ARRAYS}
-    for k in ARRAYS:
+    resolved = {k: v for k, v in sec.items() if k not in array_sections}
+    for k in array_sections:
         resolved[k] = sec[k]
     return Config(
         robot=RobotConfig(**sec["robot"]),
         time=TimeConfig(**sec["time"]),
         filter=FilterConfig(**sec["filter"]),
-        reference=ReferenceConfig(**sec["reference"]),
-        imu=tuple(ImuConfig(**i) for i in sec["imu"]),
-        marker=tuple(MarkerConfig(**m) for m in sec["marker"]),
         direct_fusion=DirectFusionConfig(**sec["direct_fusion"]),
         report=ReportConfig(**sec["report"]),
-        simulate=simulate_settings,
+        simulate=SimulateSettings(**sim),
         simulate_waypoints_csv=csv,
         variant=tuple(VariantConfig(**v) for v in sec["variant"]),
+        sensors=sensor_items,
         source=source,
         raw=_plain(resolved),
         tree=copy.deepcopy(raw),

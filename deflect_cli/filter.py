@@ -27,7 +27,7 @@ from deflect_cli.fastmath import sincos
 from deflect_cli.fastmath import wrap as fm_wrap
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.resampling import SCHEMES
-from deflect_cli.sensors import SensorTerm, StepContext, frames_needed
+from deflect_cli.sensors.base import StepContext, Term, frames_needed
 
 FloatArray = NDArray[np.float64]
 
@@ -310,7 +310,7 @@ class ParticleFilter:
     """
 
     def __init__(
-        self, robot: RobotModel, terms: Sequence[SensorTerm], settings: FilterSettings
+        self, robot: RobotModel, terms: Sequence[Term], settings: FilterSettings
     ) -> None:
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
@@ -365,10 +365,21 @@ class ParticleFilter:
         reference : (m,) θref at this tick, NaN for joints without a fresh value
         observations : one per term (same order), None or containing NaN when missing
         """
+        self._take_reference(reference)
+        self.predict()
+        inc, ess, collapsed = self.weigh(observations)
+        mean, lo, hi = self.summarise()
+        self.resample(ess)
+        return StepResult(mean, lo, hi, ess, inc, collapsed)
+
+    def _take_reference(self, reference: FloatArray) -> None:
         fresh = ~np.isnan(reference)
         self._ref[fresh] = reference[fresh]
         self._ref0[fresh] = reference[fresh]
-        # predict: x ← wrap(x + v), v ~ VM(κv, 0)^m
+
+    def predict(self) -> None:
+        """x ← wrap(x + v), v ~ VM(κv, 0)^m (paper, Sec. V-A); θeff of every particle (the
+        offset state adds θref); FK of every frame a term needs."""
         self._noise.add_to(self._x, self.rng)
         if self.settings.state == "offset":
             _shift_wrap(self._x, self._ref0, self._theta)
@@ -376,7 +387,11 @@ class ParticleFilter:
             self._theta[...] = self._x
         if self._fk is not None:
             self._fk.evaluate_soa(self._theta, self._pos, self._quat)
-        # weigh
+
+    def weigh(self, observations: Sequence[FloatArray | None]) -> tuple[float, float, bool]:
+        """Σ of the observed terms' log-likelihoods, times the predictive weights, normalised
+        (paper, Sec. III-A, the weights β with the maximum subtracted); the collapse rule.
+        Returns (log-evidence increment, ESS, collapsed)."""
         for k, (term, obs) in enumerate(zip(self.terms, observations, strict=True)):
             if obs is None or term.is_missing(obs):
                 self._active[k] = False
@@ -389,12 +404,18 @@ class ParticleFilter:
                 self.dropped_terms[self.terms[int(d)].name] += 1
         if collapsed:
             self.collapsed_steps += 1
-        # summarise θeff
+        return float(inc), float(ess), bool(collapsed)
+
+    def summarise(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Weighted circular mean of θeff per joint and the interval around it."""
         mean = np.empty(self.m)
         lo = np.empty(self.m)
         hi = np.empty(self.m)
         _summarise(self._theta, self._w, self.settings.level, mean, lo, hi)
-        # resample (every step by default, as in the paper)
+        return mean, lo, hi
+
+    def resample(self, ess: float) -> None:
+        """Every step by default, as in the paper; else when ESS < resample_below · N."""
         if self.settings.resample_below >= 1.0 or ess < self.settings.resample_below * self.N:
             idx = self._scheme(self._w, self.rng)
             _gather(self._x, idx, self._x_spare)
@@ -404,7 +425,6 @@ class ParticleFilter:
         else:
             with np.errstate(divide="ignore"):  # a zero weight is log-weight −inf, by design
                 np.log(self._w, out=self._logw)
-        return StepResult(mean, lo, hi, float(ess), float(inc), bool(collapsed))
 
     def run(
         self,

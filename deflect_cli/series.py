@@ -8,6 +8,7 @@ are xyzw; positions in metres; angular rates in rad/s; accelerations in m/s².
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,6 +71,32 @@ class PoseSeries:
 
 
 Series = JointStateSeries | ImuSeries | PoseSeries
+
+Interpolation = Literal["latest", "slerp", "per_column"]
+#: which clock a stream is read on: its messages' header stamps or the record (log) time
+TimeSource = Literal["header", "log"]
+
+
+@dataclass
+class ObservationSeries:
+    """One sensor's observation vectors at its own stamps, before alignment on the ticks.
+
+    stamp_ns : (n,) int64 sorted
+    values : (n, k) float64, what the sensor's likelihood term reads; a row with NaN is missing
+    max_age_ns : a sample older than this at a tick is missing there
+    interpolation : ``"latest"`` (the latest sample at or before the tick), ``"slerp"``
+        (values are xyzw quaternions, slerped between the samples around the tick when both are
+        within ``max_age_ns``), ``"per_column"`` (each column's latest non-NaN value: joint
+        angles from messages that may lack some joints)
+    """
+
+    stamp_ns: IntArray
+    values: FloatArray
+    max_age_ns: int
+    interpolation: Interpolation = "latest"
+
+    def __len__(self) -> int:
+        return int(self.stamp_ns.shape[0])
 
 
 @dataclass(frozen=True)

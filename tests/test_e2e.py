@@ -194,13 +194,12 @@ def test_sweep_bad_grid_key_fails_before_work(recording, tmp_path):
     assert not (tmp_path / "s" / "sweep.csv").exists()
 
 
-def test_sample_logs_give_the_same_estimate_in_every_format(tmp_path):
+def test_sample_logs_give_the_same_estimate_in_every_format():
     logs = [ROOT / "sample_logs" / n for n in ("arm4.bag", "arm4.mcap", "arm4_ros2")]
     cfg = load_config(CONFIGS / "arm4_imu_ee.toml", ["report.plots=false", "filter.particles=256"])
     ests = []
     for log in logs:
-        out = pipeline.run(cfg, log, tmp_path / log.name)
-        ests.append(out.estimate)
+        ests.append(pipeline.run(cfg, log).estimate)
     for e in ests[1:]:
         pd.testing.assert_frame_equal(ests[0], e)
 
@@ -297,7 +296,7 @@ def test_marker_relative_to_a_base_marker_equals_base_frame_marker(tmp_path):
     rel_cfg = cfg.with_overrides([("marker.ee.topic", "/camera/ee"),
                                   ("marker.ee.relative_to", "/camera/base")])
     relative = pipeline.prepare(rel_cfg, log)
-    a, b = direct.table.position["ee"], relative.table.position["ee"]
+    a, b = direct.table.obs["ee"], relative.table.obs["ee"]
     np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
     np.testing.assert_allclose(b[~np.isnan(b)], a[~np.isnan(a)], atol=1e-9)
     assert relative.streams["ee"]["dropped_no_base_pose"] == 0
@@ -308,7 +307,7 @@ def test_message_orientation_equals_the_madgwick_stage(tmp_path):
     # the messages, so `orientation = "message"` must reproduce the Madgwick path exactly
     from dataclasses import replace
 
-    from deflect_cli.imu import MadgwickSettings, madgwick
+    from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
     from deflect_cli.io.writer import write_recording
     from deflect_cli.series import ImuSeries
     from deflect_cli.simulate import SimImu, SimulateSettings, simulate
@@ -331,8 +330,8 @@ def test_message_orientation_equals_the_madgwick_stage(tmp_path):
                                   ("imu.link3.orientation", "message")])
     via_message = pipeline.prepare(msg_cfg, log)
     for name in ("link2", "link3"):
-        np.testing.assert_allclose(via_message.table.orientation[name],
-                                   via_madgwick.table.orientation[name], atol=1e-12)
+        np.testing.assert_allclose(via_message.table.obs[name],
+                                   via_madgwick.table.obs[name], atol=1e-12)
     # a raw IMU has no orientation to use: a one-line error that says what to do
     code, _, err = deflect("run", str(CONFIGS / "arm4_imus.toml"),
                            str(ROOT / "sample_logs" / "arm4.mcap"), "-o", str(tmp_path / "o"),
@@ -404,14 +403,17 @@ def test_interrupted_run_keeps_the_ticks_it_finished(recording, tmp_path):
         if done >= 300:
             raise KeyboardInterrupt
 
-    out = pipeline.run(cfg, recording, tmp_path / "o", progress=interrupt_at_300)
+    from deflect_cli import report
+
+    out = pipeline.run(cfg, recording, progress=interrupt_at_300)
     assert out.interrupted
+    report.write_run(out, report.prepare_out(tmp_path / "o", False))
     est = pd.read_csv(tmp_path / "o" / "estimate.csv")
     assert len(est) == 300 and np.isfinite(est.to_numpy(dtype=float)).all()
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["interrupted"] and summary["ticks_done"] == 300 and summary["ticks"] > 300
     # the ticks it did are the same as in a full run
-    pipeline.run(cfg, recording, tmp_path / "full")
+    report.write_run(pipeline.run(cfg, recording), report.prepare_out(tmp_path / "full", False))
     full = pd.read_csv(tmp_path / "full" / "estimate.csv")
     pd.testing.assert_frame_equal(est, full.iloc[:300])
 

@@ -20,7 +20,10 @@ from deflect_cli.filter import (
 )
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.resampling import SCHEMES
-from deflect_cli.sensors import FrameOrientation, FramePosition, ReferenceAngles, SensorTerm
+from deflect_cli.sensors.base import Term
+from deflect_cli.sensors.imu import FrameOrientation
+from deflect_cli.sensors.marker import FramePose
+from deflect_cli.sensors.reference import ReferenceAngles
 
 TRUTH = np.radians([30.0, 60.0, 20.0, -10.0])
 REF = TRUTH + np.radians([3.0, -4.0, 3.0, 2.0])
@@ -37,7 +40,7 @@ def _static_run(arm4, state: str, seed: int, steps: int = 200, **kw):
     sigma = 0.001
     terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", "link2_imu", LAM),
              FrameOrientation("imu3", "link3_imu", LAM),
-             FramePosition("ee", "grasp_point", [sigma**2] * 3)]
+             FramePose("ee", "grasp_point", [sigma**2] * 3)]
     settings = FilterSettings(particles=2048, state=state, seed=seed, **kw)
     pf = ParticleFilter(arm4, terms, settings)
     for t in range(steps):
@@ -136,7 +139,7 @@ def test_resampling_is_unbiased(name):
     np.testing.assert_allclose(counts / R, N * w, atol=5 * np.sqrt(N * w.max() / R) + 1e-9)
 
 
-class _Broken(SensorTerm):
+class _Broken(Term):
     """A sensor whose log-likelihood is NaN for every particle (a bad model, not bad data)."""
 
     name = "broken"
@@ -159,7 +162,7 @@ def test_missing_observation_contributes_zero(arm4):
     # a marker with NaN at a step changes nothing: same draws, same evidence as without it
     mk = lambda extra: ParticleFilter(  # noqa: E731
         arm4, [ReferenceAngles(4, 15.0), *extra], FilterSettings(particles=512, seed=9))
-    a = mk([FramePosition("ee", "grasp_point", [1e-4] * 3)])
+    a = mk([FramePose("ee", "grasp_point", [1e-4] * 3)])
     b = mk([])
     for _ in range(5):
         ra = a.step(REF, [REF, np.full(3, np.nan)])
@@ -181,7 +184,7 @@ def test_offset_state_follows_the_reference(arm4):
 
 def test_memory_does_not_grow_with_steps(arm4):
     terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", "link2_imu", LAM),
-             FramePosition("ee", "grasp_point", [1e-4] * 3)]
+             FramePose("ee", "grasp_point", [1e-4] * 3)]
     pf = ParticleFilter(arm4, terms, FilterSettings(particles=1024, seed=0))
     obs = [REF, arm4.frame_pose(TRUTH, "link2_imu")[1], arm4.frame_pose(TRUTH, "grasp_point")[0]]
     for _ in range(50):

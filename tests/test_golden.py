@@ -24,10 +24,10 @@ PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
 PINNED_SHA256 = "377582a560b951cad0b5d0a5c969c16678704b3a8de6f91fff16e6e0324e443e"
 
 
-def test_estimate_is_bit_identical_to_the_pinned_one(tmp_path):
+def test_estimate_is_bit_identical_to_the_pinned_one():
     cfg = load_config(ROOT / "configs" / "arm4_imu_ee.toml",
                       ["report.plots=false", "filter.particles=256", "filter.seed=3"])
-    out = pipeline.run(cfg, ROOT / "sample_logs" / "arm4.mcap", tmp_path / "o")
+    out = pipeline.run(cfg, ROOT / "sample_logs" / "arm4.mcap")
     text = out.estimate[PINNED_COLUMNS].to_csv(index=False, float_format="%.17g")
     assert len(out.estimate) == 2000
     assert hashlib.sha256(text.encode()).hexdigest() == PINNED_SHA256

@@ -7,7 +7,7 @@ import pytest
 
 from deflect_cli import quat
 from deflect_cli.io.align import align, relative_pose, tick_stamps
-from deflect_cli.series import JointStateSeries, PoseSeries
+from deflect_cli.series import ObservationSeries, PoseSeries
 
 NAN = np.nan
 
@@ -27,27 +27,33 @@ def test_tick_stamps() -> None:
         tick_stamps(0, 1)
 
 
+def _obs(p: PoseSeries, age: int, interp: str = "latest", q: bool = False) -> ObservationSeries:
+    return ObservationSeries(p.stamp_ns, p.quat_xyzw if q else p.position, age,
+                             interp)  # type: ignore[arg-type]
+
+
 def test_latest_within_max_age_else_missing() -> None:
     m = _pose([10, 20, 40])
-    t = align(np.array([5, 10, 15, 25, 31, 40, 55], dtype=np.int64), (), None, {}, {"m": m},
-              max_age_ns=10)
-    p = t.position["m"][:, 0]
+    t = align(np.array([5, 10, 15, 25, 31, 40, 55], dtype=np.int64), (), {"m": _obs(m, 10)})
+    p = t.obs["m"][:, 0]
     # tick 5: before any sample; 10: sample 0; 15: sample 0 (age 5); 25: sample 1 (age 5);
     # 31: sample 1 too old (11); 40: sample 2; 55: too old (15)
     np.testing.assert_array_equal(p, [NAN, 0, 0, 3, NAN, 6, NAN])
-    assert t.missing == {"reference": 0, "m": 3}
+    assert t.missing == {"m": 3}
 
 
 def test_reference_per_joint_and_per_stream_max_age() -> None:
-    ref = JointStateSeries(np.array([0, 10, 20], dtype=np.int64), ("a", "b"),
-                           np.array([[1.0, 2.0], [NAN, 3.0], [4.0, NAN]]))
-    t = align(np.array([10, 20, 25], dtype=np.int64), ("b", "a", "zz"), ref, {}, {},
-              max_age_ns={"reference": 12})
+    # columns b, a (and a joint never seen, all NaN) of messages that may lack a joint
+    ref = ObservationSeries(np.array([0, 10, 20], dtype=np.int64),
+                            np.array([[2.0, 1.0, NAN], [3.0, NAN, NAN], [NAN, 4.0, NAN]]), 12,
+                            "per_column")
+    t = align(np.array([10, 20, 25], dtype=np.int64), ("b", "a", "zz"), {"reference": ref})
     # b: 3 at 10, 3 at 20 (age 10), at 25 age 15 > 12 → NaN; a: 1 at 10, 4 at 20 and 25
     np.testing.assert_array_equal(t.reference, [[3, 1, NAN], [3, 4, NAN], [NAN, 4, NAN]])
     assert t.missing["reference"] == 3
-    with pytest.raises(ValueError, match="max_age"):
-        align(np.array([1]), ("a",), ref, {"x": _pose([0])}, {}, max_age_ns={"reference": 1})
+    bad = ObservationSeries(ref.stamp_ns, ref.values, 1, "nearest")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="interpolation"):
+        align(np.array([1]), ("a",), {"x": bad})
 
 
 def test_slerp_halfway_equals_quat_slerp() -> None:
@@ -55,29 +61,28 @@ def test_slerp_halfway_equals_quat_slerp() -> None:
     q1 = [0.0, 0.0, np.sin(0.5), np.cos(0.5)]
     o = _pose([0, 100], [q0, q1])
     ticks = np.array([0, 50, 100, 150], dtype=np.int64)
-    t = align(ticks, (), None, {"o": o}, {}, max_age_ns=60, orientation_interp="slerp")
-    q = t.orientation["o"]
+    t = align(ticks, (), {"o": _obs(o, 60, "slerp", q=True)})
+    q = t.obs["o"]
     np.testing.assert_array_equal(q[0], q0)
     np.testing.assert_allclose(q[1], quat.slerp(q0, q1, 0.5), atol=0, rtol=0)
     np.testing.assert_array_equal(q[2], q1)
     np.testing.assert_array_equal(q[3], q1)  # no later sample: latest (age 50)
     # too far from the later sample (max_age 40): latest rule, and 50 is within 40? no → NaN
-    t2 = align(ticks, (), None, {"o": o}, {}, max_age_ns=40, orientation_interp="slerp")
-    assert np.isnan(t2.orientation["o"][1]).all()
-    t3 = align(np.array([30], dtype=np.int64), (), None, {"o": o}, {}, max_age_ns=40,
-               orientation_interp="slerp")
-    np.testing.assert_array_equal(t3.orientation["o"][0], q0)  # later sample 70 away: latest
-    lat = align(ticks, (), None, {"o": o}, {}, max_age_ns=60)
-    np.testing.assert_array_equal(lat.orientation["o"][1], q0)
+    t2 = align(ticks, (), {"o": _obs(o, 40, "slerp", q=True)})
+    assert np.isnan(t2.obs["o"][1]).all()
+    t3 = align(np.array([30], dtype=np.int64), (), {"o": _obs(o, 40, "slerp", q=True)})
+    np.testing.assert_array_equal(t3.obs["o"][0], q0)  # later sample 70 away: latest
+    lat = align(ticks, (), {"o": _obs(o, 60, q=True)})
+    np.testing.assert_array_equal(lat.obs["o"][1], q0)
 
 
 def test_to_frame_columns() -> None:
-    ref = JointStateSeries(np.array([0], dtype=np.int64), ("a",), np.array([[1.0]]))
-    t = align(np.array([0, 1], dtype=np.int64), ("a",), ref, {"m": _pose([0])},
-              {"m": _pose([0])}, max_age_ns=0)
+    ref = ObservationSeries(np.array([0], dtype=np.int64), np.array([[1.0]]), 0, "per_column")
+    t = align(np.array([0, 1], dtype=np.int64), ("a",), {"reference": ref,
+                                                          "m": _obs(_pose([0]), 0, q=True)})
     f = t.to_frame()
-    assert list(f.columns) == ["ref:a", "m:qx", "m:qy", "m:qz", "m:qw", "m:x", "m:y", "m:z"]
-    assert f.index.name == "stamp_ns" and f.shape == (2, 8)
+    assert list(f.columns) == ["reference:0", "m:0", "m:1", "m:2", "m:3"]
+    assert f.index.name == "stamp_ns" and f.shape == (2, 5)
     assert np.isnan(f.iloc[1]).all()
 
 
@@ -115,8 +120,9 @@ def test_an_empty_stream_is_missing_at_every_tick() -> None:
     ticks = np.array([10, 20, 30], dtype=np.int64)
     np.testing.assert_array_equal(latest_index(np.zeros(0, np.int64), ticks, 100), [-1, -1, -1])
     empty = PoseSeries(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)))
-    t = align(ticks, ("a",), None, {"q": empty}, {"p": empty}, 100)
-    assert np.isnan(t.orientation["q"]).all() and np.isnan(t.position["p"]).all()
+    t = align(ticks, ("a",), {"q": _obs(empty, 100, "slerp", q=True), "p": _obs(empty, 100)})
+    assert np.isnan(t.obs["q"]).all() and np.isnan(t.obs["p"]).all()
+    assert t.obs["q"].shape == (3, 4) and t.obs["p"].shape == (3, 3)
     marker = PoseSeries(ticks, np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
     rel, dropped = relative_pose(marker, empty, 100)
     assert len(rel) == 0 and dropped == 3

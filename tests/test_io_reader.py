@@ -14,7 +14,7 @@ from deflect_cli.io.reader import StreamRequest, read_streams
 from deflect_cli.io.sources import detect_format
 from deflect_cli.io.topics import list_topics
 from deflect_cli.io.writer import typestore_for, write_recording
-from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
+from deflect_cli.series import ImuSeries, JointStateSeries, ObservationSeries, OutStream, PoseSeries
 
 from .io_fixtures import JOINTS, T0, synthetic_series, synthetic_streams, write_all_formats
 
@@ -78,10 +78,13 @@ def test_aligned_tables_identical_across_formats(results: dict[str, object]) -> 
     for r in results.values():
         s = r.series  # type: ignore[attr-defined]
         ticks = tick_stamps(T0, T0 + 2_000_000_000, stream=s["reference"].stamp_ns)
-        tables.append(align(ticks, JOINTS, s["reference"], {"marker:ee": s["marker:ee"],
-                            "tf:base": s["tf:base"]}, {"marker:ee": s["marker:ee"]},
-                            {"reference": 30_000_000, "marker:ee": 40_000_000,
-                             "tf:base": 60_000_000}, orientation_interp="slerp"))
+        ref, mk, tf = s["reference"], s["marker:ee"], s["tf:base"]
+        tables.append(align(ticks, JOINTS, {
+            "reference": ObservationSeries(ref.stamp_ns, ref.position, 30_000_000,
+                                           "per_column"),
+            "marker:ee": ObservationSeries(mk.stamp_ns, mk.position, 40_000_000),
+            "marker:ee:q": ObservationSeries(mk.stamp_ns, mk.quat_xyzw, 40_000_000, "slerp"),
+            "tf:base": ObservationSeries(tf.stamp_ns, tf.quat_xyzw, 60_000_000, "slerp")}))
     f0 = tables[0].to_frame()
     assert tables[0].missing["marker:ee"] > 0  # the dropout shows
     for t in tables[1:]:

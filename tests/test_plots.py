@@ -1,4 +1,4 @@
-"""deflect_cli.io.plots: PNGs written with the right pixel size, display unwrapping, NaN safety,
+"""deflect_cli.report.plots: PNGs written with the right pixel size, display unwrapping, NaN safety,
 sweep axis scales."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import pandas as pd
 import pytest
 
 from deflect_cli.angles import wrap
-from deflect_cli.io import plots
-from deflect_cli.io.plots import (
+from deflect_cli.report import plots
+from deflect_cli.report.plots import (
     DPI,
     plot_compare,
     plot_run,

@@ -1,4 +1,4 @@
-"""Tests of deflect_cli.sweep: grid parsing, cell generation, and run_sweep end to end.
+"""Tests of deflect_cli.sweep_engine: grid parsing, cell generation, and run_sweep end to end.
 
 No mocks: the evaluate functions are real module-level functions of this module, run in this
 process (``workers=1``), in spawned worker processes (``workers=2``) and on a real local Dask
@@ -25,7 +25,7 @@ import pandas as pd
 import pytest
 
 from deflect_cli.errors import UsageError
-from deflect_cli.sweep import (
+from deflect_cli.sweep_engine import (
     Cell,
     completed_keys,
     grid_cells,

@@ -1,24 +1,25 @@
-"""Put decoded streams on a common clock: at each tick, every stream's latest usable sample.
+"""Put observations on a common clock: at each tick, every sensor's latest usable sample.
 
-Rule: at tick ``t`` a stream gives its latest sample with stamp ``<= t`` and no older than its
-``max_age`` (ns, per stream name), else it is missing there (NaN). The reference is looked up per
-joint (each joint's latest non-NaN value). With ``orientation_interp="slerp"`` an orientation is
-slerped between the samples just before and just after the tick when both are within ``max_age``
-of it, else the latest rule applies. Everything is vectorised with :func:`numpy.searchsorted`.
+Rule: at tick ``t`` an observation series gives its latest sample with stamp ``<= t`` and no
+older than its ``max_age_ns``, else it is missing there (NaN row). ``per_column`` series (the
+reference joint angles) are looked up per column (each joint's latest non-NaN value). ``slerp``
+series (quaternions) are slerped between the samples just before and just after the tick when
+both are within ``max_age_ns`` of it, else the latest rule applies. Everything is vectorised
+with :func:`numpy.searchsorted`.
 
 Conventions: time int64 ns; quaternions xyzw; positions metres.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import quat
-from ..series import JointStateSeries, PoseSeries
+from ..series import ObservationSeries, PoseSeries
 
 if TYPE_CHECKING:
     import pandas
@@ -28,38 +29,33 @@ __all__ = ["AlignedTable", "tick_stamps", "align", "relative_pose", "latest_inde
 
 @dataclass
 class AlignedTable:
-    """Observations on the tick clock.
+    """Observations on the tick clock, keyed by the name of the term that reads them.
 
     stamp_ns : (T,) int64 ticks
-    joints : joint names, the columns of ``reference``
-    reference : (T, m) reference angles at each tick, NaN where missing
-    orientation : name -> (T, 4) xyzw, NaN rows where missing
-    position : name -> (T, 3), NaN rows where missing
-    missing : per stream, the number of ticks where it was missing (for the reference: ticks
-        where at least one joint was missing)
+    joints : the state joints (the columns of the ``reference`` observation)
+    obs : name -> (T, k) observation vectors, NaN where missing (``reference``: per joint)
+    missing : per name, the number of ticks where it was missing (any NaN in the row: for the
+        reference, ticks where at least one joint was missing)
     """
 
     stamp_ns: np.ndarray
     joints: tuple[str, ...]
-    reference: np.ndarray
-    orientation: dict[str, np.ndarray]
-    position: dict[str, np.ndarray]
+    obs: dict[str, np.ndarray]
     missing: dict[str, int]
 
+    @property
+    def reference(self) -> np.ndarray:
+        """(T, m) θref at each tick (NaN where missing)."""
+        return self.obs["reference"]
+
     def to_frame(self) -> pandas.DataFrame:
-        """One table, ticks × observations: ``ref:<joint>``, ``<name>:q{x,y,z,w}``,
-        ``<name>:{x,y,z}``; index ``stamp_ns``."""
+        """One table, ticks × observation components ``<name>:<k>``; index ``stamp_ns``."""
         import pandas as pd
 
         cols: dict[str, np.ndarray] = {}
-        for k, j in enumerate(self.joints):
-            cols[f"ref:{j}"] = self.reference[:, k]
-        for name, q in self.orientation.items():
-            for k, c in enumerate("xyzw"):
-                cols[f"{name}:q{c}"] = q[:, k]
-        for name, p in self.position.items():
-            for k, c in enumerate("xyz"):
-                cols[f"{name}:{c}"] = p[:, k]
+        for name, v in self.obs.items():
+            for k in range(v.shape[1]):
+                cols[f"{name}:{k}"] = v[:, k]
         return pd.DataFrame(cols, index=pd.Index(self.stamp_ns, name="stamp_ns"))
 
 
@@ -109,16 +105,6 @@ def latest_index(stamps: np.ndarray, ticks: np.ndarray, max_age_ns: int) -> np.n
     return np.where(ok, j, -1)
 
 
-def _age_for(max_age_ns: Mapping[str, int] | int, name: str) -> int:
-    if isinstance(max_age_ns, Mapping):
-        if name not in max_age_ns:
-            raise ValueError(
-                f"align: no max_age for stream {name!r}; given: {', '.join(sorted(max_age_ns))}"
-            )
-        return int(max_age_ns[name])
-    return int(max_age_ns)
-
-
 def _take(values: np.ndarray, j: np.ndarray) -> np.ndarray:
     if values.shape[0] == 0:
         return np.full((j.shape[0], *values.shape[1:]), np.nan)
@@ -127,71 +113,58 @@ def _take(values: np.ndarray, j: np.ndarray) -> np.ndarray:
     return out
 
 
-def align(
-    ticks_ns: np.ndarray,
-    joints: Sequence[str],
-    reference: JointStateSeries | None,
-    orientations: Mapping[str, PoseSeries],
-    positions: Mapping[str, PoseSeries],
-    max_age_ns: Mapping[str, int] | int,
-    orientation_interp: Literal["latest", "slerp"] = "latest",
-    reference_name: str = "reference",
-) -> AlignedTable:
-    """Sample every stream at the ticks (see the module docstring for the rule).
+def _per_column(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
+    out = np.full((ticks.shape[0], s.values.shape[1]), np.nan)
+    for k in range(s.values.shape[1]):
+        v = s.values[:, k]
+        have = ~np.isnan(v)
+        out[:, k] = _take(v[have], latest_index(s.stamp_ns[have], ticks, s.max_age_ns))
+    return out
+
+
+def _slerped(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
+    age = s.max_age_ns
+    j = latest_index(s.stamp_ns, ticks, age)
+    q = _take(s.values, j)
+    if len(s) > 1:
+        j1 = np.searchsorted(s.stamp_ns, ticks, side="right")
+        t0 = s.stamp_ns[np.maximum(j, 0)]
+        t1 = s.stamp_ns[np.minimum(j1, len(s) - 1)]
+        use = (j >= 0) & (j1 < len(s)) & (t1 - ticks <= age) & (t0 < ticks)
+        if use.any():
+            frac = (ticks[use] - t0[use]) / (t1[use] - t0[use])
+            q[use] = quat.slerp(s.values[j[use]], s.values[j1[use]], frac)
+    return q
+
+
+def align_one(s: ObservationSeries, ticks_ns: np.ndarray) -> np.ndarray:
+    """One observation series at the ticks: ``(T, k)``, NaN rows where missing."""
+    ticks = np.asarray(ticks_ns, dtype=np.int64)
+    if s.interpolation == "per_column":
+        return _per_column(s, ticks)
+    if s.interpolation == "slerp":
+        return _slerped(s, ticks)
+    if s.interpolation != "latest":
+        raise ValueError(f"align: interpolation {s.interpolation!r}; use latest, slerp or "
+                         "per_column")
+    return _take(s.values, latest_index(s.stamp_ns, ticks, s.max_age_ns))
+
+
+def align(ticks_ns: np.ndarray, joints: tuple[str, ...] | list[str],
+          observations: Mapping[str, ObservationSeries]) -> AlignedTable:
+    """Sample every observation series at the ticks (see the module docstring for the rule).
 
     Parameters
     ----------
     ticks_ns : (T,) int64 sorted
-    joints : the reference columns wanted (a joint the reference never names is all NaN)
-    reference : joint states, or None (then ``reference`` is all NaN)
-    orientations, positions : name -> PoseSeries; orientation uses ``quat_xyzw``, position
-        uses ``position``
-    max_age_ns : per stream name (``reference_name`` for the reference), or one int for all
-    orientation_interp : ``"latest"`` or ``"slerp"``
+    joints : the state joints (recorded in the table; the ``reference`` observation's columns)
+    observations : name -> series
     """
-    if orientation_interp not in ("latest", "slerp"):
-        raise ValueError(f"align: orientation_interp {orientation_interp!r}; use latest or slerp")
     ticks = np.asarray(ticks_ns, dtype=np.int64)
-    T = ticks.shape[0]
-    joints = tuple(joints)
-    missing: dict[str, int] = {}
-    ref = np.full((T, len(joints)), np.nan)
-    if reference is not None:
-        age = _age_for(max_age_ns, reference_name)
-        col = {n: k for k, n in enumerate(reference.names)}
-        for k, jname in enumerate(joints):
-            if jname not in col:
-                continue
-            v = reference.position[:, col[jname]]
-            have = ~np.isnan(v)
-            j = latest_index(reference.stamp_ns[have], ticks, age)
-            ref[:, k] = _take(v[have], j)
-    missing[reference_name] = int(np.count_nonzero(np.isnan(ref).any(axis=1))) if joints else 0
-
-    orient: dict[str, np.ndarray] = {}
-    for name, s in orientations.items():
-        age = _age_for(max_age_ns, name)
-        j = latest_index(s.stamp_ns, ticks, age)
-        q = _take(s.quat_xyzw, j)
-        if orientation_interp == "slerp" and len(s) > 1:
-            j1 = np.searchsorted(s.stamp_ns, ticks, side="right")
-            t0 = s.stamp_ns[np.maximum(j, 0)]
-            t1 = s.stamp_ns[np.minimum(j1, len(s) - 1)]
-            use = (j >= 0) & (j1 < len(s)) & (t1 - ticks <= age) & (t0 < ticks)
-            if use.any():
-                frac = (ticks[use] - t0[use]) / (t1[use] - t0[use])
-                q[use] = quat.slerp(s.quat_xyzw[j[use]], s.quat_xyzw[j1[use]], frac)
-        orient[name] = q
-        missing[name] = int(np.count_nonzero(np.isnan(q[:, 0])))
-
-    pos: dict[str, np.ndarray] = {}
-    for name, s in positions.items():
-        age = _age_for(max_age_ns, name)
-        j = latest_index(s.stamp_ns, ticks, age)
-        pos[name] = _take(s.position, j)
-        miss = int(np.count_nonzero(np.isnan(pos[name][:, 0])))
-        missing[name] = max(missing.get(name, 0), miss) if name in orient else miss
-    return AlignedTable(ticks, joints, ref, orient, pos, missing)
+    obs = {name: align_one(s, ticks) for name, s in observations.items()}
+    missing = {name: int(np.count_nonzero(np.isnan(v).any(axis=1))) if v.shape[1] else 0
+               for name, v in obs.items()}
+    return AlignedTable(ticks, tuple(joints), obs, missing)
 
 
 def relative_pose(marker: PoseSeries, base: PoseSeries, max_age_ns: int) -> tuple[PoseSeries, int]:

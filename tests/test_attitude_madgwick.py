@@ -1,4 +1,4 @@
-"""Tests of the Madgwick stage (deflect_cli.imu) against ahrs and against known motions."""
+"""Tests of the Madgwick stage (deflect_cli.attitude.madgwick) against ahrs and known motions."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from deflect_cli import quat
-from deflect_cli.imu import MadgwickSettings, madgwick
+from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
 from deflect_cli.series import ImuSeries
 
 G = 9.80665

@@ -25,7 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike, NDArray
 
-from ..angles import wrap
+from deflect_cli.angles import wrap
 
 __all__ = [
     "DPI",

@@ -1,0 +1,52 @@
+"""``deflect simulate`` as library functions: the config's robot simulated with known truth
+(:mod:`deflect_cli.simulate`), and the recording written (:mod:`deflect_cli.io.writer`)."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+from deflect_cli.config import Config
+from deflect_cli.errors import ConfigError, UsageError
+from deflect_cli.pipeline.inputs import load_robot
+from deflect_cli.simulate import SimImu, SimMarker, Simulation, waypoints_from_csv
+from deflect_cli.simulate import simulate as sim_run
+
+
+def simulate(config: Config, *, duration: float | None = None, seed: int | None = None,
+             gain: float | None = None) -> Simulation:
+    """The config's robot, its IMUs and markers (not those relative to another marker)."""
+    robot = load_robot(config)
+    settings = config.simulate
+    if duration is not None:
+        settings = replace(settings, duration_s=float(duration))
+    if gain is not None:
+        settings = replace(settings, gain=float(gain))
+    if config.simulate_waypoints_csv is not None:
+        settings = replace(settings, waypoints=waypoints_from_csv(
+            config.simulate_waypoints_csv, joints=list(robot.joints)))
+    imus = [SimImu(i.name, i.topic, i.frame) for i in config.imu]
+    markers = [SimMarker(m.name, m.topic, m.frame) for m in config.marker
+               if m.relative_to is None]
+    try:
+        return sim_run(robot, config.reference.topic, imus, markers, settings,
+                       config.filter.seed if seed is None else seed)
+    except ValueError as err:
+        raise ConfigError(f"simulate: {err}") from err
+
+
+def write_simulation(sim: Simulation, out: str | Path, storage: str | None = None,
+                     force: bool = False) -> Path:
+    """Write the simulated streams as a recording at ``out`` (``--force`` replaces one)."""
+    from deflect_cli.io.writer import write_recording
+
+    out_p = Path(out)
+    if out_p.exists():
+        if not force:
+            raise UsageError(f"-o {out_p}: already exists (use --force to overwrite)")
+        if out_p.is_dir():
+            shutil.rmtree(out_p)
+        else:
+            out_p.unlink()
+    return write_recording(out_p, sim.streams, storage)

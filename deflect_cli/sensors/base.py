@@ -1,0 +1,181 @@
+"""What a kind of sensor is: a config table, the streams it reads, its per-tick observations and
+its likelihood term.
+
+A :class:`SensorKind` declares, in its own module:
+
+* ``settings``: its config table, a frozen keyword-only dataclass whose fields are declared with
+  :func:`deflect_cli.configkeys.key` (check and default written once, there);
+* :meth:`SensorKind.requests`: the streams it reads (:class:`~deflect_cli.io.reader.
+  StreamRequest`, with the name of the decoder that turns messages into arrays);
+* :meth:`SensorKind.prepare`: how the decoded series become an observation series (an
+  attitude stage, a relative pose, ...), written into the :class:`PrepareContext`; the
+  pipeline aligns every observation on the filter's ticks;
+* :meth:`SensorKind.terms`: its likelihood :class:`Term` (paper, Sec. III-C).
+
+The registry (:mod:`deflect_cli.sensors`) lists the kinds; nothing else names them.
+
+Terms: the filter keeps particles as ``theta (m, N)`` (effective angles) and frame poses as
+``pos (F, 3, N)``, ``quat (F, 4, N)`` (xyzw, w >= 0) so that every loop over particles is
+contiguous. A term declares the frames it needs and adds its log-likelihood for every particle
+into an ``(N,)`` buffer, given the tick's observation. A missing observation (any NaN in it) is
+never passed in: the filter skips the term, the paper's rule that an unobserved sensor
+contributes log-likelihood 0.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from deflect_cli.series import ObservationSeries
+
+if TYPE_CHECKING:
+    from deflect_cli.config import Config
+    from deflect_cli.io.reader import ReadResult, StreamRequest
+    from deflect_cli.kinematics import RobotModel
+    from deflect_cli.series import JointStateSeries, PoseSeries, Series, StreamCounts
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+__all__ = ["ObservationSeries", "PrepareContext", "SensorKind", "StepContext", "Term",
+           "frames_needed"]
+
+
+# --------------------------------------------------------------------------- likelihood terms
+
+
+@dataclass
+class StepContext:
+    """What a term may read at one step: effective angles and the FK of the needed frames."""
+
+    theta: FloatArray  # (m, N)
+    pos: FloatArray  # (F, 3, N)
+    quat: FloatArray  # (F, 4, N)
+
+
+class Term(ABC):
+    """One factor of the likelihood, the product of the paper's likelihood equation
+    (Sec. III-C, "Likelihood Functions for Directional Statistical Distributions")."""
+
+    name: str
+    obs_size: int
+    position_frames: tuple[str, ...] = ()
+    orientation_frames: tuple[str, ...] = ()
+
+    def bind(self, frame_index: Mapping[str, int]) -> None:
+        """Learn where the filter's FK puts this term's frames."""
+        self._fidx = [frame_index[f] for f in self.position_frames + self.orientation_frames]
+
+    def is_missing(self, obs: FloatArray) -> bool:
+        """Whether this step's observation is missing (any NaN): the term is then skipped."""
+        return bool(np.isnan(obs).any())
+
+    @abstractmethod
+    def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
+        """Write the log-likelihood of observation ``obs (obs_size,)`` into ``out (N,)``."""
+
+
+def frames_needed(terms: Sequence[Term]) -> tuple[str, ...]:
+    """The union of the terms' frames, in first-seen order."""
+    seen: dict[str, None] = {}
+    for t in terms:
+        for f in t.position_frames + t.orientation_frames:
+            seen.setdefault(f, None)
+    return tuple(seen)
+
+
+# --------------------------------------------------------------------------- observations
+
+
+@dataclass
+class PrepareContext:
+    """What the sensor kinds read and write while a recording is prepared for the filter.
+
+    The kinds run in registry order (the reference first, so that later kinds find θref in
+    ``reference``); each writes its observation under its term's name, the streams that may
+    clock the filter, truth poses, and what happened to its streams (``streams[name]``, the
+    summary's per-stream entry).
+    """
+
+    config: Config
+    robot: RobotModel
+    read: ReadResult
+    truth: bool
+    streams: dict[str, dict[str, Any]] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    reference: JointStateSeries | None = None  # set by the reference kind
+    observations: dict[str, ObservationSeries] = field(default_factory=dict)
+    tick_streams: dict[str, IntArray] = field(default_factory=dict)  # topic -> stamps
+    truth_poses: dict[str, PoseSeries] = field(default_factory=dict)  # frame -> truth poses
+
+    def series(self, request: str) -> Series:
+        return self.read.series[request]
+
+    def counts(self, request: str) -> StreamCounts:
+        return self.read.counts[request]
+
+    def age_ns(self, seconds: float | None) -> int:
+        """A stream's max_age in ns: its own, else ``time.max_age``."""
+        s = self.config.time.max_age if seconds is None else seconds
+        return int(round(s * 1e9))
+
+    def stream(self, name: str) -> dict[str, Any]:
+        """The summary entry of stream ``name`` (created on first use)."""
+        return self.streams.setdefault(name, {})
+
+
+def drops(counts: StreamCounts) -> str:
+    """'N read, dropped: reason: n, ...' for an error message."""
+    why = ", ".join(f"{k}: {v}" for k, v in sorted(counts.dropped.items())) or "none"
+    return f"{counts.read} read, dropped: {why}"
+
+
+# --------------------------------------------------------------------------- kinds
+
+
+class SensorKind(ABC):
+    """A kind of sensor (see the module docstring). Items are the section's settings objects:
+    one per ``[[section]]`` table (``single = False``, each with a ``name``), or the one
+    ``[section]`` table (``single = True``; its name is the section's)."""
+
+    #: config section: ``[[imu]]`` tables for "imu"
+    section: ClassVar[str]
+    #: the table's dataclass (fields declared with configkeys.key)
+    settings: ClassVar[type]
+    #: one ``[section]`` table instead of an array of named tables
+    single: ClassVar[bool] = False
+    #: the section must be present
+    required: ClassVar[bool] = False
+    #: keys that change only the likelihood, not what is read: a compare variant that changes
+    #: nothing else reuses the base config's aligned inputs
+    likelihood_keys: ClassVar[frozenset[str]] = frozenset()
+
+    def name_of(self, item: Any) -> str:
+        return self.section if self.single else str(item.name)
+
+    def validate(self, item: Any, sections: Mapping[str, Any]) -> None:  # noqa: B027
+        """Checks across keys (raise ConfigError); ``sections`` are the other validated
+        tables as dicts. Nothing to check by default."""
+
+    def frames(self, item: Any) -> list[tuple[str, str]]:
+        """URDF frames the item names, with their config key (checked against the model)."""
+        frame = getattr(item, "frame", None)
+        return [] if frame is None else [(frame, f"{self.section}.{self.name_of(item)}.frame")]
+
+    @abstractmethod
+    def requests(self, item: Any, config: Config, truth: bool) -> list[StreamRequest]:
+        """The streams this item reads (``truth``: the run scores against truth streams)."""
+
+    @abstractmethod
+    def prepare(self, item: Any, ctx: PrepareContext) -> None:
+        """Turn the item's decoded series into its observation (and summary entries)."""
+
+    @abstractmethod
+    def terms(self, item: Any, robot: RobotModel) -> list[Term]:
+        """The item's likelihood terms (none for an item that is not fused)."""

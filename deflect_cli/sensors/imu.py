@@ -1,0 +1,160 @@
+"""Link IMUs: ``sensor_msgs/Imu`` through an attitude stage, a Bingham term on the link's
+orientation.
+
+Config: ``[[imu]]`` tables. The attitude stage (``orientation``) turns raw gyro + accelerometer
+into the IMU's orientation in a gravity-aligned world with arbitrary yaw (``"madgwick"``, the
+paper's), or takes the message's own orientation (``"message"``). Each stage's output is rotated
+about the world z axis to agree with the model at the first complete reference
+(``align_yaw``): a 6-axis IMU has no absolute heading, so what remains later is drift.
+
+Term: Bingham(M, λ) on ``q_obs ⊙ Rot(F; x)⁻¹`` (paper, Sec. III-C). The residual is taken in
+this order (observation times the inverse prediction) so that it is a rotation expressed in the
+world: with λ = (l, l, 0, 0) and M = I every rotation about the world z axis has the same
+density, which absorbs a 6-axis IMU's yaw drift (paper, "Probabilistic Representation of IMU
+drift").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from deflect_cli import quat
+from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
+from deflect_cli.configkeys import boolean, key, matrix, number, numbers, optional, string
+from deflect_cli.distributions import bingham_log_normalizer
+from deflect_cli.errors import ConfigError, TopicError
+from deflect_cli.io.reader import StreamRequest
+from deflect_cli.kinematics import RobotModel
+from deflect_cli.sensors.base import (
+    FloatArray,
+    ObservationSeries,
+    PrepareContext,
+    SensorKind,
+    StepContext,
+    Term,
+    drops,
+)
+from deflect_cli.sensors.kernels import bingham_kernel
+from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, TimeSource
+
+ORIENTATION_STAGES = ("madgwick", "message")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImuSettings:
+    """``[[imu]]``: one link IMU."""
+
+    name: str = key(string())
+    topic: str = key(string())
+    frame: str = key(string())  # URDF frame whose axes are the IMU's
+    orientation: str = key(string(ORIENTATION_STAGES), "madgwick")
+    madgwick_gain: float = key(number(0.0), MadgwickSettings().gain)
+    # λ in xyzw order with M = I: the paper's axis-symmetric form (Table I)
+    bingham: tuple[float, ...] = key(numbers(4, hi=0.0), (-800.0, -800.0, 0.0, 0.0))
+    bingham_M: tuple[tuple[float, ...], ...] | None = key(optional(matrix(4, 4)), None)
+    max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
+    interpolation: str = key(string(("latest", "slerp")), "latest")
+    time_source: TimeSource | None = key(optional(string(("header", "log"))), None)
+    align_yaw: bool = key(boolean, True)
+
+
+class FrameOrientation(Term):
+    """Observed orientation of a frame: Bingham(M, λ) on q_obs ⊙ Rot(F; x)⁻¹ (module doc)."""
+
+    def __init__(self, name: str, frame: str, lam: ArrayLike, M: ArrayLike | None = None) -> None:
+        lam_arr = np.asarray(lam, dtype=float)
+        if lam_arr.shape != (4,) or not np.all(np.isfinite(lam_arr)):
+            raise ValueError("'lam' must be 4 finite values (xyzw order)")
+        M_arr = np.eye(4) if M is None else np.asarray(M, dtype=float)
+        if M_arr.shape != (4, 4) or not np.allclose(M_arr @ M_arr.T, np.eye(4), atol=1e-8):
+            raise ValueError("'M' must be a 4x4 orthogonal matrix")
+        self.name = name
+        self.obs_size = 4
+        self.frame = frame
+        self.orientation_frames = (frame,)
+        # shift invariance: λ − max λ gives the same distribution with a bounded constant
+        self.lam = lam_arr - lam_arr.max()
+        self.M = M_arr
+        self._A = M_arr @ np.diag(self.lam) @ M_arr.T  # density ∝ exp(rᵀ A r)
+        self._log_norm = float(bingham_log_normalizer(self.lam))
+
+    def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
+        q = obs / np.sqrt(obs @ obs)
+        bingham_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, out)
+
+
+def align_yaw(robot: RobotModel, pose: PoseSeries, frame: str, ref: JointStateSeries,
+              col: Mapping[str, int]) -> tuple[PoseSeries, float]:
+    """Rotate an IMU's orientations about the world z axis so that, at its first sample with a
+    complete reference, it matches the model's frame at θref.
+
+    A 6-axis IMU has no absolute yaw: its world frame's heading is wherever its filter started.
+    After this alignment, any yaw left between the IMU and the model is drift. The rotation
+    qz(δ) minimising the angle to the model is δ = 2·atan2(r_z, r_w), r = q_model ⊙ q_imu⁻¹.
+    """
+    valid = ~np.isnan(ref.position[:, [col[j] for j in robot.joints]]).any(axis=1)
+    if not valid.any() or len(pose) == 0:
+        return pose, 0.0
+    i_ref = int(np.flatnonzero(valid)[0])
+    t0 = ref.stamp_ns[i_ref]
+    i = int(min(np.searchsorted(pose.stamp_ns, t0), len(pose) - 1))
+    q_model = robot.frame_pose(ref.position[i_ref, [col[j] for j in robot.joints]], frame)[1]
+    r = quat.mul(q_model, quat.conj(pose.quat_xyzw[i]))
+    delta = 2.0 * np.arctan2(r[2], r[3])
+    qz = np.array([0.0, 0.0, np.sin(delta / 2), np.cos(delta / 2)])
+    return PoseSeries(pose.stamp_ns, pose.position, quat.mul(qz, pose.quat_xyzw)), float(delta)
+
+
+class ImuKind(SensorKind):
+    section = "imu"
+    settings = ImuSettings
+    likelihood_keys = frozenset({"bingham", "bingham_M"})
+
+    def requests(self, item: ImuSettings, config: Any, truth: bool) -> list[StreamRequest]:
+        src = item.time_source or config.time.source
+        return [StreamRequest(f"imu:{item.name}", item.topic, "imu", src)]
+
+    def _orientation(self, item: ImuSettings, ctx: PrepareContext) -> PoseSeries:
+        """The attitude stage: the IMU's orientations in a gravity-aligned world."""
+        s = ctx.series(f"imu:{item.name}")
+        assert isinstance(s, ImuSeries)
+        if item.orientation == "message":
+            if s.quat_xyzw is None:
+                raise TopicError(
+                    f"imu.{item.name}.orientation: topic {item.topic} carries no orientation "
+                    "(orientation_covariance[0] == -1); use orientation = \"madgwick\""
+                )
+            return PoseSeries(s.stamp_ns, np.full((len(s), 3), np.nan), s.quat_xyzw)
+        if len(s) == 0:
+            raise TopicError(f"imu.{item.name}.topic {item.topic}: no usable samples "
+                             f"({drops(ctx.counts(f'imu:{item.name}'))})")
+        pose, counts = madgwick(s, MadgwickSettings(gain=item.madgwick_gain))
+        events = {k: v for k, v in counts.dropped.items() if k.startswith("reinit")}
+        if events:
+            ctx.stream(item.name)["madgwick_reinitialised"] = events
+        return pose
+
+    def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:
+        pose = self._orientation(item, ctx)
+        if item.align_yaw:
+            ref = ctx.reference
+            assert ref is not None  # the reference kind runs first
+            col = {n: i for i, n in enumerate(ref.names)}
+            pose, yaw = align_yaw(ctx.robot, pose, item.frame, ref, col)
+            ctx.stream(item.name)["yaw_alignment_deg"] = round(float(np.degrees(yaw)), 3)
+        ctx.observations[item.name] = ObservationSeries(
+            pose.stamp_ns, pose.quat_xyzw, ctx.age_ns(item.max_age),
+            "slerp" if item.interpolation == "slerp" else "latest")
+        ctx.tick_streams.setdefault(item.topic, pose.stamp_ns)
+
+    def terms(self, item: ImuSettings, robot: RobotModel) -> list[Term]:
+        M = None if item.bingham_M is None else np.asarray(item.bingham_M)
+        try:
+            return [FrameOrientation(item.name, item.frame, item.bingham, M)]
+        except ValueError as err:
+            raise ConfigError(f"imu.{item.name}: {err}") from err
