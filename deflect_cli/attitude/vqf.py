@@ -53,8 +53,26 @@ samples. This module:
 Why resample rather than accept ``Ts`` = median: on the real recordings in ../shared/data the
 off-grid intervals are not symmetric jitter but missing or short samples (x-io CSV: 427 of 13513
 intervals are ¾·Ts and 10 are 3·Ts, so the stamps drift 0.88 s from the median grid; Phidgets:
-~100 missing samples in 56 s). ``benchmarks/attitude_accuracy.py`` measures the effect on a
-simulated arm (section "sampling"): see the table in its docstring.
+stamp jitter plus ~100 missing samples in 56 s). Measured (``benchmarks/attitude_accuracy.py
+--section sampling``: arm4's link3 IMU simulated at 1 kHz, sampled at ~250 Hz; tilt error RMS in
+degrees, this module vs ``vqf`` run on the raw samples with Ts = median):
+
+===================================  ==============  ==============
+sampling                             offline VQF     causal VQF
+===================================  ==============  ==============
+uniform 4 ms                         0.111 / 0.111   0.327 / 0.327
+1% samples missing                   0.111 / 0.202   0.326 / 0.649
+10% samples missing                  0.112 / 1.415   0.324 / 3.114
+x-io-like (3.2% ¾·Ts, 0.07% 3·Ts)    0.111 / 0.162   0.326 / 0.353
+Phidgets-like (σ 0.15 ms, 0.7% lost) 0.111 / 0.136   0.327 / 0.426
+random intervals 1–7 ms              0.114 / 0.335   0.324 / 0.640
+4 ms, then 2 ms (rate change)        0.109 / 3.439   0.314 / 8.688
+===================================  ==============  ==============
+
+The resampled stages keep the uniform accuracy in every case; even intervals drawn uniformly from
+1–15 ms (40% off the median by more than half) measured 0.126 (offline) and 0.339 (causal). The
+refusal rule is therefore a guard against stamps that are not one sampled stream, not an
+accuracy limit; ``max_irregular_fraction = 1`` disables it.
 """
 
 from __future__ import annotations
@@ -86,6 +104,19 @@ class VqfSettings:
 
     The filter parameters are VQF's (``VQFParams`` of the ``vqf`` package, same meaning, units
     in the names) with VQF's defaults; the last three fields are this module's sampling rules.
+
+    Defaults: VQF's own (tuned by its authors on real IMU data). On the simulated robots
+    (``benchmarks/attitude_accuracy.py --section sweep``: arm4, UR5, Panda, 8 IMUs, 40 s) a
+    shorter ``bias_forgetting_time_s`` measured better — pooled RMS tilt error causal / offline:
+    100 s (default) 0.364° / 0.133°, 30 s 0.286° / 0.116°, 10 s 0.245° / 0.110° — largely
+    because the simulator's gyro bias random walk (0.029 °/s/√s) is ~3× what the default assumes
+    (0.1 °/s in 100 s). With the walk switched off (arm4 + UR5, seed 2) the offline stage gains
+    nothing (0.058° → 0.059°) while the causal one still does (0.228° → 0.168°: faster
+    convergence from the initial bias in a 40 s recording). The gain follows the simulator's
+    noise model, not a measurement of a real IMU, so the defaults stay VQF's. ``tau_acc_s`` 1.5
+    or 6 s, ``bias_sigma_motion_deg_s`` 0.05 or 0.2 and switching motion bias estimation off
+    measured the same or worse pooled over the robots; without rest bias estimation the error
+    doubles (offline) or triples (causal).
 
     tau_acc_s : accelerometer low-pass time constant (s), ``tauAcc``; larger trusts the gyro more
     motion_bias_est : estimate the gyro bias during motion, ``motionBiasEstEnabled``
