@@ -129,6 +129,31 @@ def test_equals_vqf_package_on_simulated_imu(arm4_sim, stage) -> None:
     np.testing.assert_allclose(np.linalg.norm(poses.quat_xyzw, axis=1), 1.0, atol=1e-12)
 
 
+# Field -> VQFParams key, written out from the package's documentation (VQFParams).
+PARAM_NAMES = {
+    "tau_acc_s": "tauAcc", "motion_bias_est": "motionBiasEstEnabled",
+    "rest_bias_est": "restBiasEstEnabled", "bias_sigma_init_deg_s": "biasSigmaInit",
+    "bias_forgetting_time_s": "biasForgettingTime", "bias_clip_deg_s": "biasClip",
+    "bias_sigma_motion_deg_s": "biasSigmaMotion",
+    "bias_vertical_forgetting_factor": "biasVerticalForgettingFactor",
+    "bias_sigma_rest_deg_s": "biasSigmaRest", "rest_min_t_s": "restMinT",
+    "rest_filter_tau_s": "restFilterTau", "rest_th_gyr_deg_s": "restThGyr",
+    "rest_th_acc": "restThAcc",
+}
+
+
+def test_defaults_are_the_package_defaults_and_fields_map_to_their_params() -> None:
+    package = vqf_package.VQF(0.01).params  # the C++ VQFParams defaults
+    params = VqfSettings().vqf_params()
+    assert set(params) == set(PARAM_NAMES.values())
+    for key, value in params.items():
+        assert value == package[key], key
+    for i, (field, key) in enumerate(PARAM_NAMES.items()):
+        value = (not package[key]) if isinstance(package[key], bool) else 0.7 + i
+        s = VqfSettings(**{field: value})
+        assert vqf_package.VQF(0.01, **s.vqf_params()).params[key] == value, field
+
+
 @pytest.mark.parametrize("stage", STAGES, ids=lambda s: s.__name__)
 def test_settings_reach_the_package(stage) -> None:
     imu = uniform_imu(3000, 200.0)
