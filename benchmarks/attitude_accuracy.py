@@ -1,6 +1,6 @@
 """How accurate are the IMU attitude stages on simulated robots, and what do irregular stamps do?
 
-Measures the tilt error of each attitude stage — Madgwick (``deflect_cli.imu.madgwick``, β = 0.033
+Measures the tilt error of each attitude stage — Madgwick (``deflect_cli.attitude.madgwick.madgwick``, β = 0.033
 and a smaller β), causal VQF and offline VQF (``deflect_cli.attitude.vqf``) — against the true
 link orientation of the simulator: FK of the true θeff = θref + k·g(θref) at the IMU frame, at
 each IMU sample's instant. The tilt error is the angle between the world z axis seen in IMU
@@ -64,8 +64,8 @@ import numpy as np
 import vqf as vqf_package
 
 from deflect_cli import quat
+from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
 from deflect_cli.attitude.vqf import VqfSettings, vqf, vqf_offline
-from deflect_cli.imu import MadgwickSettings, madgwick
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.series import ImuSeries, PoseSeries, StreamCounts
 from deflect_cli.simulate import (

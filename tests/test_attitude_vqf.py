@@ -15,8 +15,8 @@ import pytest
 import vqf as vqf_package
 from scipy.spatial.transform import Rotation, Slerp
 
+from deflect_cli.attitude.madgwick import madgwick
 from deflect_cli.attitude.vqf import VqfSettings, vqf, vqf_offline
-from deflect_cli.imu import madgwick
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.series import ImuSeries
 from deflect_cli.simulate import SimImu, SimulateSettings, Simulation, simulate
