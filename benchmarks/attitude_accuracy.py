@@ -1,6 +1,6 @@
 """How accurate are the IMU attitude stages on simulated robots, and what do irregular stamps do?
 
-Measures the tilt error of each attitude stage — Madgwick (``deflect_cli.attitude.madgwick.madgwick``, β = 0.033
+Measures the tilt error of each attitude stage — Madgwick (``attitude.madgwick``, β = 0.033
 and a smaller β), causal VQF and offline VQF (``deflect_cli.attitude.vqf``) — against the true
 link orientation of the simulator: FK of the true θeff = θref + k·g(θref) at the IMU frame, at
 each IMU sample's instant. The tilt error is the angle between the world z axis seen in IMU

@@ -1,6 +1,6 @@
 """VQF attitude stages: gyro + accelerometer samples to orientations with the ``vqf`` package.
 
-Role: an alternative to the Madgwick stage (:func:`deflect_cli.attitude.madgwick.madgwick`) with the same
+Role: an alternative to the Madgwick stage (:mod:`.madgwick`) with the same
 contract. VQF (D. Laidig and T. Seel, "VQF: Highly accurate IMU orientation estimation with bias
 estimation and magnetic disturbance rejection", Information Fusion 91, 2023; the ``vqf``
 package, MIT) low-passes the accelerometer in an almost-inertial frame, estimates the gyro bias
