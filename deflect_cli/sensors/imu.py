@@ -3,7 +3,8 @@ orientation.
 
 Config: ``[[imu]]`` tables. The attitude stage (``orientation``) turns raw gyro + accelerometer
 into the IMU's orientation in a gravity-aligned world with arbitrary yaw (``"madgwick"``, the
-paper's), or takes the message's own orientation (``"message"``). Each stage's output is rotated
+paper's; ``"vqf"`` and ``"vqf_offline"``, :mod:`deflect_cli.attitude.vqf`), or takes the
+message's own orientation (``"message"``). Each stage's output is rotated
 about the world z axis to agree with the model at the first complete reference
 (``align_yaw``): a 6-axis IMU has no absolute heading, so what remains later is drift.
 
@@ -16,7 +17,7 @@ drift").
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +26,7 @@ from numpy.typing import ArrayLike
 
 from deflect_cli import quat
 from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
+from deflect_cli.attitude.vqf import vqf, vqf_offline
 from deflect_cli.configkeys import boolean, key, matrix, number, numbers, optional, string
 from deflect_cli.distributions import bingham_log_normalizer
 from deflect_cli.errors import ConfigError, TopicError
@@ -40,9 +42,15 @@ from deflect_cli.sensors.base import (
     drops,
 )
 from deflect_cli.sensors.kernels import bingham_kernel
-from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, TimeSource
+from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, StreamCounts, TimeSource
 
-ORIENTATION_STAGES = ("madgwick", "message")
+#: attitude stages on raw gyro + accelerometer, by ``imu.NAME.orientation``
+STAGES: dict[str, Callable[[ImuSeries, Any], tuple[PoseSeries, StreamCounts]]] = {
+    "madgwick": lambda s, item: madgwick(s, MadgwickSettings(gain=item.madgwick_gain)),
+    "vqf": lambda s, item: vqf(s),
+    "vqf_offline": lambda s, item: vqf_offline(s),
+}
+ORIENTATION_STAGES = (*STAGES, "message")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -133,10 +141,14 @@ class ImuKind(SensorKind):
         if len(s) == 0:
             raise TopicError(f"imu.{item.name}.topic {item.topic}: no usable samples "
                              f"({drops(ctx.counts(f'imu:{item.name}'))})")
-        pose, counts = madgwick(s, MadgwickSettings(gain=item.madgwick_gain))
+        try:
+            pose, counts = STAGES[item.orientation](s, item)
+        except ValueError as err:  # stamps the stage cannot use
+            raise TopicError(f"imu.{item.name}.topic {item.topic}: {item.orientation}: "
+                             f"{err}") from err
         events = {k: v for k, v in counts.dropped.items() if k.startswith("reinit")}
         if events:
-            ctx.stream(item.name)["madgwick_reinitialised"] = events
+            ctx.stream(item.name)["attitude_reinitialised"] = events
         return pose
 
     def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:
