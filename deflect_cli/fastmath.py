@@ -10,8 +10,14 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+#: LLVM fast-math flags for the compiled kernels: reassociation (vectorised sums), contraction
+#: (FMA), reciprocal and approximate functions, no signed zeros — but not ``nnan``/``ninf``
+#: (which ``fastmath=FLAGS`` also sets): with those LLVM may assume no NaN or inf exists and
+#: delete the kernels' ``x != x`` tests, so a missing joint would poison every joint.
+FLAGS = {"reassoc", "contract", "arcp", "afn", "nsz"}
 
-@numba.njit(inline="always", fastmath=True)
+
+@numba.njit(inline="always", fastmath=FLAGS)
 def sincos_half(th):  # type: ignore[no-untyped-def]
     """sin(θ/2), cos(θ/2) for θ wrapped to [-π, π) first (so the half angle is in [-π/2, π/2))."""
     k = np.floor((th + np.pi) * (0.5 / np.pi))
@@ -26,14 +32,14 @@ def sincos_half(th):  # type: ignore[no-untyped-def]
     return s, c
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FLAGS)
 def sincos(th):  # type: ignore[no-untyped-def]
     """sin θ, cos θ by the double-angle formulas on :func:`sincos_half`."""
     s, c = sincos_half(th)
     return 2.0 * s * c, c * c - s * s
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FLAGS)
 def wrap(v):  # type: ignore[no-untyped-def]
     """v wrapped to [-π, π) (the scalar twin of :func:`deflect_cli.angles.wrap`)."""
     return v - 2.0 * np.pi * np.floor((v + np.pi) * (0.5 / np.pi))

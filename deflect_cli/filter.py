@@ -23,7 +23,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from deflect_cli.fastmath import sincos
+from deflect_cli.fastmath import FLAGS, sincos
 from deflect_cli.fastmath import wrap as fm_wrap
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.resampling import SCHEMES
@@ -97,7 +97,7 @@ class VonMisesNoise:
         _add_noise_kernel(x, u, self.table)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _add_noise_kernel(x, u, table):  # type: ignore[no-untyped-def]
     m, N = x.shape
     K = table.shape[0] - 1
@@ -109,7 +109,7 @@ def _add_noise_kernel(x, u, table):  # type: ignore[no-untyped-def]
             x[j, n] = fm_wrap(x[j, n] + table[i] + f * (table[i + 1] - table[i]))
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
     m, N = x.shape
     for j in range(m):
@@ -118,7 +118,7 @@ def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
             out[j, n] = fm_wrap(x[j, n] + r)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _sum_active(terms_ll, use, logw_prev, total):  # type: ignore[no-untyped-def]
     K, N = terms_ll.shape
     for n in range(N):
@@ -230,7 +230,7 @@ def _weighted_quantiles(d, w, p_lo, p_hi, bins):  # type: ignore[no-untyped-def]
     return res[0], res[1]
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _circular_means(theta, w, mean):  # type: ignore[no-untyped-def]
     m, N = theta.shape
     for j in range(m):

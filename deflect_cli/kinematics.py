@@ -26,7 +26,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from deflect_cli.errors import ModelError
-from deflect_cli.fastmath import sincos_half
+from deflect_cli.fastmath import FLAGS, sincos_half
 
 FloatArray = NDArray[np.float64]
 
@@ -330,7 +330,7 @@ class BatchedFK:
                    self.need_position, self.need_orientation, work[0], work[1], pos, quat)
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FLAGS)
 def _translate(px, py, pz, pw, ox, oy, oz, tx, ty, tz):  # type: ignore[no-untyped-def]
     # parent origin o + parent rotation p applied to the offset t (t + 2w(u×t) + 2u×(u×t))
     ux = 2.0 * (py * tz - pz * ty)
@@ -340,7 +340,7 @@ def _translate(px, py, pz, pw, ox, oy, oz, tx, ty, tz):  # type: ignore[no-untyp
             oz + tz + pw * uz + (px * uy - py * ux))
 
 
-@numba.njit(inline="always", fastmath=True)
+@numba.njit(inline="always", fastmath=FLAGS)
 def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-untyped-def]
     # a ⊙ (axis·sin(θ/2), cos(θ/2)); axis-aligned joints (the common URDF case) need half the
     # multiplications of the general product
@@ -355,7 +355,7 @@ def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-unty
             aw * cz + a0 * cy - a1 * cx + a2 * cw, aw * cw - a0 * cx - a1 * cy - a2 * cz)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _fk_kernel(xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
                need_pos, need_quat, Q, T, pos, quat):
     # Pose of joint k in the root: oMi[k] = oMi[parent] * placement[k] * exp(axis_k * theta),
@@ -369,7 +369,7 @@ def _fk_kernel(xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fide
                   need_pos, need_quat, Q, T, pos, quat)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
               need_pos, need_quat, Q, T, pos, quat):
     J = parent.shape[0]

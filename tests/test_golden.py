@@ -1,9 +1,13 @@
 """Refactors keep results: the same recording, config and seed give the same estimate.csv.
 
-The hash below was taken before the sensor-kind registry replaced the hard-wired reference,
-IMU and marker code (the architecture change), and must stay equal through any change that
-claims not to alter results. A change that alters results on purpose (new defaults, a new
-sampler, regenerated sample logs) updates it in the same commit and says why.
+The hash must stay equal through any change that claims not to alter results. A change that
+alters results on purpose (new defaults, a new sampler, regenerated sample logs) updates it in
+the same commit and says why, here:
+
+* 377582a5…: before the architecture change (sensor kinds as a registry); unchanged by it.
+* 214e3812…: the compiled kernels keep NaN/inf semantics (fast-math without ``nnan``/``ninf``),
+  so a joint missing from a message no longer poisons the others; LLVM's freedom to assume
+  finite values had changed the last bits of some operations.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "377582a560b951cad0b5d0a5c969c16678704b3a8de6f91fff16e6e0324e443e"
+PINNED_SHA256 = "214e3812b5d4ce7bf79d02855461a9a1e303398734469d85ba716f1b682d753f"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

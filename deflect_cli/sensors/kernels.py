@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import numba
 
-from deflect_cli.fastmath import sincos
+from deflect_cli.fastmath import FLAGS, sincos
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def vm_kernel(theta, u, kappa, log_norm, out):  # type: ignore[no-untyped-def]
     m, N = theta.shape
     for n in range(N):
@@ -29,7 +29,7 @@ def vm_kernel(theta, u, kappa, log_norm, out):  # type: ignore[no-untyped-def]
             out[n] += k * sincos(uj - theta[j, n])[1] + c
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def gauss3_kernel(pos, f, p_obs, Linv, log_norm, out):  # type: ignore[no-untyped-def]
     N = pos.shape[2]
     for n in range(N):
@@ -42,7 +42,7 @@ def gauss3_kernel(pos, f, p_obs, Linv, log_norm, out):  # type: ignore[no-untype
         out[n] = -0.5 * (z0 * z0 + z1 * z1 + z2 * z2) - log_norm
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def bingham_kernel(quat, f, q, A, log_norm, out):  # type: ignore[no-untyped-def]
     N = quat.shape[2]
     qx, qy, qz, qw = q[0], q[1], q[2], q[3]
