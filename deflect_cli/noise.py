@@ -4,10 +4,11 @@ Role: the particle filter's predict step ``x ← wrap(x + v)``, v ~ VM(κ, 0) el
 initial particles, drawn the same way on zeros). This module only samples; the density and the
 general-purpose sampler are in :mod:`deflect_cli.distributions`.
 
-Why hand-written: ``numpy.random.Generator.vonmises`` (a rejection sampler) costs ~75 ns a draw,
-more than the whole rest of a filter step at N = 2048; this sampler costs about half of one
-float32 uniform from numpy plus a table look-up (``benchmarks/bench_noise.py`` prints the
-figures).
+Why hand-written: ``numpy.random.Generator.vonmises`` (a rejection sampler) costs ~75 ns a draw
+(filter.py's figure; 180 ns on the shared 2-core VM of ``benchmarks/bench_noise.py``), more
+than the whole rest of a filter step at N = 2048. This sampler costs 8-10 ns a draw on that VM,
+random numbers included, against 12-14 ns for the uniform-probability table it replaces
+(quietest of several runs, medians of 25 repeats, (m, N) = (4, 2048) and (7, 16384)).
 
 Sampler: the inverse CDF of the magnitude |X| with a random sign (VM(κ, 0) is symmetric), from
 one 32-bit random word per draw:
