@@ -53,6 +53,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from deflect_cli.fastmath import FLAGS
 from deflect_cli.fastmath import wrap as fm_wrap
 
 FloatArray = NDArray[np.float64]
@@ -202,11 +203,11 @@ class VonMisesNoise:
         return x
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=FLAGS)
 def _add_noise_kernel(x, words, body, tail):  # type: ignore[no-untyped-def]
     """x[j, n] ← wrap(x[j, n] ± G(q)) with sign and q from words[j, n] (module docstring).
     Scalar code either way (numba does not vectorise the table gathers here), so the rare
-    tail branch costs only its own work. No NaN tests: fastmath would remove them."""
+    tail branch costs only its own work. No NaN tests (none needed: the words are integers)."""
     m, N = x.shape
     J = tail.shape[0] - 1
     for j in range(m):

@@ -19,16 +19,18 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class JointStateSeries:
-    """``sensor_msgs/JointState`` positions.
+    """``sensor_msgs/JointState`` positions (and efforts, where written or decoded).
 
     stamp_ns : (T,) int64
     names : joint names, the columns of ``position``
     position : (T, J) float64, NaN where a message lacked that joint
+    effort : (T, J) float64 or None (N·m for revolute joints)
     """
 
     stamp_ns: IntArray
     names: tuple[str, ...]
     position: FloatArray
+    effort: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])

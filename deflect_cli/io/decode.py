@@ -77,9 +77,11 @@ class Decoder(ABC):
 class JointStateDecoder(Decoder):
     """Joint positions packed flat: a layout id per message (one layout per distinct name list)
     and the values in one ``array('d')``, so memory grows like the final (T, J) table, not
-    with a Python object per message."""
+    with a Python object per message. ``field`` names the array read (``position``; a
+    subclass may read ``effort`` or ``velocity``)."""
 
     msgtypes = (JOINT_STATE,)
+    field: ClassVar[str] = "position"
 
     def __init__(self, req: StreamRequest) -> None:
         super().__init__(req)
@@ -96,7 +98,7 @@ class JointStateDecoder(Decoder):
                 f"topic {self.req.topic}: a sensor_msgs/JointState message with an empty name "
                 "list; the reference needs named joints"
             )
-        pos = m.position
+        pos = getattr(m, self.field)
         lay = self._layout_of.get(names)
         if lay is None:
             for n in names:

@@ -104,6 +104,8 @@ def _message_factory(stream: OutStream, msgtype: str, ts: Any, ros1: bool) -> Ca
         pos = np.asarray(s.position, dtype=np.float64)
         present = ~np.isnan(pos)
 
+        eff = None if s.effort is None else np.asarray(s.effort, dtype=np.float64)
+
         def joint_state(i: int) -> Any:
             m = present[i]
             return JS(
@@ -111,7 +113,7 @@ def _message_factory(stream: OutStream, msgtype: str, ts: Any, ros1: bool) -> Ca
                 name=[str(n) for n in names[m]],
                 position=np.ascontiguousarray(pos[i, m]),
                 velocity=empty,
-                effort=empty,
+                effort=empty if eff is None else np.ascontiguousarray(eff[i, m]),
             )
 
         return joint_state
