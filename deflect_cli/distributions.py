@@ -1,4 +1,12 @@
-"""Directional and Gaussian densities for the particle filter: von Mises, Bingham on S³, normal.
+"""Directional and Gaussian densities: von Mises, Bingham on S³, normal — in closed form.
+
+Who uses what: the likelihood terms take the Bingham normaliser (:func:`bingham_log_normalizer`)
+from here; everything else is the **tests' oracle** — the reference the compiled kernels are
+checked against (:func:`vonmises_logpdf`, :func:`gaussian_logpdf`, :func:`bingham_logpdf` for
+the likelihood kernels in :mod:`deflect_cli.sensors.kernels`, :func:`circular_interval` for the
+filter's summary), or what the tests draw observations from (:func:`bingham_sample`).
+:func:`bingham_moments` relates λ to the spread of the residuals (``E[y_i²]``). These functions
+are themselves checked against quadrature, series and Monte Carlo in test_distributions.py.
 
 Numerical core: no I/O, no plotting. Conventions:
 
@@ -35,18 +43,13 @@ from deflect_cli.angles import wrap
 FloatArray = NDArray[np.float64]
 
 __all__ = [
-    "Bingham",
-    "VonMises",
     "bingham_log_normalizer",
     "bingham_logpdf",
     "bingham_moments",
     "bingham_sample",
     "circular_interval",
-    "circular_mean",
     "gaussian_logpdf",
     "vonmises_logpdf",
-    "vonmises_product_logpdf",
-    "vonmises_sample",
 ]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
@@ -151,68 +154,6 @@ def vonmises_logpdf(x: ArrayLike, kappa: ArrayLike, loc: ArrayLike = 0.0) -> Flo
     return _vonmises_logpdf(np.asarray(x, dtype=float), k, m)
 
 
-def vonmises_sample(
-    kappa: ArrayLike,
-    size: int | tuple[int, ...] | None,
-    rng: np.random.Generator,
-    loc: ArrayLike = 0.0,
-) -> FloatArray:
-    """Draw von Mises angles, wrapped to [-π, π).
-
-    Parameters
-    ----------
-    kappa : (...) array_like
-        Concentration >= 0.
-    size : int or tuple of int or None
-        Output shape; must be broadcast-compatible with ``kappa`` and ``loc`` (None: their
-        broadcast shape).
-    rng : numpy.random.Generator
-        The only source of randomness.
-    loc : (...) array_like
-        Mean direction (rad).
-
-    Returns
-    -------
-    size ndarray
-        Samples in [-π, π).
-    """
-    k = _check_kappa(kappa)
-    m = _finite("loc", loc)
-    g = _check_rng(rng)
-    shape = np.broadcast_shapes(k.shape, m.shape) if size is None else _check_size(size)
-    return wrap(g.vonmises(m, k, size=shape))
-
-
-def vonmises_product_logpdf(x: ArrayLike, kappa: ArrayLike, loc: ArrayLike) -> FloatArray:
-    """Log density of m independent von Mises angles (sum of the logs over the last axis).
-
-    Parameters
-    ----------
-    x : (..., m) array_like
-        Angle vectors (rad).
-    kappa : scalar or (m,) array_like
-        Concentrations >= 0 (broadcast against ``x``; ``(..., m)`` also works).
-    loc : scalar or (m,) array_like
-        Mean directions (rad) (broadcast against ``x``).
-
-    Returns
-    -------
-    (...) ndarray
-    """
-    xa = np.asarray(x, dtype=float)
-    if xa.ndim == 0:
-        raise ValueError(f"'x' must have shape (..., m), got {xa.shape}")
-    k = _check_kappa(kappa)
-    m = _finite("loc", loc)
-    try:
-        shape = np.broadcast_shapes(xa.shape, k.shape, m.shape)
-    except ValueError:
-        raise ValueError(
-            f"'kappa' {k.shape} and 'loc' {m.shape} must broadcast against 'x' {xa.shape}"
-        ) from None
-    return np.sum(np.broadcast_to(_vonmises_logpdf(xa, k, m), shape), axis=-1)
-
-
 def _weights_along(
     x: FloatArray, weights: ArrayLike | None, axis: int
 ) -> tuple[FloatArray, FloatArray]:
@@ -247,27 +188,6 @@ def _weights_along(
 
 def _circular_mean_last(x: FloatArray, w: FloatArray) -> FloatArray:
     return wrap(np.arctan2(np.sum(w * np.sin(x), axis=-1), np.sum(w * np.cos(x), axis=-1)))
-
-
-def circular_mean(x: ArrayLike, weights: ArrayLike | None = None, axis: int = -1) -> FloatArray:
-    """Weighted circular mean ``atan2(Σ w sin x, Σ w cos x)``, wrapped to [-π, π).
-
-    Parameters
-    ----------
-    x : (..., n, ...) array_like
-        Angles (rad).
-    weights : (n,) or x.shape array_like, optional
-        Non-negative weights with a positive sum (need not be normalised); default equal.
-    axis : int
-        The axis to average over.
-
-    Returns
-    -------
-    x.shape without ``axis`` ndarray
-        The mean direction (0 when the resultant vanishes).
-    """
-    xm, wm = _weights_along(np.asarray(x, dtype=float), weights, axis)
-    return _circular_mean_last(xm, wm)
 
 
 def _weighted_quantile_last(d: FloatArray, w: FloatArray, p: float) -> FloatArray:
@@ -323,7 +243,7 @@ def circular_interval(
     level : float
         Coverage in (0, 1).
     axis : int
-        The sample axis (note: 0 here, unlike :func:`circular_mean`).
+        The sample axis (default 0: particles ``(N, m)`` give ``(m,)``).
 
     Returns
     -------
@@ -337,52 +257,6 @@ def circular_interval(
     q_lo = _weighted_quantile_last(d, wm, 0.5 * (1.0 - level))
     q_hi = _weighted_quantile_last(d, wm, 0.5 * (1.0 + level))
     return mean, mean + np.minimum(q_lo, 0.0), mean + np.maximum(q_hi, 0.0)
-
-
-class VonMises:
-    """A frozen von Mises distribution; ``kappa`` and ``loc`` may be arrays that broadcast.
-
-    Parameters
-    ----------
-    kappa : (...) array_like
-        Concentration >= 0.
-    loc : (...) array_like
-        Mean direction (rad).
-    """
-
-    __slots__ = ("_kappa", "_loc")
-    _kappa: FloatArray
-    _loc: FloatArray
-
-    def __init__(self, kappa: ArrayLike, loc: ArrayLike = 0.0) -> None:
-        k = _check_kappa(kappa).copy()
-        m = _finite("loc", loc).copy()
-        k.setflags(write=False)
-        m.setflags(write=False)
-        object.__setattr__(self, "_kappa", k)
-        object.__setattr__(self, "_loc", m)
-
-    def __setattr__(self, name: str, value: object) -> None:
-        raise AttributeError(f"{type(self).__name__} is frozen")
-
-    def __repr__(self) -> str:
-        return f"VonMises(kappa={self._kappa!r}, loc={self._loc!r})"
-
-    @property
-    def kappa(self) -> FloatArray:
-        return self._kappa
-
-    @property
-    def loc(self) -> FloatArray:
-        return self._loc
-
-    def logpdf(self, x: ArrayLike) -> FloatArray:
-        """``x : (...)`` -> ``(...)`` log density."""
-        return _vonmises_logpdf(np.asarray(x, dtype=float), self._kappa, self._loc)
-
-    def sample(self, size: int | tuple[int, ...] | None, rng: np.random.Generator) -> FloatArray:
-        """Samples of shape ``size`` in [-π, π)."""
-        return vonmises_sample(self._kappa, size, rng, self._loc)
 
 
 # --------------------------------------------------------------------------------------------
@@ -652,67 +526,3 @@ def bingham_sample(
     g = _check_rng(rng)
     n = int(np.prod(shape, dtype=np.int64))
     return _bingham_sample(Ma, la, n, g).reshape(shape + (4,))
-
-
-class Bingham:
-    """A frozen Bingham distribution on S³; the log normaliser is computed once, at construction.
-
-    Parameters
-    ----------
-    M : (4, 4) array_like
-        Orthogonal to 1e-8; columns are the axes.
-    lam : (4,) array_like
-        Finite exponents; density ``∝ exp(qᵀ M diag(lam) Mᵀ q)``.
-    """
-
-    __slots__ = ("_M", "_lam", "_log_c")
-    _M: FloatArray
-    _lam: FloatArray
-    _log_c: float
-
-    def __init__(self, M: ArrayLike, lam: ArrayLike) -> None:
-        Ma = _check_M(M).copy()
-        la = _check_lam(lam, batched=False).copy()
-        Ma.setflags(write=False)
-        la.setflags(write=False)
-        object.__setattr__(self, "_M", Ma)
-        object.__setattr__(self, "_lam", la)
-        object.__setattr__(self, "_log_c", float(_bingham_log_normalizer(la)))
-
-    def __setattr__(self, name: str, value: object) -> None:
-        raise AttributeError(f"{type(self).__name__} is frozen")
-
-    def __repr__(self) -> str:
-        return f"Bingham(M={self._M!r}, lam={self._lam!r})"
-
-    @property
-    def M(self) -> FloatArray:
-        """``(4, 4)`` axes (columns)."""
-        return self._M
-
-    @property
-    def lam(self) -> FloatArray:
-        """``(4,)`` exponents as given."""
-        return self._lam
-
-    @property
-    def lam_shifted(self) -> FloatArray:
-        """``lam - max(lam)``: all <= 0, the largest 0 (same distribution)."""
-        return self._lam - np.max(self._lam)
-
-    @property
-    def log_normalizer(self) -> float:
-        """``log C(lam)``."""
-        return self._log_c
-
-    def moments(self) -> FloatArray:
-        """``(4,)`` second moments ``E[y_i²]`` in the ``M`` frame (sum 1)."""
-        return _bingham_moments(self._lam)
-
-    def logpdf(self, q: ArrayLike) -> FloatArray:
-        """``q : (..., 4)`` -> ``(...)`` log density (``q`` normalised first)."""
-        return _bingham_logpdf(_check_quat(q), self._M, self._lam, self._log_c)
-
-    def sample(self, size: int | tuple[int, ...], rng: np.random.Generator) -> FloatArray:
-        """``(*size, 4)`` unit quaternion samples."""
-        return bingham_sample(self._M, self._lam, size, rng)

@@ -378,8 +378,8 @@ class ParticleFilter:
         self._ref0[fresh] = reference[fresh]
 
     def predict(self) -> None:
-        """x ← wrap(x + v), v ~ VM(κv, 0)^m (paper, Sec. V-A); θeff of every particle (the
-        offset state adds θref); FK of every frame a term needs."""
+        """x ← wrap(x + v), v ~ VM(κv, 0)^m (paper, Sec. IV-A, "Our Settings"); θeff of every
+        particle (the offset state adds θref); FK of every frame a term needs."""
         self._noise.add_to(self._x, self.rng)
         if self.settings.state == "offset":
             _shift_wrap(self._x, self._ref0, self._theta)

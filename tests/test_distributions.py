@@ -18,18 +18,13 @@ from scipy.special import gammaln, i0e, i1e, iv, logsumexp
 
 from deflect_cli.angles import wrap
 from deflect_cli.distributions import (
-    Bingham,
-    VonMises,
     bingham_log_normalizer,
     bingham_logpdf,
     bingham_moments,
     bingham_sample,
     circular_interval,
-    circular_mean,
     gaussian_logpdf,
     vonmises_logpdf,
-    vonmises_product_logpdf,
-    vonmises_sample,
 )
 
 LOG_2PI2 = np.log(2.0 * np.pi**2)
@@ -101,62 +96,11 @@ def test_vonmises_batched_equals_looped() -> None:
         [[vonmises_logpdf(x[i, j], kappa[j], loc[j]) for j in range(3)] for i in range(6)]
     )
     np.testing.assert_allclose(batched, looped, rtol=1e-14)
-    np.testing.assert_allclose(vonmises_product_logpdf(x, kappa, loc), looped.sum(axis=1))
-    # scalar kappa / loc broadcast over the m axis
-    np.testing.assert_allclose(
-        vonmises_product_logpdf(x, 5.0, 0.0), vonmises_logpdf(x, 5.0).sum(axis=1)
-    )
-    d = VonMises(kappa, loc)
-    np.testing.assert_allclose(d.logpdf(x), batched)
-
-
-@pytest.mark.parametrize("kappa", [0.5, 2.0, 50.0])
-def test_vonmises_sampler_resultant_length(kappa: float) -> None:
-    # Reference: E[cos(x - loc)] = I1(kappa)/I0(kappa) (mean resultant length); Monte Carlo with
-    # fixed seed, 2e5 draws, tolerance 5 standard errors, SE from Var cos = (1 + I2/I0)/2 - A².
-    n = 200_000
-    loc = 3.0
-    x = vonmises_sample(kappa, n, np.random.default_rng(11), loc=loc)
-    assert x.shape == (n,)
-    assert np.all(x >= -np.pi) and np.all(x < np.pi)
-    A = iv(1, kappa) / iv(0, kappa)
-    var = 0.5 * (1 + iv(2, kappa) / iv(0, kappa)) - A**2
-    rbar = np.hypot(np.mean(np.cos(x)), np.mean(np.sin(x)))
-    assert abs(rbar - A) < 5 * np.sqrt(var / n)
-    assert abs(wrap(circular_mean(x) - loc)) < 5 * np.sqrt(1 - A**2) / (A * np.sqrt(n)) + 1e-12
-
-
-def test_vonmises_sampler_reproducible() -> None:
-    # Reference: determinism of numpy's Generator; exact equality.
-    a = vonmises_sample(np.array([0.0, 1.0, 1e6]), (5, 3), np.random.default_rng(7), loc=-3.1)
-    b = VonMises(np.array([0.0, 1.0, 1e6]), -3.1).sample((5, 3), np.random.default_rng(7))
-    np.testing.assert_array_equal(a, b)
-    assert np.all(a >= -np.pi) and np.all(a < np.pi)
 
 
 # ---------------------------------------------------------------------------------------------
-# circular mean and interval
+# circular interval
 # ---------------------------------------------------------------------------------------------
-
-
-def test_circular_mean_against_scipy_and_repeats() -> None:
-    # Reference: scipy.stats.circmean (unweighted) and, for integer weights, circmean of the
-    # repeated sample; tolerance 1e-12 on the circle.
-    rng = np.random.default_rng(5)
-    x = rng.vonmises(2.5, 2.0, 300)
-    ref = stats.circmean(x, high=np.pi, low=-np.pi)
-    assert abs(wrap(circular_mean(x) - ref)) < 1e-12
-    w = rng.integers(0, 6, 300)
-    ref_w = stats.circmean(np.repeat(x, w), high=np.pi, low=-np.pi)
-    assert abs(wrap(circular_mean(x, w) - ref_w)) < 1e-12
-    # batched over a leading axis, axis=-1 by default
-    X = rng.uniform(-np.pi, np.pi, (4, 50))
-    got = circular_mean(X)
-    for i in range(4):
-        assert abs(wrap(got[i] - stats.circmean(X[i], high=np.pi, low=-np.pi))) < 1e-12
-    # around the cut: the mean of ±(π - 0.1) is π, returned as -π (wrapped to [-π, π))
-    m = circular_mean(np.array([np.pi - 0.1, -np.pi + 0.1]))
-    assert -np.pi <= m < np.pi and abs(wrap(m - np.pi)) < 1e-12
 
 
 @pytest.mark.parametrize("level", [0.5, 0.9, 0.95])
@@ -502,11 +446,6 @@ def test_bingham_logpdf_antipodal_and_normalised() -> None:
     y, w = sphere_quadrature(96)
     total = np.sum(w * np.exp(bingham_logpdf(y, M, lam)))
     assert abs(total - 1) < 1e-9
-    d = Bingham(M, lam)
-    np.testing.assert_allclose(d.logpdf(q), bingham_logpdf(q, M, lam), rtol=1e-14)
-    np.testing.assert_allclose(d.lam_shifted, lam - 2.0)
-    assert d.log_normalizer == bingham_log_normalizer(lam)
-    np.testing.assert_allclose(d.moments(), bingham_moments(lam))
     # the explicit form xᵀ M diag(lam) Mᵀ x - log C for unit q
     ref = np.einsum("ni,ij,nj->n", q, M @ np.diag(lam) @ M.T, q) - bingham_log_normalizer(lam)
     np.testing.assert_allclose(bingham_logpdf(q, M, lam), ref, rtol=1e-12, atol=1e-12)
@@ -545,7 +484,7 @@ def test_bingham_sampler_reproducible_and_ties() -> None:
     M = random_orthogonal(np.random.default_rng(16))
     lam = np.array([-5.0, -5.0, -5.0, -5.0])
     a = bingham_sample(M, lam, (10, 3), np.random.default_rng(17))
-    b = Bingham(M, lam).sample((10, 3), np.random.default_rng(17))
+    b = bingham_sample(M, lam, (10, 3), np.random.default_rng(17))
     assert a.shape == (10, 3, 4)
     np.testing.assert_array_equal(a, b)
     q = bingham_sample(M, lam, 50_000, np.random.default_rng(18))
@@ -562,22 +501,18 @@ def test_validation_errors_name_the_parameter() -> None:
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="'kappa'"):
         vonmises_logpdf(0.0, -1.0)
-    with pytest.raises(ValueError, match="'kappa'"):
-        vonmises_sample(-0.1, 3, rng)
-    with pytest.raises(ValueError, match="'kappa'"):
-        VonMises(np.array(-2.0))
     with pytest.raises(ValueError, match="'rng'"):
-        vonmises_sample(1.0, 3, 42)  # type: ignore[arg-type]
+        bingham_sample(np.eye(4), np.zeros(4), 3, 42)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="'M'"):
         bingham_logpdf(np.array([0, 0, 0, 1.0]), np.ones((4, 4)), np.zeros(4))
     with pytest.raises(ValueError, match="'M'"):
-        Bingham(np.eye(3), np.zeros(4))
+        bingham_logpdf(np.array([0, 0, 0, 1.0]), np.eye(3), np.zeros(4))
     with pytest.raises(ValueError, match="'M'"):
-        Bingham(np.eye(4) + 1e-6, np.zeros(4))
+        bingham_logpdf(np.array([0, 0, 0, 1.0]), np.eye(4) + 1e-6, np.zeros(4))
     with pytest.raises(ValueError, match="'lam'"):
-        Bingham(np.eye(4), np.zeros(3))
+        bingham_logpdf(np.array([0, 0, 0, 1.0]), np.eye(4), np.zeros(3))
     with pytest.raises(ValueError, match="'lam'"):
-        Bingham(np.eye(4), np.array([0, 0, np.nan, 0]))
+        bingham_logpdf(np.array([0, 0, 0, 1.0]), np.eye(4), np.array([0, 0, np.nan, 0]))
     with pytest.raises(ValueError, match="'lam'"):
         bingham_log_normalizer(np.zeros(5))
     with pytest.raises(ValueError, match="'q'"):
@@ -585,7 +520,7 @@ def test_validation_errors_name_the_parameter() -> None:
     with pytest.raises(ValueError, match="'size'"):
         bingham_sample(np.eye(4), np.zeros(4), -1, rng)
     with pytest.raises(ValueError, match="'weights'"):
-        circular_mean(np.zeros(5), np.ones(4))
+        circular_interval(np.zeros(5), np.ones(4))
     with pytest.raises(ValueError, match="'weights'"):
         circular_interval(np.zeros(5), -np.ones(5))
     with pytest.raises(ValueError, match="'level'"):

@@ -148,7 +148,7 @@ def _ee_error_over_time(config, inputs) -> np.ndarray:
 
 
 def test_axis_symmetric_bingham_absorbs_yaw_drift(drift_recording):
-    # the paper's Fig. 'driftcancel': a unimodal Bingham trusts the drifting 6-axis yaw
+    # the paper's drift figure (Sec. IV-E): a unimodal Bingham trusts the drifting 6-axis yaw
     cfg = load_config(CONFIGS / "arm4_drift.toml")
     inputs = pipeline.prepare(cfg, drift_recording, truth=True)
     symmetric = _ee_error_over_time(cfg, inputs)
