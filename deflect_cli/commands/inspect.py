@@ -19,9 +19,9 @@ from deflect_cli.errors import UsageError
 def inspect(log: Path, config_skeleton: bool, urdf: str | None, quiet: bool,
             debug: bool) -> None:
     """Topics, types, counts, rates, time span, gaps; which could serve as encoder, IMU, marker."""
-    from deflect_cli.io.inspect import config_skeleton as skeleton
-    from deflect_cli.io.inspect import format_topics
     from deflect_cli.io.topics import list_topics
+    from deflect_cli.pipeline.inspect import config_skeleton as skeleton
+    from deflect_cli.pipeline.inspect import format_topics
 
     info, topics = list_topics(log)
     if not config_skeleton:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import tomllib
 from pathlib import Path
 
-from deflect_cli.io.inspect import config_skeleton, format_topics
 from deflect_cli.io.topics import list_topics
 from deflect_cli.io.writer import write_recording
+from deflect_cli.pipeline.inspect import config_skeleton, format_topics
 
 from .io_fixtures import synthetic_streams
 

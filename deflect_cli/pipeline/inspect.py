@@ -1,6 +1,7 @@
-"""Human-facing summaries of a recording: a topic table and a starting TOML config.
+"""``deflect inspect`` as library functions: a topic table and a starting TOML config.
 
-Both take what :func:`deflect_cli.io.topics.list_topics` returns; neither reads files.
+Both take what :func:`deflect_cli.io.topics.list_topics` returns; neither reads files. The
+config's defaults are the sensor kinds' own.
 """
 
 from __future__ import annotations
@@ -8,8 +9,11 @@ from __future__ import annotations
 import re
 from collections.abc import Sequence
 
-from .sources import RecordingInfo
-from .topics import TopicInfo
+from deflect_cli.configkeys import default_of
+from deflect_cli.io.sources import RecordingInfo
+from deflect_cli.io.topics import TopicInfo
+from deflect_cli.sensors.imu import ImuSettings
+from deflect_cli.sensors.marker import MarkerSettings
 
 __all__ = ["format_topics", "config_skeleton"]
 
@@ -50,6 +54,10 @@ def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
 def _q(s: str) -> str:
     """A TOML basic string."""
     return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _floats(values: Sequence[float]) -> str:
+    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
 
 
 def _qlist(items: Sequence[str]) -> str:
@@ -128,7 +136,7 @@ def config_skeleton(
             f"topic = {_q(t.topic)}",
             f"frame = {_q(frame)}",
             f"orientation = {_q(mode)}",
-            "bingham = [-800.0, -800.0, 0.0, 0.0]",
+            f"bingham = {_floats(default_of(ImuSettings, 'bingham'))}",
         ]
     report: list[str] = []
     for t in markers:
@@ -142,7 +150,7 @@ def config_skeleton(
             f"name = {_q(unique(_name_of(t.topic)))}",
             f"topic = {_q(t.topic)}",
             f"frame = {_q(mframe or 'TODO: URDF frame of this marker')}",
-            "covariance = [0.01, 0.01, 0.01]",
+            f"covariance = {_floats(default_of(MarkerSettings, 'covariance'))}",
             f"role = {_q('truth' if truth else 'observe')}",
         ]
     if not report and frames:
