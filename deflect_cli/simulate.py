@@ -2,30 +2,63 @@
 
 Role: the numerical core of ``deflect simulate``. Given a :class:`~deflect_cli.kinematics.
 RobotModel`, it builds a smooth quasi-static reference trajectory θref(t) through postures with
-holds, bends it with the paper's model ``θeff = θref + k·g(θref)`` (sec. V-B-1, k = 0.033,
-g the generalised gravity torque from Pinocchio) and synthesises the sensors the particle filter
-fuses: joint encoders (which see θref), raw IMUs and pose markers (which see the bent posture
-θeff), plus the ground truth. It returns :class:`~deflect_cli.io.writer.OutStream` objects and
-does not write anything; the pipeline hands them to :func:`~deflect_cli.io.writer.
-write_recording`.
+holds, bends it with the paper's model (sec. V-B-1) and synthesises the sensors the particle
+filter fuses: joint encoders (which see θref), raw IMUs and pose markers (which see the bent
+posture θeff), plus the ground truth and the true values of every hidden parameter
+(:attr:`Simulation.truth_parameters`). It returns :class:`~deflect_cli.series.OutStream`
+objects and does not write anything; the pipeline hands them to
+:func:`~deflect_cli.io.writer.write_recording`.
+
+The model
+---------
+Bending (paper sec. V-B-1), g the generalised gravity torque of the URDF (Pinocchio's RNEA at
+rest, N·m) and c_j = k the compliance of every state joint (rad/(N·m))::
+
+    θeff = θref + c ⊙ g(θref)
+
+k is ``gain`` when given; otherwise it is chosen so that the largest bend over the trajectory,
+max_{t,j} |k·g_j(θref(t))|, equals ``max_bend_deg`` (5° by default): the paper's k = 0.033 suits
+its small sample arm (5.45° at arm4's shoulder) but bends a UR5's shoulder by over 100°.
+Sign: the paper's formula taken literally with Pinocchio's g (the torque that *holds* the arm),
+so a positive k puts θeff on the side of θref opposite to where gravity pulls; a physically
+drooping arm is k < 0. The chosen k is positive, as in the paper.
+
+IMU (raw gyro ω̃ and accelerometer ã, in the IMU's own axes), for an IMU configured on URDF
+frame F but mounted rotated by R_m (its orientation is q_F ⊙ q_m)::
+
+    ω̃(t) = R_mᵀ ω_F(t) + b_ω + x(t) + n_ω        n_ω ~ N(0, (N_ω √f)²)
+    ã(t) = R_mᵀ f_F(t) + b_a + n_a                n_a ~ N(0, (N_a √f)²)
+    x_k = φ_k x_{k-1} + σ_x √(1 − φ_k²) w_k,      φ_k = exp(−Δt_k / T_c)
+
+with ω_F the body rate of F, f_F its specific force, f the IMU rate, N_ω, N_a the noise
+densities, b_ω, b_a the turn-on biases (constant per run) and x a first-order Gauss–Markov
+bias wander (steady-state σ_x, correlation time T_c) that reproduces the datasheet's bias
+instability. Defaults: a Bosch BMI088 (figures and conversions at ``SimulateSettings``).
+Header stamps are on the IMU's clock: ``stamp = t − Δ`` for a sample taken at reference time t,
+so that ``t = stamp + Δ`` and Δ (``imu_time_offset_s``) is the value to configure as the IMU's
+time offset to undo it.
 
 Conventions
 -----------
 * Time: integer nanoseconds in the streams; inside the simulation ``t`` is seconds since
-  ``settings.start_ns``, computed from each sample's integer header stamp so that the value
-  written and the value simulated are the same instant.
+  ``settings.start_ns`` on the reference (encoder) clock, computed from each sample's integer
+  stamp so that the value written and the value simulated are the same instant.
 * Angles in radians, state order = ``robot.joints``. Trajectories are kept *unwrapped*
   (continuous through ±π); joint-state and truth positions are wrapped to [-π, π) on output.
 * Quaternions xyzw; marker poses in the robot's base frame (``robot.base_frame`` or the root).
-* The model's root is fixed in the world, z up; gravity ``g_world = (0, 0, -9.81)``.
+* The model's root is fixed in the world, z up; gravity ``g_world = (0, 0, -9.81)``. Datasheet
+  µg and mg are of standard gravity, 9.80665 m/s².
 * IMU gyro = body angular velocity of the IMU frame in its own axes (Pinocchio ``LOCAL``);
   accelerometer = specific force ``R_world_imuᵀ (a_world − g_world)`` (reads +9.81 up at rest).
 * Derivatives of θeff are analytic: min-jerk θref has closed-form rates; the gravity Jacobian
   ∂g/∂θ comes from ``pin.computeGeneralizedGravityDerivatives``; only its time derivative along
   the motion (the curvature term of θ̈eff) uses a central difference of that Jacobian with a step
   of 1e-4 rad along θ̇ (error ~1e-8 relative, far below the sensor noise).
-* Randomness: each stream draws from its own generator seeded by ``(seed, crc32(purpose +
-  topic))``, so adding a marker or an IMU does not change the noise of the other streams.
+* Randomness: each stream draws from its own generators seeded by ``(seed, crc32(purpose +
+  topic))``, so adding a marker or an IMU does not change the noise of the other streams; an
+  IMU's clock (stamps, record times), its noise and its mounting draw from separate
+  generators, and every draw is made whatever its standard deviation, so changing one noise
+  level or the mounting leaves the other draws as they were.
 """
 
 from __future__ import annotations
@@ -36,6 +69,7 @@ import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -48,6 +82,7 @@ from deflect_cli.quat import canonical, mul
 from deflect_cli.series import ImuSeries, JointStateSeries, OutStream, PoseSeries
 
 __all__ = [
+    "BEND_WARN_DEG",
     "GRAVITY",
     "GROUND_TRUTH_JOINTS_TOPIC",
     "SimImu",
@@ -57,6 +92,7 @@ __all__ = [
     "Trajectory",
     "default_waypoints",
     "effective_motion",
+    "gravity_envelope",
     "reference_trajectory",
     "simulate",
     "waypoints_from_csv",
@@ -68,8 +104,16 @@ IntArray = NDArray[np.int64]
 GRAVITY = 9.81
 G_WORLD = np.array([0.0, 0.0, -GRAVITY])
 GROUND_TRUTH_JOINTS_TOPIC = "/ground_truth/joint_states"
+BEND_WARN_DEG = 15.0  # a larger simulated bend is no longer a "small deflection": warn
 _NS = 1_000_000_000
 _CURVATURE_STEP_RAD = 1e-4  # step along θ̇ for the d(∂g/∂θ)/dt central difference
+_ENVELOPE_STEP_S = 0.01  # grid of the gravity envelope (plus every segment start)
+_G0 = 9.80665  # standard gravity: the g of datasheet µg and mg
+_DEG = math.pi / 180.0
+# The Allan deviation of a first-order Gauss–Markov process of std σ and correlation time T,
+#   σ_A²(τ) = (2σ²T/τ)·[1 − (T/2τ)(3 − 4e^(−τ/T) + e^(−2τ/T))],
+# peaks at τ ≈ 1.893·T with σ_A = 0.6174·σ (numerical maximum of the formula).
+_GM_ALLAN_PEAK = 0.6174
 
 
 @dataclass(frozen=True)
@@ -92,28 +136,79 @@ class SimMarker:
 
 @dataclass(frozen=True)
 class SimulateSettings:
-    """Knobs of the simulation (units in the names; defaults follow the paper's setup).
+    """Knobs of the simulation (units in the names).
+
+    ``gain`` (k, rad/(N·m)) given explicitly wins; None chooses it so that the largest bend
+    over the trajectory is ``max_bend_deg`` (see the module docstring).
 
     ``move_min_s`` and ``move_rate_rad_s`` shape the moves between waypoints: each move lasts
     ``max(move_min_s, 1.875·max|Δθ| / move_rate_rad_s)`` so that the min-jerk peak joint rate
     (1.875·Δθ/T) never exceeds ``move_rate_rad_s``: quasi-static, as in the paper.
+
+    IMU error model: the defaults are a Bosch Sensortec BMI088, "BMI088: Data Sheet",
+    BST-BMI088-DS000-19, rev. 1.9 (bst-bmi088-ds001.pdf), in its units, so that another part's
+    datasheet figures can be typed in as they are printed:
+
+    * ``gyro_noise_density_dps_rthz`` = 0.014 °/s/√Hz, Table 5 "output noise" (rate noise
+      density, typ.) → 0.014·π/180 = 2.443e-4 rad/s/√Hz (angle random walk 0.014·60 =
+      0.84 °/√h). Per sample at f Hz the white noise has σ = 2.443e-4·√f rad/s (100 Hz:
+      2.44e-3, 200 Hz: 3.46e-3): the discrete equivalent of continuous white noise of that
+      intensity, as in IEEE Std 952 and Kalibr. (Reading the density as one-sided and
+      band-limited to f/2 would give √(f/2), 29 % less; we take the larger.)
+    * ``gyro_bias_instability_dph`` = 2 °/h: not in the data sheet; Bosch's product flyer gives
+      "bias stability < 2 °/h" (typ.) → 2/3600·π/180 = 9.70e-6 rad/s. Modelled as a
+      first-order Gauss–Markov wander x(t) whose Allan-deviation peak (0.6174·σ_x) equals it:
+      σ_x = 9.70e-6/0.6174 = 1.57e-5 rad/s. Gauss–Markov rather than a random walk because bias
+      instability is a bounded wander (the flat floor of the Allan deviation); a random walk
+      has no floor and grows as √t without limit (that is rate random walk, a different term
+      that datasheets do not give). Over times ≪ T_c it grows like a random walk of
+      σ_x·√(2/T_c) rad/s/√s.
+    * ``gyro_bias_correlation_s`` = 500 s (T_c): the data sheet gives no averaging time. With
+      0.014 °/s/√Hz of white noise the Allan deviation only falls below 2 °/h beyond τ = (0.014·
+      3600/2)² ≈ 640 s, so a floor of about that height sits near τ ≈ 1000 s; 500 s puts the
+      Gauss–Markov peak (1.89·T_c) there. An assumption, not a datasheet figure.
+    * ``gyro_bias_initial_dps`` = 0.1 °/s (std per axis of the turn-on bias): Table 5 gives a
+      zero-rate offset of ±1 °/s typ. (offset cancellation off), which the usual start-up
+      calibration (averaging the gyro at rest) removes; what remains is the offset's
+      temperature drift, ±0.015 °/s/K (Table 5), over the ~7 K a link warms by in operation:
+      0.015·7 ≈ 0.1 °/s = 1.75e-3 rad/s, a 6-axis yaw drift of up to 6 °/min (its vertical
+      part).
+    * ``accel_noise_density_ug_rthz`` = 175 µg/√Hz: Bosch's product page (typ.); Table 4 gives
+      160 µg/√Hz (x, y) and 190 µg/√Hz (z) at ±3 g in normal mode → 175e-6·9.80665 =
+      1.716e-3 m/s²/√Hz; per sample σ = 1.716e-3·√f m/s² (100 Hz: 0.0172, 200 Hz: 0.0243).
+    * ``accel_bias_initial_mg`` = 1.5 mg (std per axis, constant per run): Table 4 gives a
+      zero-g offset of 20 mg typ., which a six-position calibration removes; the offset's
+      temperature drift, < 0.2 mg/K (Table 4), over the same ~7 K leaves 1.4 mg ≈ 1.5 mg =
+      0.0147 m/s² (a tilt error of 0.09°).
+
+    ``imu_mount_error_deg``: every IMU is mounted rotated from its configured frame by this
+    angle about a random axis (drawn per IMU). ``imu_time_offset_s``: the IMUs' header stamps
+    are on a clock behind the reference clock by this much (t_reference = stamp + offset; may
+    be negative). ``gyro_bias_initial`` (rad/s) is the former name of the turn-on bias, kept so
+    that configs written for it still work; when given it replaces ``gyro_bias_initial_dps``.
     """
 
     duration_s: float = 40.0
-    gain: float = 0.033  # k in θeff = θref + k·g(θref), paper sec. V-B-1
+    gain: float | None = None  # k in θeff = θref + k·g(θref); None: from max_bend_deg
+    max_bend_deg: float = 5.0  # largest |θeff − θref| over the trajectory when gain is None
     joint_rate_hz: float = 50.0
     imu_rate_hz: float = 200.0
     marker_rate_hz: float = 30.0
     encoder_noise_rad: float = 0.0005
-    gyro_noise: float = 0.002  # rad/s, white, per axis
-    gyro_bias_walk: float = 0.0005  # rad/s/√s random walk (its vertical part drifts 6-axis yaw)
-    gyro_bias_initial: float = 0.01  # rad/s, initial bias std dev per axis
-    accel_noise: float = 0.02  # m/s²
+    gyro_noise_density_dps_rthz: float = 0.014  # BMI088, see above
+    gyro_bias_instability_dph: float = 2.0
+    gyro_bias_correlation_s: float = 500.0
+    gyro_bias_initial_dps: float = 0.1
+    accel_noise_density_ug_rthz: float = 175.0
+    accel_bias_initial_mg: float = 1.5
+    imu_mount_error_deg: float = 0.0
+    imu_time_offset_s: float = 0.0
+    gyro_bias_initial: float | None = None  # deprecated (rad/s): use gyro_bias_initial_dps
     marker_position_noise: float = 0.002  # m
     marker_rotation_noise: float = 0.005  # rad
     marker_dropout_rate_hz: float = 0.1  # Poisson rate of dropout bursts
     marker_dropout_s: float = 0.5  # length of each burst
-    latency_s: float = 0.004  # record time = header stamp + latency + |jitter|
+    latency_s: float = 0.004  # record time = true sample time + latency + |jitter|
     latency_jitter_s: float = 0.001
     hold_s: float = 3.0  # hold at each waypoint
     waypoints: tuple[tuple[float, ...], ...] | None = None  # θref postures (rad); None = default
@@ -130,12 +225,29 @@ class Simulation:
     truth_theta : θeff (wrapped) at the joint-state stamps
     reference : θref (noiseless, wrapped) at the same stamps
     trajectory : the reference trajectory (unwrapped), to evaluate θref at any time
+    gain : the k used (given, or chosen from ``max_bend_deg``)
+    largest_bend_deg : per state joint, max over the trajectory of |θeff − θref| (degrees); a
+        value above :data:`BEND_WARN_DEG` deserves a warning
+    truth_parameters : the true values of the hidden parameters, JSON-serialisable::
+
+            {"model": ..., "gain": k, "gain_from": "gain" | "max_bend_deg",
+             "compliance": {joint: c_j}, "largest_bend_deg": {joint: deg},
+             "imus": {name: {"topic", "frame", "mount_quat_xyzw": [x, y, z, w],
+                             "mount_error_deg", "time_offset_s",
+                             "gyro_bias_initial_rad_s": [3], "accel_bias_m_s2": [3]}}}
+
+        ``mount_quat_xyzw`` is q_m (the IMU's orientation is q_frame ⊙ q_m);
+        ``time_offset_s`` the value that puts the IMU's stamps on the reference clock
+        (t = stamp + offset); the biases are in the IMU's axes, the gyro's at its first sample.
     """
 
     streams: list[OutStream]
     truth_theta: JointStateSeries
     reference: JointStateSeries
     trajectory: Trajectory | None = field(default=None, repr=False)
+    gain: float = 0.0
+    largest_bend_deg: dict[str, float] = field(default_factory=dict)
+    truth_parameters: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
 # ----------------------------------------------------------------------------- trajectory
@@ -411,7 +523,8 @@ def effective_motion(
     The formula is the paper's, taken literally with Pinocchio's g (the torque that *holds* the
     arm against gravity, e.g. negative for arm4's link2 tilted to +85°): θeff then lies on the
     side of θref opposite to where gravity pulls. A physically drooping arm would be
-    ``gain < 0``; the magnitude (≈ 5° at horizontal for arm4) is what the paper's study needs.
+    ``gain < 0``; the magnitude (a few degrees, see ``max_bend_deg``) is what the paper's study
+    needs, and the sign does not change what the filter has to estimate.
 
     Parameters
     ----------
@@ -442,6 +555,41 @@ def effective_motion(
         dte[i] = u + gain * (G @ u)
         ddte[i] = ddtheta[i] + gain * (G @ ddtheta[i] + Gdot @ u)
     return te, dte, ddte
+
+
+def gravity_envelope(robot: RobotModel, trajectory: Trajectory, duration_s: float) -> FloatArray:
+    """Largest |g_j(θref(t))| per state joint over ``t ∈ [0, duration_s]`` (N·m).
+
+    Evaluated on a 10 ms grid plus every segment start (the holds, where the postures with the
+    largest torques sit): between grid points θref moves by at most ``move_rate_rad_s``·5 ms,
+    and at a smooth maximum that changes the torque only to second order.
+
+    Returns
+    -------
+    (m,) ndarray, N·m
+    """
+    grid = np.arange(0.0, duration_s, _ENVELOPE_STEP_S)
+    starts = trajectory.start_s[trajectory.start_s <= duration_s]
+    t = np.unique(np.concatenate([grid, starts, [duration_s]]))
+    theta, _, _ = trajectory.evaluate(t)
+    return np.asarray(np.max(np.abs([robot.gravity(th) for th in theta]), axis=0), dtype=float)
+
+
+def _gain(settings: SimulateSettings, g_max: FloatArray) -> float:
+    """k: ``settings.gain`` if given, else max_bend_deg / (largest |g| over the trajectory)."""
+    if settings.gain is not None:
+        if not math.isfinite(settings.gain):
+            raise ConfigError(f"simulate.gain must be a finite number, got {settings.gain}")
+        return float(settings.gain)
+    if not (math.isfinite(settings.max_bend_deg) and settings.max_bend_deg >= 0):
+        raise ConfigError(
+            f"simulate.max_bend_deg must be a finite number >= 0, got {settings.max_bend_deg}"
+        )
+    peak = float(np.max(g_max)) if g_max.size else 0.0
+    if peak <= 0.0:  # no joint carries a gravity torque: nothing bends, whatever k
+        return 0.0
+    # θeff − θref = k·g is linear in k: the largest bend is k·peak.
+    return math.radians(settings.max_bend_deg) / peak
 
 
 def _imu_readings(
@@ -523,6 +671,92 @@ def _rotvec_quat(r: FloatArray) -> FloatArray:
     return np.concatenate([k * r, np.cos(half)], axis=-1)
 
 
+@dataclass(frozen=True)
+class _ImuSigmas:
+    """The IMU error model of the settings in SI units, per sample at the IMU rate."""
+
+    gyro_white: float  # rad/s
+    gyro_turn_on: float  # rad/s, std per axis
+    gyro_wander: float  # rad/s, steady-state std σ_x of the Gauss–Markov wander
+    gyro_wander_tau_s: float
+    accel_white: float  # m/s²
+    accel_bias: float  # m/s², std per axis
+
+    @classmethod
+    def from_settings(cls, s: SimulateSettings) -> _ImuSigmas:
+        figures = {
+            "gyro_noise_density_dps_rthz": s.gyro_noise_density_dps_rthz,
+            "gyro_bias_instability_dph": s.gyro_bias_instability_dph,
+            "gyro_bias_initial_dps": s.gyro_bias_initial_dps,
+            "accel_noise_density_ug_rthz": s.accel_noise_density_ug_rthz,
+            "accel_bias_initial_mg": s.accel_bias_initial_mg,
+            "imu_mount_error_deg": s.imu_mount_error_deg,
+        }
+        if s.gyro_bias_initial is not None:
+            figures["gyro_bias_initial"] = s.gyro_bias_initial
+        for key, value in figures.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"simulate.{key} must be a finite number >= 0, got {value}")
+        if not s.gyro_bias_correlation_s > 0:
+            raise ConfigError(
+                f"simulate.gyro_bias_correlation_s must be > 0, got {s.gyro_bias_correlation_s}"
+            )
+        if not math.isfinite(s.imu_time_offset_s):
+            raise ConfigError(
+                f"simulate.imu_time_offset_s must be finite, got {s.imu_time_offset_s}"
+            )
+        root_rate = math.sqrt(s.imu_rate_hz) if s.imu_rate_hz > 0 else 0.0
+        turn_on = (s.gyro_bias_initial if s.gyro_bias_initial is not None
+                   else s.gyro_bias_initial_dps * _DEG)
+        return cls(
+            # white noise of density N sampled at f: σ = N·√f (see SimulateSettings)
+            gyro_white=s.gyro_noise_density_dps_rthz * _DEG * root_rate,
+            gyro_turn_on=turn_on,
+            # bias instability B = the Allan-deviation peak of the wander, 0.6174·σ_x
+            gyro_wander=s.gyro_bias_instability_dph * _DEG / 3600.0 / _GM_ALLAN_PEAK,
+            gyro_wander_tau_s=s.gyro_bias_correlation_s,
+            accel_white=s.accel_noise_density_ug_rthz * 1e-6 * _G0 * root_rate,
+            accel_bias=s.accel_bias_initial_mg * 1e-3 * _G0,
+        )
+
+
+def _gauss_markov(x0: FloatArray, w: FloatArray, dt: FloatArray, sigma: float,
+                  tau_s: float) -> FloatArray:
+    """First-order Gauss–Markov samples ``x_k = φ_k x_{k-1} + σ √(1 − φ_k²) w_k``.
+
+    ``φ_k = exp(−dt_k / τ)`` is the exact discretisation over each (possibly uneven) step, so
+    the process stays stationary with std σ when ``x0 ~ N(0, σ²)``; ``dt[0]`` is ignored
+    (``x[0] = x0``).
+
+    Parameters
+    ----------
+    x0 : (3,) initial state
+    w : (n, 3) standard normal innovations (row 0 unused)
+    dt : (n,) seconds since the previous sample
+    sigma : steady-state std; tau_s : correlation time (s), > 0
+    """
+    n = w.shape[0]
+    x = np.empty_like(w)
+    if n == 0:
+        return x
+    phi = np.exp(-dt / tau_s)
+    scale = sigma * np.sqrt(-np.expm1(-2.0 * dt / tau_s))  # √(1 − φ²) without cancellation
+    prev = np.asarray(x0, dtype=float)
+    x[0] = prev
+    for k in range(1, n):
+        prev = phi[k] * prev + scale[k] * w[k]
+        x[k] = prev
+    return x
+
+
+def _mount(rng: np.random.Generator, angle_deg: float) -> tuple[FloatArray, FloatArray]:
+    """A rotation by ``angle_deg`` about a uniformly random axis: (q_m (4,) xyzw, R_m (3, 3))."""
+    axis = rng.normal(0.0, 1.0, size=3)  # isotropic: its direction is uniform on the sphere
+    axis /= np.linalg.norm(axis)
+    rv = axis * math.radians(angle_deg)
+    return _rotvec_quat(rv[None, :])[0], np.asarray(pin.exp3(rv), dtype=float)
+
+
 def _dropout_mask(
     t: FloatArray, settings: SimulateSettings, rng: np.random.Generator
 ) -> NDArray[np.bool_]:
@@ -550,7 +784,8 @@ def simulate(
     ----------
     robot : the model; its ``joints`` are the state joints (the JointState names)
     reference_topic : topic of the encoder ``sensor_msgs/JointState`` (θref + noise)
-    imus : raw IMUs to synthesise (gyro + bias + noise, specific force + noise; no orientation)
+    imus : raw IMUs to synthesise (gyro and specific force with the error model of the
+        module docstring, mounting error and clock offset; no orientation)
     markers : pose markers (PoseStamped in the base frame, noise and dropout bursts)
     settings : rates, noise levels, trajectory shape
     seed : seed of every random draw (deterministic)
@@ -560,7 +795,9 @@ def simulate(
     Simulation
         ``streams`` in this order: the reference joints, the IMUs, the markers, the ground-truth
         joints (``/ground_truth/joint_states``, θeff), the ground-truth marker poses
-        (``/ground_truth/<marker name>``, no noise, no dropouts).
+        (``/ground_truth/<marker name>``, no noise, no dropouts); ``gain``,
+        ``largest_bend_deg`` and ``truth_parameters`` (the true k, compliances, bends and each
+        IMU's mounting, clock offset and turn-on biases).
     """
     if settings.duration_s <= 0:
         raise ConfigError("simulate.duration_s must be > 0")
@@ -577,8 +814,11 @@ def simulate(
             )
 
     traj = reference_trajectory(robot, settings)
-    k = settings.gain
+    sigmas = _ImuSigmas.from_settings(settings)
+    g_max = gravity_envelope(robot, traj, settings.duration_s)
+    k = _gain(settings, g_max)
     names = robot.joints
+    bends = {j: math.degrees(abs(k) * float(g)) for j, g in zip(names, g_max, strict=True)}
     base_id = robot.base_frame or str(robot.model.frames[1].name)
 
     # Encoders see θref (paper: the joint reference angles); truth is θeff at the same stamps.
@@ -597,28 +837,50 @@ def simulate(
         )
     ]
 
+    offset_ns = round(settings.imu_time_offset_s * _NS)
+    imu_truth: dict[str, dict[str, Any]] = {}
     for imu in imus:
-        rng = _rng(seed, "imu", imu.topic)
+        rng = _rng(seed, "imu", imu.topic)  # the IMU's clock: sample instants, record times
+        rng_noise = _rng(seed, "imu_noise", imu.topic)
+        q_m, R_m = _mount(_rng(seed, "mount", imu.topic), settings.imu_mount_error_deg)
         st = _stamps(settings.start_ns, settings.duration_s, settings.imu_rate_hz, rng)
-        te, dte, ddte = effective_motion(robot, k, *traj.evaluate(_seconds(st, settings.start_ns)))
+        t_s = _seconds(st, settings.start_ns)
+        te, dte, ddte = effective_motion(robot, k, *traj.evaluate(t_s))
         gyro, acc, _ = _imu_readings(robot, imu.frame, te, dte, ddte)
+        if settings.imu_mount_error_deg != 0.0:
+            # The IMU's axes are the frame's rotated by R_m: v_imu = R_mᵀ v_frame (row form v·R_m).
+            gyro, acc = gyro @ R_m, acc @ R_m
         n = st.shape[0]
-        # Bias: initial offset plus a random walk (b_{k+1} = b_k + σ_w √dt N(0, 1)); the
-        # vertical part is what makes a 6-axis orientation filter drift in yaw.
-        dt = np.diff(_seconds(st, settings.start_ns), prepend=0.0)
-        steps = rng.normal(0.0, 1.0, size=(n, 3)) * (settings.gyro_bias_walk * np.sqrt(dt))[:, None]
-        steps[0] = 0.0
-        bias = rng.normal(0.0, settings.gyro_bias_initial, size=3) + np.cumsum(steps, axis=0)
-        gyro = gyro + bias + rng.normal(0.0, settings.gyro_noise, size=(n, 3))
-        acc = acc + rng.normal(0.0, settings.accel_noise, size=(n, 3))
+        # Gyro bias: turn-on offset plus a Gauss–Markov wander started in its steady state
+        # (the sensor has been running); its vertical part makes a 6-axis filter drift in yaw.
+        turn_on = rng_noise.normal(0.0, sigmas.gyro_turn_on, size=3)
+        x0 = rng_noise.normal(0.0, sigmas.gyro_wander, size=3)
+        w = rng_noise.normal(0.0, 1.0, size=(n, 3))
+        wander = _gauss_markov(x0, w, np.diff(t_s, prepend=t_s[:1]), sigmas.gyro_wander,
+                               sigmas.gyro_wander_tau_s)
+        bias = turn_on + wander
+        gyro = gyro + bias + rng_noise.normal(0.0, sigmas.gyro_white, size=(n, 3))
+        accel_bias = rng_noise.normal(0.0, sigmas.accel_bias, size=3)
+        acc = acc + accel_bias + rng_noise.normal(0.0, sigmas.accel_white, size=(n, 3))
+        # The IMU stamps on its own clock, Δ behind the reference clock: stamp = t − Δ. The
+        # logger receives the message at reference time t + latency.
         streams.append(
             OutStream(
                 imu.topic,
-                ImuSeries(st, gyro, acc, None),
+                ImuSeries(st - np.int64(offset_ns), gyro, acc, None),
                 frame_id=imu.frame,
                 record_ns=_record_times(st, settings, rng),
             )
         )
+        imu_truth[imu.name] = {
+            "topic": imu.topic,
+            "frame": imu.frame,
+            "mount_quat_xyzw": [float(v) for v in q_m],
+            "mount_error_deg": float(settings.imu_mount_error_deg),
+            "time_offset_s": offset_ns / _NS,
+            "gyro_bias_initial_rad_s": [float(v) for v in turn_on + x0],  # = bias[0]
+            "accel_bias_m_s2": [float(v) for v in accel_bias],
+        }
 
     truth_markers: list[OutStream] = []
     for mk in markers:
@@ -662,4 +924,14 @@ def simulate(
         )
     )
     streams.extend(truth_markers)
-    return Simulation(streams=streams, truth_theta=truth, reference=reference, trajectory=traj)
+    truth_parameters: dict[str, Any] = {
+        "model": "theta_eff = theta_ref + compliance * g(theta_ref); g: the URDF's generalised "
+        "gravity torque (Pinocchio), N·m; compliance in rad/(N·m)",
+        "gain": k,
+        "gain_from": "gain" if settings.gain is not None else "max_bend_deg",
+        "compliance": {j: k for j in names},
+        "largest_bend_deg": bends,
+        "imus": imu_truth,
+    }
+    return Simulation(streams=streams, truth_theta=truth, reference=reference, trajectory=traj,
+                      gain=k, largest_bend_deg=bends, truth_parameters=truth_parameters)

@@ -39,20 +39,24 @@ MARKERS = (SimMarker("ee", "/marker/ee", "grasp_point"),)
 K = 0.033
 NS = 1_000_000_000
 
-# Noise-free: the streams must equal the physics exactly.
+# Noise-free: the streams must equal the physics exactly. The paper's gain, given explicitly
+# (an explicit gain wins over max_bend_deg).
 CLEAN = SimulateSettings(
     duration_s=12.0,
     hold_s=1.0,
+    gain=K,
     encoder_noise_rad=0.0,
-    gyro_noise=0.0,
-    gyro_bias_walk=0.0,
-    gyro_bias_initial=0.0,
-    accel_noise=0.0,
+    gyro_noise_density_dps_rthz=0.0,
+    gyro_bias_instability_dph=0.0,
+    gyro_bias_initial_dps=0.0,
+    accel_noise_density_ug_rthz=0.0,
+    accel_bias_initial_mg=0.0,
     marker_position_noise=0.0,
     marker_rotation_noise=0.0,
     marker_dropout_rate_hz=0.0,
 )
-# Default noise, more dropout bursts so that a short run surely has some.
+# Default noise and gain (from max_bend_deg), more dropout bursts so that a short run surely
+# has some.
 NOISY = SimulateSettings(duration_s=12.0, hold_s=1.0, marker_dropout_rate_hz=0.5)
 
 
@@ -93,8 +97,8 @@ class Independent:
         g = pin.computeGeneralizedGravity(self.model, self.data, self.q(theta))
         return np.array([g[self.model.joints[j].idx_v] for j in self.jid])
 
-    def theta_eff(self, theta_ref: np.ndarray) -> np.ndarray:
-        return theta_ref + K * self.gravity(theta_ref)
+    def theta_eff(self, theta_ref: np.ndarray, k: float = K) -> np.ndarray:
+        return theta_ref + k * self.gravity(theta_ref)
 
     def frame(self, theta: np.ndarray, name: str) -> pin.SE3:
         pin.framesForwardKinematics(self.model, self.data, self.q(theta))
@@ -229,17 +233,22 @@ def test_accelerometer_at_rest_and_in_motion(clean: Simulation, ind: Independent
 
 
 def test_imu_noise_and_bias(noisy: Simulation) -> None:
-    # Through the first hold the truth is constant, so the sample spread is the sensor noise.
+    # Through the first hold the truth is constant, so the sample spread is the sensor noise
+    # (the datasheet figures are checked precisely in test_simulate_realism.py).
     s = _stream(noisy, IMUS[0].topic).series
     assert isinstance(s, ImuSeries)
     t = _t(s.stamp_ns)
     hold = (t > 0.05) & (t < 0.95)
     g = s.gyro[hold]
-    # Over 0.9 s the bias barely walks (0.0005·√0.9): the sample spread is the white noise.
-    assert np.std(g, axis=0) == pytest.approx([NOISY.gyro_noise] * 3, rel=0.2)
-    assert np.abs(np.mean(g, axis=0)).max() < 5 * NOISY.gyro_bias_initial
+    # BMI088: 0.014 °/s/√Hz at 200 Hz; over 0.9 s the bias wander is ~1e-6 rad/s.
+    white = np.radians(0.014) * np.sqrt(NOISY.imu_rate_hz)
+    assert np.std(g, axis=0) == pytest.approx([white] * 3, rel=0.2)
+    turn_on = np.radians(NOISY.gyro_bias_initial_dps)
+    assert np.abs(np.mean(g, axis=0)).max() < 5 * turn_on
     a = s.accel[hold]
-    assert np.std(a, axis=0) == pytest.approx([NOISY.accel_noise] * 3, rel=0.2)
+    assert np.std(a, axis=0) == pytest.approx([175e-6 * 9.80665 * np.sqrt(200.0)] * 3, rel=0.2)
+    assert noisy.truth_parameters["imus"]["imu2"]["gyro_bias_initial_rad_s"] == pytest.approx(
+        list(np.mean(g, axis=0)), abs=4 * white / np.sqrt(hold.sum()))
 
 
 # ------------------------------------------------------------------------------ markers
@@ -259,7 +268,7 @@ def test_marker_noise_dropouts_and_truth(
     th = noisy.trajectory.evaluate(_t(g.stamp_ns))[0]
     worst = 0.0
     for i in range(0, len(g), 3):
-        p, q = robot.frame_pose(ind.theta_eff(th[i]), "grasp_point")
+        p, q = robot.frame_pose(ind.theta_eff(th[i], noisy.gain), "grasp_point")
         worst = max(worst, np.abs(g.position[i] - p).max(), np.abs(g.quat_xyzw[i] - q).max())
     assert worst < 1e-12, worst
     # Measurements are a subset of the truth stamps with bursts removed.
