@@ -730,8 +730,8 @@ def _gauss_markov(x0: FloatArray, w: FloatArray, dt: FloatArray, sigma: float,
 
     Parameters
     ----------
-    x0 : (3,) initial state
-    w : (n, 3) standard normal innovations (row 0 unused)
+    x0 : (d,) initial state (d independent processes, e.g. the three gyro axes)
+    w : (n, d) standard normal innovations (row 0 unused)
     dt : (n,) seconds since the previous sample
     sigma : steady-state std; tau_s : correlation time (s), > 0
     """
