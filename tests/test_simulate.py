@@ -335,9 +335,10 @@ def test_determinism_and_independent_streams(robot: RobotModel, noisy: Simulatio
     other = _arrays(simulate(robot, "/joint_states", IMUS, MARKERS, NOISY, seed=8))
     for key in ("/joint_states:pos", "/imu/link2:gyro", "/marker/ee:p"):
         assert a[key].shape != other[key].shape or not np.array_equal(a[key], other[key])
-    # One more marker leaves the IMU and encoder streams untouched.
+    # One more marker and one more IMU leave the other streams untouched.
     more = (*MARKERS, SimMarker("l3", "/marker/l3", "link3_imu"))
-    extra = _arrays(simulate(robot, "/joint_states", IMUS, more, NOISY, seed=7))
+    more_imus = (*IMUS, SimImu("x", "/imu/x", "link2_imu"))
+    extra = _arrays(simulate(robot, "/joint_states", more_imus, more, NOISY, seed=7))
     for key in a:
         np.testing.assert_array_equal(a[key], extra[key], err_msg=key)
 

@@ -152,6 +152,17 @@ def imu_runs(arm4: RobotModel) -> dict[str, ImuSeries]:
     return out
 
 
+def test_one_error_term_changes_only_its_own_part(arm4: RobotModel) -> None:
+    # every draw is made whatever its standard deviation: no gyro noise, same accelerometer
+    base = SimulateSettings(duration_s=2.0, hold_s=1.0)
+    a = _imu(simulate(arm4, "/js", IMUS[:1], [], base, seed=1), IMUS[0].topic)
+    b = _imu(simulate(arm4, "/js", IMUS[:1], [], replace(base, gyro_noise_density_dps_rthz=0.0),
+                      seed=1), IMUS[0].topic)
+    np.testing.assert_array_equal(a.stamp_ns, b.stamp_ns)
+    np.testing.assert_array_equal(a.accel, b.accel)
+    assert not np.array_equal(a.gyro, b.gyro)
+
+
 @pytest.mark.parametrize("rate", [100.0, 200.0])
 def test_white_noise_matches_the_datasheet(imu_runs: dict[str, ImuSeries], rate: float) -> None:
     noisy, clean = imu_runs[f"noisy{rate:.0f}"], imu_runs[f"clean{rate:.0f}"]
