@@ -106,16 +106,22 @@ PAPER_PRESET = {"kappa_initial": 0.1, "kappa_system": 5.0, "state": "absolute",
                 "particles": 2048, "resample_below": 1.0}
 
 
+#: simulate.* keys whose values are not numbers >= 0 (the rest are rates, noise levels, times)
+_SIMULATE_SPECIAL = {
+    "waypoints": optional(lambda k, v: tuple(numbers()(k, r) for r in v)
+                          if isinstance(v, list) else numbers()(k, v)),
+    "start_ns": number(0, integer=True),
+    "gain": optional(number()),  # negative: a drooping arm; absent: from max_bend_deg
+    "imu_time_offset_s": number(),  # either sign
+    "gyro_bias_correlation_s": number(0.0, lo_open=True),
+}
+
+
 def _simulate_schema() -> dict[str, Key]:
+    """simulate.* keys from :class:`~deflect_cli.simulate.SimulateSettings`'s fields."""
     out: dict[str, Key] = {}
     for f in fields(SimulateSettings):
-        if f.name == "waypoints":
-            out[f.name] = Key(optional(lambda k, v: tuple(numbers()(k, r) for r in v)
-                                       if isinstance(v, list) else numbers()(k, v)))
-        elif f.name == "start_ns":
-            out[f.name] = Key(number(0, integer=True), f.default)
-        else:
-            out[f.name] = Key(number(0.0), f.default)
+        out[f.name] = Key(_SIMULATE_SPECIAL.get(f.name, number(0.0)), f.default)
     out["waypoints_csv"] = Key(optional(string()), None, path=True)
     return out
 

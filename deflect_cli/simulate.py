@@ -1,8 +1,8 @@
-"""Synthetic recordings of a gravity-bent robot: the paper's simulation study (sec. V-B).
+"""Synthetic recordings of a gravity-bent robot: the paper's simulation study (Sec. IV-B).
 
 Role: the numerical core of ``deflect simulate``. Given a :class:`~deflect_cli.kinematics.
 RobotModel`, it builds a smooth quasi-static reference trajectory θref(t) through postures with
-holds, bends it with the paper's model (sec. V-B-1) and synthesises the sensors the particle
+holds, bends it with the paper's model (Sec. IV-B) and synthesises the sensors the particle
 filter fuses: joint encoders (which see θref), raw IMUs and pose markers (which see the bent
 posture θeff), plus the ground truth and the true values of every hidden parameter
 (:attr:`Simulation.truth_parameters`). It returns :class:`~deflect_cli.series.OutStream`
@@ -11,7 +11,7 @@ objects and does not write anything; the pipeline hands them to
 
 The model
 ---------
-Bending (paper sec. V-B-1), g the generalised gravity torque of the URDF (Pinocchio's RNEA at
+Bending (paper Sec. IV-B), g the generalised gravity torque of the URDF (Pinocchio's RNEA at
 rest, N·m) and c_j = k the compliance of every state joint (rad/(N·m))::
 
     θeff = θref + c ⊙ g(θref)
@@ -184,8 +184,7 @@ class SimulateSettings:
     ``imu_mount_error_deg``: every IMU is mounted rotated from its configured frame by this
     angle about a random axis (drawn per IMU). ``imu_time_offset_s``: the IMUs' header stamps
     are on a clock behind the reference clock by this much (t_reference = stamp + offset; may
-    be negative). ``gyro_bias_initial`` (rad/s) is the former name of the turn-on bias, kept so
-    that configs written for it still work; when given it replaces ``gyro_bias_initial_dps``.
+    be negative).
     """
 
     duration_s: float = 40.0
@@ -203,7 +202,6 @@ class SimulateSettings:
     accel_bias_initial_mg: float = 1.5
     imu_mount_error_deg: float = 0.0
     imu_time_offset_s: float = 0.0
-    gyro_bias_initial: float | None = None  # deprecated (rad/s): use gyro_bias_initial_dps
     marker_position_noise: float = 0.002  # m
     marker_rotation_noise: float = 0.005  # rad
     marker_dropout_rate_hz: float = 0.1  # Poisson rate of dropout bursts
@@ -373,7 +371,7 @@ def reference_trajectory(robot: RobotModel, settings: SimulateSettings) -> Traje
 
 
 def default_waypoints(robot: RobotModel) -> tuple[tuple[float, ...], ...]:
-    """Postures like the paper's Fig. (sim_posture): upright, tilting to horizontal, bent.
+    """Postures like the paper's simulated ones (Sec. IV-B): upright, tilting to horizontal, bent.
 
     Joints are classified at θ = 0: a joint whose axis is vertical in the world (|z| > 0.9) is a
     *yaw* joint, the others *pitch* joints (in chain order P1, P2, P3, …). With Y the first yaw
@@ -511,7 +509,7 @@ def effective_motion(
     dtheta: FloatArray,
     ddtheta: FloatArray,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """θeff = θref + k·g(θref) and its first two time derivatives (paper sec. V-B-1).
+    """θeff = θref + k·g(θref) and its first two time derivatives (paper Sec. IV-B).
 
     With G = ∂g/∂θ at θref (Pinocchio's analytic gravity derivatives)::
 
@@ -692,8 +690,6 @@ class _ImuSigmas:
             "accel_bias_initial_mg": s.accel_bias_initial_mg,
             "imu_mount_error_deg": s.imu_mount_error_deg,
         }
-        if s.gyro_bias_initial is not None:
-            figures["gyro_bias_initial"] = s.gyro_bias_initial
         for key, value in figures.items():
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f"simulate.{key} must be a finite number >= 0, got {value}")
@@ -706,8 +702,7 @@ class _ImuSigmas:
                 f"simulate.imu_time_offset_s must be finite, got {s.imu_time_offset_s}"
             )
         root_rate = math.sqrt(s.imu_rate_hz) if s.imu_rate_hz > 0 else 0.0
-        turn_on = (s.gyro_bias_initial if s.gyro_bias_initial is not None
-                   else s.gyro_bias_initial_dps * _DEG)
+        turn_on = s.gyro_bias_initial_dps * _DEG
         return cls(
             # white noise of density N sampled at f: σ = N·√f (see SimulateSettings)
             gyro_white=s.gyro_noise_density_dps_rthz * _DEG * root_rate,

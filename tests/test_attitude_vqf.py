@@ -100,7 +100,7 @@ def true_orientations(robot: RobotModel, sim: Simulation, settings: SimulateSett
     assert sim.trajectory is not None
     t = (imu.stamp_ns - settings.start_ns).astype(np.float64) / 1e9
     theta, _, _ = sim.trajectory.evaluate(t)
-    return np.array([robot.frame_pose(th + settings.gain * robot.gravity(th), frame)[1]
+    return np.array([robot.frame_pose(th + sim.gain * robot.gravity(th), frame)[1]
                      for th in theta])
 
 
@@ -110,7 +110,7 @@ def test_truth_helper_agrees_with_the_ground_truth_stream(arm4_sim) -> None:
     js = sim.truth_theta
     t = (js.stamp_ns - settings.start_ns).astype(np.float64) / 1e9
     theta, _, _ = sim.trajectory.evaluate(t)
-    theta_eff = np.array([th + settings.gain * robot.gravity(th) for th in theta])
+    theta_eff = np.array([th + sim.gain * robot.gravity(th) for th in theta])
     d = (theta_eff - js.position + np.pi) % (2 * np.pi) - np.pi
     assert np.max(np.abs(d)) < 1e-9
 

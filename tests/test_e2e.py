@@ -43,8 +43,9 @@ def recording(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def drift_recording(tmp_path_factory) -> Path:
-    """40 s with a strongly drifting gyro bias, as a ROS1 bag."""
-    return _simulated(tmp_path_factory.mktemp("drift"), "arm4_drift.toml", "drift.bag", 40, 5)
+    """40 s with a strongly drifting gyro bias, as a ROS1 bag (a seed whose bias projects on
+    the vertical enough to drift the heading by more than 15°; the test checks that)."""
+    return _simulated(tmp_path_factory.mktemp("drift"), "arm4_drift.toml", "drift.bag", 40, 6)
 
 
 def metrics(out: Path) -> dict[str, dict[str, float]]:
@@ -147,19 +148,37 @@ def _ee_error_over_time(config, inputs) -> np.ndarray:
     return np.linalg.norm(p[:, 0] - inputs.truth_position["grasp_point"], axis=1) * 1000
 
 
+def _imu_yaw_drift_deg(cfg, inputs) -> np.ndarray:
+    """Per tick, the larger of the two IMUs' heading errors (their stage's orientation against
+    the true link orientation, FK of the simulator's truth joints): the drift itself."""
+    from deflect_cli import quat
+
+    frames = [i.frame for i in cfg.imu]
+    ok = ~np.isnan(inputs.truth_joints).any(axis=1)
+    _, q_true = inputs.robot.batched_fk(frames)(np.where(ok[:, None], inputs.truth_joints, 0))
+    drift = np.zeros(len(ok))
+    for k, imu in enumerate(cfg.imu):
+        r = quat.mul(inputs.table.obs[imu.name], quat.conj(q_true[:, k]))
+        drift = np.fmax(drift, np.degrees(quat.angle(r)))
+    return np.where(ok, drift, np.nan)
+
+
 def test_axis_symmetric_bingham_absorbs_yaw_drift(drift_recording):
-    # the paper's drift figure (Sec. IV-E): a unimodal Bingham trusts the drifting 6-axis yaw
+    # the paper's drift figure (Sec. IV-E): a unimodal Bingham trusts the drifting 6-axis yaw,
+    # the axis-symmetric one does not care. The drift follows the gyro bias's projection on
+    # the vertical, which changes as the links pitch, so it is measured, not assumed
     cfg = load_config(CONFIGS / "arm4_drift.toml")
     inputs = pipeline.prepare(cfg, drift_recording, truth=True)
     symmetric = _ee_error_over_time(cfg, inputs)
     unimodal_cfg = cfg.with_overrides(list(cfg.variant[0].set.items()))
     unimodal = _ee_error_over_time(unimodal_cfg, inputs)
-    q = len(symmetric) // 4
-    first = slice(q // 4, q)  # after the initial convergence
-    last = slice(3 * q, None)
-    assert np.nanmean(unimodal[last]) > 3 * np.nanmean(unimodal[first])  # grows with drift
-    assert np.nanmean(unimodal[last]) > 5 * np.nanmean(symmetric[last])
-    assert np.nanmean(symmetric[last]) < 2 * np.nanmean(symmetric[first]) + 5.0  # does not
+    drift = _imu_yaw_drift_deg(cfg, inputs)
+    small, large = drift < 3.0, drift > 15.0
+    assert large.sum() > 100 and small[50:].sum() > 100  # the recording drifts, after a start
+    small[:50] = False  # after the initial convergence
+    assert np.nanmean(unimodal[large]) > 3 * np.nanmean(unimodal[small])  # it follows the drift
+    assert np.nanmean(unimodal[large]) > 5 * np.nanmean(symmetric[large])
+    assert np.nanmean(symmetric[large]) < 2 * np.nanmean(symmetric[small]) + 5.0  # it does not
 
 
 def test_sweep_ranks_particles_and_resumes(recording, tmp_path):

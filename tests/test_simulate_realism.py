@@ -34,7 +34,7 @@ from deflect_cli.simulate import (
     simulate,
 )
 
-from .conftest import ARM4_JOINTS, ROOT, shared_data
+from .conftest import ARM4_JOINTS, shared_data
 
 NS = 1_000_000_000
 G0 = 9.80665  # standard gravity, the g of µg
@@ -247,21 +247,6 @@ def test_turn_on_biases_have_the_configured_spread(arm4: RobotModel) -> None:
         accel_bias.append(da[0])
     assert np.std(gyro_bias) == pytest.approx(math.radians(0.1), rel=0.25)  # 0.1 °/s
     assert np.std(accel_bias) == pytest.approx(1.5e-3 * G0, rel=0.25)  # 1.5 mg
-
-
-def test_former_gyro_bias_initial_key_still_sets_the_turn_on_bias(arm4: RobotModel) -> None:
-    # configs/arm4_drift.toml's strongly drifting gyro: `gyro_bias_initial = 0.03` (rad/s)
-    from deflect_cli.config import load_config
-
-    drift = load_config(ROOT / "configs" / "arm4_drift.toml").simulate
-    assert drift.gyro_bias_initial == 0.03
-    base = SimulateSettings(duration_s=0.5, hold_s=1.0, imu_rate_hz=100.0)
-    old = simulate(arm4, "/js", IMUS, [], replace(base, gyro_bias_initial=0.03), seed=2)
-    new = simulate(arm4, "/js", IMUS, [],
-                   replace(base, gyro_bias_initial_dps=math.degrees(0.03)), seed=2)
-    for imu in IMUS:
-        np.testing.assert_allclose(_imu(old, imu.topic).gyro, _imu(new, imu.topic).gyro,
-                                   atol=1e-15, rtol=0)
 
 
 # ---------------------------------------------------------------- mounting and clocks

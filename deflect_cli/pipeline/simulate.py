@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, UsageError
@@ -36,10 +38,28 @@ def simulate(config: Config, *, duration: float | None = None, seed: int | None 
         raise ConfigError(f"simulate: {err}") from err
 
 
+def truth_path(log: str | Path) -> Path:
+    """Where ``deflect simulate`` puts a recording's true parameters: ``LOG.truth.json`` beside
+    the recording (a file or a ROS2 bag directory)."""
+    p = Path(log)
+    return p.with_name(p.name.rstrip("/") + ".truth.json")
+
+
+def read_truth(log: str | Path) -> dict[str, Any] | None:
+    """The true parameters of a simulated recording (mounts, time offsets, compliance, bends),
+    or None when the recording has none beside it."""
+    path = truth_path(log)
+    if not path.is_file():
+        return None
+    return dict(json.loads(path.read_text()))
+
+
 def write_simulation(sim: Simulation, out: str | Path, storage: str | None = None,
                      force: bool = False) -> Path:
-    """Write the simulated streams as a recording at ``out`` (``--force`` replaces one)."""
+    """Write the simulated streams as a recording at ``out`` (``--force`` replaces one), and its
+    true parameters beside it (:func:`truth_path`)."""
     from deflect_cli.io.writer import write_recording
+    from deflect_cli.report.files import write_atomic
 
     out_p = Path(out)
     if out_p.exists():
@@ -49,4 +69,6 @@ def write_simulation(sim: Simulation, out: str | Path, storage: str | None = Non
             shutil.rmtree(out_p)
         else:
             out_p.unlink()
-    return write_recording(out_p, sim.streams, storage)
+    path = write_recording(out_p, sim.streams, storage)
+    write_atomic(truth_path(path), json.dumps(sim.truth_parameters, indent=2))
+    return path
