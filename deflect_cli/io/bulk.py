@@ -32,17 +32,22 @@ string index -1; no message is ever read out of its bounds.
 Conventions: ``stamp_ns`` is int64 ``sec * 1e9 + nanosec`` with ``sec`` read as int32 (as
 rosbags does, for ROS1 too); quaternions xyzw as in the messages; strings interned: each table
 holds a tuple of the distinct strings (``frames``; ``layouts`` for joint-name lists) and int32
-indices into it, in order of first appearance.
+indices into it, in order of first appearance. The numeric fields of a fixed-size type are
+column views of one (N, W) block (strided, not copied).
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from .msgtypes import (
@@ -68,6 +73,8 @@ __all__ = [
     "decode_bulk",
     "pack",
 ]
+
+_NATIVE_LE = sys.byteorder == "little"
 
 Bool = NDArray[np.bool_]
 I32 = NDArray[np.int32]
@@ -274,18 +281,48 @@ def _i32(b, p, le):  # type: ignore[no-untyped-def]
     return u - 4294967296 if u >= 2147483648 else u
 
 
+@intrinsic
+def _load_u64(typingctx, arr, idx):  # type: ignore[no-untyped-def]
+    """The 8 bytes at ``arr[idx]`` as one unaligned native uint64 load (no bounds check)."""
+    sig = types.uint64(arr, idx)
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        ary = context.make_array(sig.args[0])(context, builder, args[0])
+        ptr = builder.gep(ary.data, [args[1]])
+        return builder.load(builder.bitcast(ptr, ir.IntType(64).as_pointer()), align=1)
+
+    return sig, codegen
+
+
+@intrinsic
+def _bits_f64(typingctx, u):  # type: ignore[no-untyped-def]
+    """uint64 bits reinterpreted as float64."""
+    sig = types.float64(u)
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
+@intrinsic
+def _bswap64(typingctx, u):  # type: ignore[no-untyped-def]
+    """uint64 with its bytes reversed."""
+    sig = types.uint64(u)
+
+    def codegen(context, builder, sig, args):  # type: ignore[no-untyped-def]
+        return builder.bswap(args[0])
+
+    return sig, codegen
+
+
 @numba.njit(cache=True, inline="always")
-def _f64(b, p, le, bits):  # type: ignore[no-untyped-def]
-    """The float64 at ``p``; ``bits`` is a (1,) uint64 scratch array, read back as float64."""
-    u = np.uint64(0)
-    if le:
-        for k in range(8):
-            u |= np.uint64(b[p + k]) << np.uint64(8 * k)
-    else:
-        for k in range(8):
-            u |= np.uint64(b[p + k]) << np.uint64(56 - 8 * k)
-    bits[0] = u
-    return bits.view(np.float64)[0]
+def _f64(b, p, le):  # type: ignore[no-untyped-def]
+    """The float64 at ``b[p:p + 8]`` (the caller checked the bounds); ``le`` little-endian."""
+    u = _load_u64(b, p)
+    if le != _NATIVE_LE:
+        u = _bswap64(u)
+    return _bits_f64(u)
 
 
 @numba.njit(cache=True, inline="always")
@@ -312,15 +349,16 @@ def _string(b, p, end, org, cdr, le):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _floats(b, p, end, org, cdr, le, k, out, bits):  # type: ignore[no-untyped-def]
-    """Read ``k`` float64 at ``p`` (aligned) into ``out[:k]``; next position or -1."""
+def _floats(b, p, end, org, cdr, le, k, out, row, col):  # type: ignore[no-untyped-def]
+    """Read ``k`` float64 at ``p`` (aligned) into ``out[row, col:col + k]``; next position or
+    -1."""
     if p < 0:
         return -1
     p = _align(p, org, 8, cdr)
     if p + 8 * k > end:
         return -1
     for j in range(k):
-        out[j] = _f64(b, p + 8 * j, le, bits)
+        out[row, col + j] = _f64(b, p + 8 * j, le)
     return p + 8 * k
 
 
@@ -365,7 +403,6 @@ def _finish(p, s, org, size, ros1):  # type: ignore[no-untyped-def]
 @numba.njit(cache=True)
 def _k_imu(b, starts, sizes, ros1, ok, stamp, fs, fl, vals):  # type: ignore[no-untyped-def]
     """vals (N, 37): orientation 4, cov 9, angular velocity 3, cov 9, linear acc 3, cov 9."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
     for i in range(starts.shape[0]):
         s = starts[i]
@@ -375,17 +412,18 @@ def _k_imu(b, starts, sizes, ros1, ok, stamp, fs, fl, vals):  # type: ignore[no-
         if p >= 0:
             p, t, a, k = _header(b, p, end, org, cdr, le)
             stamp[i], fs[i], fl[i] = t, a, k
-        row = vals[i]
-        p = _floats(b, p, end, org, cdr, le, 13, row[0:13], bits)
-        p = _floats(b, p, end, org, cdr, le, 12, row[13:25], bits)
-        p = _floats(b, p, end, org, cdr, le, 12, row[25:37], bits)
+        p = _floats(b, p, end, org, cdr, le, 13, vals, i, 0)
+        p = _floats(b, p, end, org, cdr, le, 12, vals, i, 13)
+        p = _floats(b, p, end, org, cdr, le, 12, vals, i, 25)
         ok[i] = _finish(p, s, org, size, ros1)
+        if not ok[i]:
+            stamp[i] = 0
+            vals[i, :] = np.nan
 
 
 @numba.njit(cache=True)
 def _k_pose(b, starts, sizes, ros1, ncov, ok, stamp, fs, fl, vals):  # type: ignore[no-untyped-def]
     """PoseStamped (ncov 0) or PoseWithCovarianceStamped (ncov 36): vals (N, 7 + ncov)."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
     for i in range(starts.shape[0]):
         s = starts[i]
@@ -395,14 +433,16 @@ def _k_pose(b, starts, sizes, ros1, ncov, ok, stamp, fs, fl, vals):  # type: ign
         if p >= 0:
             p, t, a, k = _header(b, p, end, org, cdr, le)
             stamp[i], fs[i], fl[i] = t, a, k
-        p = _floats(b, p, end, org, cdr, le, 7 + ncov, vals[i], bits)
+        p = _floats(b, p, end, org, cdr, le, 7 + ncov, vals, i, 0)
         ok[i] = _finish(p, s, org, size, ros1)
+        if not ok[i]:
+            stamp[i] = 0
+            vals[i, :] = np.nan
 
 
 @numba.njit(cache=True)
 def _k_transform(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: ignore[no-untyped-def]
     """TransformStamped: vals (N, 7) translation, rotation."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
     for i in range(starts.shape[0]):
         s = starts[i]
@@ -415,14 +455,16 @@ def _k_transform(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # ty
         if p >= 0:
             p, a, k = _string(b, p, end, org, cdr, le)
             cs[i], cl[i] = a, k
-        p = _floats(b, p, end, org, cdr, le, 7, vals[i], bits)
+        p = _floats(b, p, end, org, cdr, le, 7, vals, i, 0)
         ok[i] = _finish(p, s, org, size, ros1)
+        if not ok[i]:
+            stamp[i] = 0
+            vals[i, :] = np.nan
 
 
 @numba.njit(cache=True)
 def _k_odometry(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: ignore[no-untyped-def]
     """Odometry: vals (N, 85) pose 7, pose cov 36, twist 6, twist cov 36."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
     for i in range(starts.shape[0]):
         s = starts[i]
@@ -435,8 +477,11 @@ def _k_odometry(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # typ
         if p >= 0:
             p, a, k = _string(b, p, end, org, cdr, le)
             cs[i], cl[i] = a, k
-        p = _floats(b, p, end, org, cdr, le, 85, vals[i], bits)
+        p = _floats(b, p, end, org, cdr, le, 85, vals, i, 0)
         ok[i] = _finish(p, s, org, size, ros1)
+        if not ok[i]:
+            stamp[i] = 0
+            vals[i, :] = np.nan
 
 
 @numba.njit(cache=True)
@@ -455,7 +500,7 @@ def _seq_count(b, p, end, org, cdr, le, minimum):  # type: ignore[no-untyped-def
 
 
 @numba.njit(cache=True)
-def _float_seq(b, p, end, org, cdr, le, fill, out, o, bits):  # type: ignore[no-untyped-def]
+def _float_seq(b, p, end, org, cdr, le, fill, out, o):  # type: ignore[no-untyped-def]
     """(next position or -1, count) of a float64 sequence; with ``fill``, values to out[o:]."""
     p, n = _seq_count(b, p, end, org, cdr, le, 8)
     if p < 0:
@@ -466,7 +511,7 @@ def _float_seq(b, p, end, org, cdr, le, fill, out, o, bits):  # type: ignore[no-
             return -1, 0
         if fill:
             for j in range(n):
-                out[o + j] = _f64(b, p + 8 * j, le, bits)
+                out[o + j] = _f64(b, p + 8 * j, le)
     return p + 8 * n, n
 
 
@@ -476,7 +521,6 @@ def _k_joint(b, starts, sizes, ros1, fill, ok, stamp, fs, fl, counts, offs,  # t
     """JointState. Pass 1 (``fill`` False): ok, stamp, frame, counts (N, 4) of names,
     positions, velocities, efforts. Pass 2: for ok messages, names (start ns, length nl) and
     values at the offsets offs (N, 4) into ns/nl, pos, vel, eff."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
     for i in range(starts.shape[0]):
         if fill and not ok[i]:
@@ -497,14 +541,14 @@ def _k_joint(b, starts, sizes, ros1, fill, ok, stamp, fs, fl, counts, offs,  # t
                 ns[offs[i, 0] + j] = st
                 nl[offs[i, 0] + j] = ln
         if fill:
-            p, _ = _float_seq(b, p, end, org, cdr, le, True, pos, offs[i, 1], bits)
-            p, _ = _float_seq(b, p, end, org, cdr, le, True, vel, offs[i, 2], bits)
-            p, _ = _float_seq(b, p, end, org, cdr, le, True, eff, offs[i, 3], bits)
+            p, _ = _float_seq(b, p, end, org, cdr, le, True, pos, offs[i, 1])
+            p, _ = _float_seq(b, p, end, org, cdr, le, True, vel, offs[i, 2])
+            p, _ = _float_seq(b, p, end, org, cdr, le, True, eff, offs[i, 3])
             continue
         counts[i, 0] = n
-        p, c1 = _float_seq(b, p, end, org, cdr, le, False, pos, 0, bits)
-        p, c2 = _float_seq(b, p, end, org, cdr, le, False, vel, 0, bits)
-        p, c3 = _float_seq(b, p, end, org, cdr, le, False, eff, 0, bits)
+        p, c1 = _float_seq(b, p, end, org, cdr, le, False, pos, 0)
+        p, c2 = _float_seq(b, p, end, org, cdr, le, False, vel, 0)
+        p, c3 = _float_seq(b, p, end, org, cdr, le, False, eff, 0)
         counts[i, 1], counts[i, 2], counts[i, 3] = c1, c2, c3
         ok[i] = _finish(p, s, org, size, ros1)
 
@@ -514,9 +558,8 @@ def _k_tf(b, starts, sizes, ros1, fill, ok, counts, offs, stamp, fs, fl, cs, cl,
           vals):
     """TFMessage. Pass 1: ok and counts (N,). Pass 2: per transform at offs[i] + j: stamp,
     frame (fs, fl), child (cs, cl), vals (M, 7)."""
-    bits = np.zeros(1, np.uint64)
     cdr = not ros1
-    scratch = np.empty(7, np.float64)
+    scratch = np.empty((1, 7), np.float64)
     for i in range(starts.shape[0]):
         if fill and not ok[i]:
             continue
@@ -536,12 +579,12 @@ def _k_tf(b, starts, sizes, ros1, fill, ok, counts, offs, stamp, fs, fl, cs, cl,
                 if p >= 0:
                     p, a, c = _string(b, p, end, org, cdr, le)
                     cs[k], cl[k] = a, c
-                p = _floats(b, p, end, org, cdr, le, 7, vals[k], bits)
+                p = _floats(b, p, end, org, cdr, le, 7, vals, k, 0)
             else:
                 p, _, _, _ = _header(b, p, end, org, cdr, le)
                 if p >= 0:
                     p, _, _ = _string(b, p, end, org, cdr, le)
-                p = _floats(b, p, end, org, cdr, le, 7, scratch, bits)
+                p = _floats(b, p, end, org, cdr, le, 7, scratch, 0, 0)
         if not fill:
             counts[i] = n
             ok[i] = _finish(p, s, org, size, ros1)
@@ -673,10 +716,6 @@ def _intern_seqs(ids: I32, off: I64, n: I64, sel: Bool, names: tuple[str, ...]
 # decode_bulk
 
 
-def _nan(*shape: int) -> F64:
-    return np.full(shape, np.nan)
-
-
 def _stamped(p: Packed, ros1: bool, extra: int, kernel: Any, width: int, child: bool
              ) -> tuple[Bool, I64, I32, I32, tuple[str, ...], F64]:
     """Run a fixed-size kernel; (ok, stamp, frame, child, frames, vals (N, width))."""
@@ -687,7 +726,7 @@ def _stamped(p: Packed, ros1: bool, extra: int, kernel: Any, width: int, child: 
     fl = np.zeros(n, dtype=np.int64)
     cs = np.zeros(n, dtype=np.int64)
     cl = np.zeros(n, dtype=np.int64)
-    vals = _nan(n, width)
+    vals = np.empty((n, width))
     args: tuple[Any, ...] = (p.buf, p.start, p.size, ros1)
     if extra >= 0:
         args += (extra,)
@@ -705,10 +744,11 @@ def _stamped(p: Packed, ros1: bool, extra: int, kernel: Any, width: int, child: 
         fid, frames, bad = _intern_spans(p.buf, fs, fl, ok)
         ok &= ~bad
         cid = np.full(n, -1, dtype=np.int32)
-    stamp[~ok] = 0
-    fid[~ok] = -1
-    cid[~ok] = -1
-    vals[~ok] = np.nan
+    if bad.any():  # strings that are not UTF-8: blank those rows too
+        stamp[~ok] = 0
+        fid[~ok] = -1
+        cid[~ok] = -1
+        vals[~ok] = np.nan
     return ok, stamp, fid, cid, frames, vals
 
 
@@ -853,21 +893,21 @@ def decode_bulk(
         return _decode_tf(p, ros1)
     if msgtype == IMU:
         ok, stamp, fid, _, frames, v = _stamped(p, ros1, -1, _k_imu, 37, False)
-        return ImuTable(ok, stamp, fid, frames, v[:, 0:4].copy(), v[:, 4:13].copy(),
-                        v[:, 13:16].copy(), v[:, 16:25].copy(), v[:, 25:28].copy(),
-                        v[:, 28:37].copy())
+        return ImuTable(ok, stamp, fid, frames, v[:, 0:4], v[:, 4:13],
+                        v[:, 13:16], v[:, 16:25], v[:, 25:28],
+                        v[:, 28:37])
     if msgtype in (POSE_STAMPED, POSE_COV_STAMPED):
         ncov = 36 if msgtype == POSE_COV_STAMPED else 0
         ok, stamp, fid, _, frames, v = _stamped(p, ros1, ncov, _k_pose, 7 + ncov, False)
         if ncov:
-            return PoseCovTable(ok, stamp, fid, frames, v[:, 0:3].copy(), v[:, 3:7].copy(),
-                                v[:, 7:].copy())
-        return PoseTable(ok, stamp, fid, frames, v[:, 0:3].copy(), v[:, 3:7].copy())
+            return PoseCovTable(ok, stamp, fid, frames, v[:, 0:3], v[:, 3:7],
+                                v[:, 7:])
+        return PoseTable(ok, stamp, fid, frames, v[:, 0:3], v[:, 3:7])
     if msgtype == TRANSFORM_STAMPED:
         ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_transform, 7, True)
-        return TransformTable(ok, stamp, fid, frames, cid, v[:, 0:3].copy(), v[:, 3:7].copy())
+        return TransformTable(ok, stamp, fid, frames, cid, v[:, 0:3], v[:, 3:7])
     assert msgtype == ODOMETRY
     ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_odometry, 85, True)
-    return OdometryTable(ok, stamp, fid, frames, cid, v[:, 0:3].copy(), v[:, 3:7].copy(),
-                         v[:, 7:43].copy(), v[:, 43:46].copy(), v[:, 46:49].copy(),
-                         v[:, 49:85].copy())
+    return OdometryTable(ok, stamp, fid, frames, cid, v[:, 0:3], v[:, 3:7],
+                         v[:, 7:43], v[:, 43:46], v[:, 46:49],
+                         v[:, 49:85])

@@ -119,11 +119,16 @@ class _Collector:
         self.cols: list[tuple[I64, ...]] = []  # per block: topic, group, time, rank, start, size
 
     def add(self, src: U8, starts: I64, sizes: I64, key: I64, time: I64, group: int = 0,
-            rank: I64 | int = 0) -> None:
-        """Copy the spans of ``src`` (one block of messages) into the buffer."""
+            rank: I64 | int = 0, chunk: bool = False) -> None:
+        """Copy the spans of ``src`` (one block of messages) into the buffer; a decompressed
+        ``chunk`` of which most is wanted is kept whole instead."""
         if starts.shape[0] == 0:
             return
-        dst = np.empty(int(sizes.sum()), dtype=np.uint8)
+        total = int(sizes.sum())
+        if chunk and 2 * total >= src.shape[0]:  # keep it whole rather than copy it
+            self.append(src, starts, sizes, key, time, group, rank)
+            return
+        dst = np.empty(total, dtype=np.uint8)
         new = _gather(src, starts.astype(np.int64), sizes.astype(np.int64), dst, 0)
         self.append(dst, new, sizes, key, time, group, rank)
 
@@ -147,9 +152,11 @@ class _Collector:
                                                                                strict=True))
         else:
             key = group = time = rank = start = size = np.zeros(0, np.int64)
-        seq = np.arange(key.shape[0])
-        keys = (seq, rank, time, group, key) if by_time else (seq, rank, group, key)
-        order = np.lexsort(keys)
+        order = np.argsort(key, kind="stable")
+        cols = (group, time, rank) if by_time else (group, rank)
+        if not _in_order(key[order], *(c[order] for c in cols)):
+            seq = np.arange(key.shape[0])
+            order = np.lexsort((seq, *cols[::-1], key))
         key, time, start, size = key[order], time[order], start[order], size[order]
         bounds = np.searchsorted(key, np.arange(len(topics) + 1))
         out: dict[str, RawTopic] = {}
@@ -158,6 +165,20 @@ class _Collector:
             out[topic] = RawTopic(topic, msgtype, ros1, time[a:b].copy(),
                                   Packed(buf, start[a:b].copy(), size[a:b].copy()))
         return out
+
+
+def _in_order(key: I64, *cols: I64) -> bool:
+    """Whether rows are sorted by ``cols`` (lexicographically) within each run of equal key."""
+    if key.shape[0] < 2:
+        return True
+    same = key[1:] == key[:-1]
+    undecided = same.copy()
+    for c in cols:
+        d = c[1:] - c[:-1]
+        if (undecided & (d < 0)).any():
+            return False
+        undecided &= d == 0
+    return True
 
 
 # --------------------------------------------------------------------------------------------
@@ -351,15 +372,17 @@ def _read_bag_buf(buf: U8, want: Collection[str] | None) -> dict[str, RawTopic]:
             continue
         chunk = np.frombuffer(_decompress_bag(f[b"compression"], buf[ds:ds + dl].tobytes()),
                               dtype=np.uint8)
-        for cid, idx in entries:
-            recs = _bag_msgs(chunk, idx["off"].astype(np.int64))
-            t = idx["sec"].astype(np.int64) * 1_000_000_000 + idx["nsec"].astype(np.int64)
-            if (recs[:, 0] < 0).any():
-                raise RawSourceError("index points at no message record")
-            if ((recs[:, 3] * 1_000_000_000 + recs[:, 4]) != t).any():
-                raise RawSourceError("index time differs from the message record's")
-            k, rank = conn_key[cid]
-            col.add(chunk, recs[:, 0], recs[:, 1], np.full(t.shape[0], k), t, 0, rank)
+        offs = np.concatenate([idx["off"] for _, idx in entries]).astype(np.int64)
+        t = np.concatenate([idx["sec"].astype(np.int64) * 1_000_000_000
+                            + idx["nsec"].astype(np.int64) for _, idx in entries])
+        recs = _bag_msgs(chunk, offs)
+        if (recs[:, 0] < 0).any():
+            raise RawSourceError("index points at no message record")
+        if ((recs[:, 3] * 1_000_000_000 + recs[:, 4]) != t).any():
+            raise RawSourceError("index time differs from the message record's")
+        key = np.concatenate([np.full(idx.shape[0], conn_key[cid][0]) for cid, idx in entries])
+        rank = np.concatenate([np.full(idx.shape[0], conn_key[cid][1]) for cid, idx in entries])
+        col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, rank, chunk=True)
     return col.finish(topic_list, by_time=True)
 
 
@@ -526,7 +549,6 @@ def _read_mcap_buf(buf: U8, want: Collection[str] | None, col: _Collector,
         _mcap_linear(buf, data_start, data_end, want, col, topic_list, topic_of, meta, group)
         return
     wanted = _mcap_channels(meta, want, topic_list, topic_of)
-    ids = np.array(sorted(wanted), dtype=np.int64)
     lut = _lut(wanted)
     for cstart, t0, t1, counts in sorted(chunks):
         if not any(counts.get(c, 0) for c in wanted):
@@ -535,10 +557,11 @@ def _read_mcap_buf(buf: U8, want: Collection[str] | None, col: _Collector,
         c = np.frombuffer(raw, dtype=np.uint8)
         recs, stop = _mcap_scan(c, 0, c.shape[0])
         msgs = _mcap_msgs(c, recs)
-        keep = np.isin(msgs[:, 0], ids) & (msgs[:, 1] >= t0) & (msgs[:, 1] <= t1)
+        keep = (lut[msgs[:, 0]] >= 0) & (msgs[:, 1] >= t0) & (msgs[:, 1] <= t1)
         msgs = msgs[keep]
         # rosbags sorts each chunk by log time (stable) and merges chunks by (time, offset)
-        col.add(c, msgs[:, 2], msgs[:, 3], lut[msgs[:, 0]], msgs[:, 1], group, cstart)
+        col.add(c, msgs[:, 2], msgs[:, 3], lut[msgs[:, 0]], msgs[:, 1], group, cstart,
+                chunk=True)
 
 
 def _lut(wanted: dict[int, int]) -> I64:
