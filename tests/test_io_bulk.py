@@ -191,6 +191,37 @@ def test_real_recordings_equal_rosbags(folder: str, name: str) -> None:
     assert decoded  # each real bag has Imu, Odometry or JointState topics
 
 
+def test_sqlite_pages_and_query_agree(tmp_path: Path) -> None:
+    """The direct page reader (with overflow pages: 3000-joint messages) and rosbags' query."""
+    from deflect_cli.io import rawsource
+    from deflect_cli.series import JointStateSeries
+
+    rng = np.random.default_rng(5)
+    names = tuple(f"joint{k}" for k in range(3000))
+    t = T0 + np.arange(12, dtype=np.int64) * 10_000_000
+    t[5] = t[4]  # a tie in log time: the order must still be rosbags'
+    big = JointStateSeries(t, names, rng.normal(size=(12, 3000)))
+    imu = synthetic_series()["imu:link2"]
+    path = write_recording(tmp_path / "big", [
+        OutStream("/big", big, record_ns=t), OutStream("/imu", imu)],  # type: ignore[arg-type]
+        storage="sqlite3")
+    ref = _anyreader(path)
+    files = sorted(path.glob("*.db3"))
+    import apsw
+
+    db = apsw.Connection(str(files[0]))
+    try:  # the page reader accepts this file (no silent fall-back to the query)
+        rawsource._db3_direct(files[0], db, {1: 0, 2: 1})
+    finally:
+        db.close()
+    for direct in (True, False):
+        raw = rawsource._read_db3(files, None, direct=direct)
+        for topic, (_mt, _r1, logs, raws, _m) in ref.items():
+            assert raw[topic].log_ns.tolist() == logs
+            assert [raw[topic].data.message(i) for i in range(len(logs))] == raws
+    assert len(ref["/big"][3][0]) > 3000 * 8
+
+
 def test_read_raw_selects_topics(recordings: dict[str, Path]) -> None:
     for path in recordings.values():
         raw = read_raw(path, ["/imu/link2", "/nope"])

@@ -11,12 +11,16 @@ format is read with its own direct path, giving exactly the messages and log tim
 * MCAP (bare ``.mcap`` or a ROS2 bag's storage): the summary's chunk indexes (or, without them,
   a linear scan as rosbags does), each chunk decompressed (zstd, lz4) and CRC-checked, its records
   scanned by a compiled loop. Order: by log time, ties in file order.
-* ROS2 sqlite3: rosbags' own query (``ORDER BY timestamp``) through the same SQLite engine
-  (``apsw``, which rosbags uses; ``sqlite3`` when it is absent).
+* ROS2 sqlite3: the ``messages`` table's b-tree pages read straight from the file (overflow
+  pages followed) when it has rosbag2's layout and no WAL or journal file; rows ordered as
+  rosbags' query returns them (``ORDER BY timestamp`` scans ``timestamp_idx``: by timestamp,
+  then rowid). Otherwise rosbags' own query through the same SQLite engine (``apsw``, which
+  rosbags uses; ``sqlite3`` when it is absent).
 
 Hand-written because rosbags' raw iteration (``AnyReader.messages()`` without deserialising) runs
-at 50k (ROS1), 80–100k (MCAP) and 150k (sqlite3) messages/s here, below the reader's target;
-it decodes chunk records one Python call at a time.
+at 50k (ROS1), 80–100k (MCAP) and 150k (sqlite3) messages/s here, below the reader's target:
+it handles each record in Python; and even a bare ``SELECT`` of the rows costs ~1.5 s of CPU per
+318k messages, only for the Python objects of the rows.
 
 API: :func:`read_raw` ``(path, topics) -> dict[topic, RawTopic]``. A recording this module
 cannot read (a compressed ROS2 bag, an unindexed ROS1 bag, a damaged file) raises
@@ -30,6 +34,7 @@ from __future__ import annotations
 
 import bz2
 import mmap
+import re
 import struct
 import zlib
 from collections.abc import Collection, Iterator
@@ -381,8 +386,8 @@ def _read_bag_buf(buf: U8, want: Collection[str] | None) -> dict[str, RawTopic]:
         if ((recs[:, 3] * 1_000_000_000 + recs[:, 4]) != t).any():
             raise RawSourceError("index time differs from the message record's")
         key = np.concatenate([np.full(idx.shape[0], conn_key[cid][0]) for cid, idx in entries])
-        rank = np.concatenate([np.full(idx.shape[0], conn_key[cid][1]) for cid, idx in entries])
-        col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, rank, chunk=True)
+        ranks = np.concatenate([np.full(idx.shape[0], conn_key[cid][1]) for cid, idx in entries])
+        col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, ranks, chunk=True)
     return col.finish(topic_list, by_time=True)
 
 
@@ -645,7 +650,232 @@ def _mcap_linear(buf: U8, p: int, end: int, want: Collection[str] | None, col: _
 # ROS2 sqlite3
 
 
-def _read_db3(files: list[Path], want: Collection[str] | None) -> dict[str, RawTopic]:
+@numba.njit(cache=True, inline="always")
+def _be(b, p, n):  # type: ignore[no-untyped-def]
+    v = np.int64(0)
+    for k in range(n):
+        v = (v << 8) | np.int64(b[p + k])
+    return v
+
+
+@numba.njit(cache=True, inline="always")
+def _varint(b, p):  # type: ignore[no-untyped-def]
+    """(value, next position) of the SQLite varint at ``p``."""
+    v = np.int64(0)
+    for k in range(8):
+        c = np.int64(b[p + k])
+        v = (v << 7) | (c & 0x7F)
+        if c < 0x80:
+            return v, p + k + 1
+    return (v << 8) | np.int64(b[p + 8]), p + 9
+
+
+@numba.njit(cache=True)
+def _sqlite_int(b, p, st):  # type: ignore[no-untyped-def]
+    """(value, size) of an integer column of serial type ``st`` at ``p``; size -1 if not one."""
+    if st == 8:
+        return np.int64(0), 0
+    if st == 9:
+        return np.int64(1), 0
+    if st < 1 or st > 6:
+        return np.int64(0), -1
+    n = (0, 1, 2, 3, 4, 6, 8)[st]
+    v = _be(b, p, n)
+    if n < 8 and v >= (np.int64(1) << (8 * n - 1)):  # sign
+        v -= np.int64(1) << (8 * n)
+    return v, n
+
+
+@numba.njit(cache=True)
+def _sqlite_rows(b, root, page_size, usable):  # type: ignore[no-untyped-def]
+    """Every row of the table b-tree at page ``root`` whose columns are (NULL id, integer,
+    integer, blob): rows (R, 7) of rowid, topic_id, timestamp, blob size, cell payload start,
+    payload size, offset of the blob in the payload; and an error code (0 = fine)."""
+    npages = b.shape[0] // page_size
+    cap = 4096
+    out = np.empty((cap, 7), np.int64)
+    n = 0
+    stack = np.empty(64, np.int64)
+    stack[0] = root
+    top = 1
+    visits = 0
+    x = usable - 35
+    m = ((usable - 12) * 32) // 255 - 23
+    while top:
+        top -= 1
+        pg = stack[top]
+        visits += 1
+        if pg < 1 or pg > npages or visits > npages:
+            return out[:n], 1
+        base = (pg - 1) * page_size
+        h = base + 100 if pg == 1 else base
+        kind = b[h]
+        ncell = _be(b, h + 3, 2)
+        if h + 12 + 2 * ncell > base + page_size:
+            return out[:n], 3
+        if kind == 5:  # interior table page: children, then the right-most one
+            if top + ncell + 1 > stack.shape[0]:
+                new = np.empty(2 * (top + ncell + 1), np.int64)
+                new[:top] = stack[:top]
+                stack = new
+            for c in range(ncell):
+                cp = base + _be(b, h + 12 + 2 * c, 2)
+                stack[top] = _be(b, cp, 4)
+                top += 1
+            stack[top] = _be(b, h + 8, 4)
+            top += 1
+            continue
+        if kind != 13:
+            return out[:n], 2
+        for c in range(ncell):
+            cp = base + _be(b, h + 8 + 2 * c, 2)
+            if cp + 18 > base + page_size:
+                return out[:n], 3
+            psize, q = _varint(b, cp)
+            rowid, q = _varint(b, q)
+            local = psize
+            if psize > x:
+                k = m + ((psize - m) % (usable - 4))
+                local = k if k <= x else m
+            if q + local + (4 if local < psize else 0) > base + usable:
+                return out[:n], 7
+            # the record header and the two integers must be in the local part
+            hsize, r = _varint(b, q)
+            if hsize > local or hsize < 5:
+                return out[:n], 4
+            st0, r = _varint(b, r)
+            st1, r = _varint(b, r)
+            st2, r = _varint(b, r)
+            st3, r = _varint(b, r)
+            if r != q + hsize or st0 != 0 or st3 < 12 or st3 % 2:
+                return out[:n], 5
+            v = q + hsize
+            tid, s1 = _sqlite_int(b, v, st1)
+            ts, s2 = _sqlite_int(b, v + max(s1, 0), st2)
+            if s1 < 0 or s2 < 0 or hsize + s1 + s2 > local:
+                return out[:n], 6
+            if n == cap:
+                cap *= 2
+                new2 = np.empty((cap, 7), np.int64)
+                new2[:n] = out[:n]
+                out = new2
+            out[n, 0] = rowid
+            out[n, 1] = tid
+            out[n, 2] = ts
+            out[n, 3] = (st3 - 12) // 2
+            out[n, 4] = q
+            out[n, 5] = psize
+            out[n, 6] = hsize + s1 + s2
+            n += 1
+    return out[:n], 0
+
+
+@numba.njit(cache=True)
+def _sqlite_blobs(b, rows, page_size, usable, dst):  # type: ignore[no-untyped-def]
+    """Copy each row's blob (following overflow pages) into ``dst``, one after the other;
+    False if an overflow chain is broken."""
+    x = usable - 35
+    m = ((usable - 12) * 32) // 255 - 23
+    npages = b.shape[0] // page_size
+    at = 0
+    for i in range(rows.shape[0]):
+        q, psize, off, size = rows[i, 4], rows[i, 5], rows[i, 6], rows[i, 3]
+        local = psize
+        if psize > x:
+            k = m + ((psize - m) % (usable - 4))
+            local = k if k <= x else m
+        if off + size > psize:
+            return False
+        # payload bytes [off, off + size): first from the local part, then the overflow pages
+        take = min(size, max(local - off, 0))
+        dst[at:at + take] = b[q + off:q + off + take]
+        done = take
+        if done < size:
+            pg = _be(b, q + local, 4)
+            pos = local  # payload offset at the start of this overflow page's content
+            while done < size:
+                if pg < 1 or pg > npages:
+                    return False
+                base = (pg - 1) * page_size
+                span = usable - 4
+                lo = max(off + done - pos, 0)
+                n = min(span - lo, size - done)
+                if n > 0:
+                    dst[at + done:at + done + n] = b[base + 4 + lo:base + 4 + lo + n]
+                    done += n
+                pos += span
+                pg = _be(b, base, 4)
+        at += size
+    return True
+
+
+def _db3_direct(path: Path, db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
+    """(buffer, start, size, topic index, timestamp) of the wanted rows in the order of rosbags'
+    query, read from the file's pages; RawSourceError where that is not safe."""
+    for side in ("-wal", "-journal"):
+        extra = path.with_name(path.name + side)
+        if extra.exists() and extra.stat().st_size > 0:
+            raise RawSourceError(f"{path}: has a {side} file")
+    sql = dict(db.execute("SELECT name, sql FROM sqlite_master WHERE tbl_name='messages'"))
+    table = re.sub(r"\s+", "", str(sql.get("messages", ""))).lower().rstrip(";")
+    index = re.sub(r"\s+", "", str(sql.get("timestamp_idx", ""))).lower().rstrip(";")
+    if table != ("createtablemessages(idintegerprimarykey,topic_idintegernotnull,"
+                 "timestampintegernotnull,datablobnotnull)") \
+            or index != "createindextimestamp_idxonmessages(timestampasc)":
+        raise RawSourceError(f"{path}: messages table not in rosbag2's layout")
+    ((root,),) = list(db.execute(
+        "SELECT rootpage FROM sqlite_master WHERE type='table' AND name='messages'"))
+    buf = _map(path)
+    if buf.shape[0] < 100 or buf[:16].tobytes() != b"SQLite format 3\x00":
+        raise RawSourceError(f"{path}: not an SQLite file")
+    page_size = int(_be(buf, 16, 2))
+    page_size = 65536 if page_size == 1 else page_size
+    usable = page_size - int(buf[20])
+    if int(_be(buf, 56, 4)) not in (0, 1) or buf[18] == 2 or buf[19] == 2:
+        raise RawSourceError(f"{path}: not a UTF-8 rollback-journal database")
+    rows, err = _sqlite_rows(buf, int(root), page_size, usable)
+    if err:
+        raise RawSourceError(f"{path}: unexpected page layout (code {err})")
+    lut = np.full(max(max(tkey, default=0), int(rows[:, 1].max(initial=0))) + 1, -1,
+                  dtype=np.int64)
+    for tid, k in tkey.items():
+        lut[tid] = k
+    rows = rows[(rows[:, 1] >= 0) & (lut[np.maximum(rows[:, 1], 0)] >= 0)]
+    # the query scans timestamp_idx, whose entries are ordered by (timestamp, rowid)
+    rows = rows[np.lexsort((rows[:, 0], rows[:, 2]))]
+    size = rows[:, 3].copy()
+    start = np.zeros(rows.shape[0], dtype=np.int64)
+    if rows.shape[0] > 1:
+        np.cumsum(size[:-1], out=start[1:])
+    dst = np.empty(int(size.sum()), dtype=np.uint8)
+    if not _sqlite_blobs(buf, rows, page_size, usable, dst):
+        raise RawSourceError(f"{path}: broken overflow page chain")
+    return dst, start, size, lut[rows[:, 1]], rows[:, 2].copy()
+
+
+def _db3_query(db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
+    """The same, through rosbags' query (the slower, general path)."""
+    ids = tuple(tkey)
+    q = ("SELECT topics.id,messages.timestamp,messages.data FROM messages JOIN topics "
+         "ON messages.topic_id=topics.id WHERE topics.id IN "
+         f"({','.join('?' for _ in ids)}) ORDER BY timestamp")
+    res = list(db.execute(q, ids))
+    e = np.zeros(0, np.int64)
+    if not res:
+        return np.zeros(0, np.uint8), e, e, e, e
+    tid_col, ts_col, data_col = zip(*res, strict=True)
+    lut = np.full(max(tkey) + 1, -1, dtype=np.int64)
+    for tid, k in tkey.items():
+        lut[tid] = k
+    size = np.fromiter(map(len, data_col), dtype=np.int64, count=len(data_col))
+    start = np.zeros(len(data_col), dtype=np.int64)
+    np.cumsum(size[:-1], out=start[1:])
+    return (np.frombuffer(b"".join(data_col), dtype=np.uint8), start, size,
+            lut[np.asarray(tid_col, dtype=np.int64)], np.asarray(ts_col, dtype=np.int64))
+
+
+def _read_db3(files: list[Path], want: Collection[str] | None, direct: bool = True
+              ) -> dict[str, RawTopic]:
     try:
         import apsw
 
@@ -659,16 +889,13 @@ def _read_db3(files: list[Path], want: Collection[str] | None) -> dict[str, RawT
 
     topic_list: list[tuple[str, str, bool]] = []
     topic_of: dict[str, int] = {}
-    keys: list[I64] = []
-    times: list[I64] = []
-    datas: list[tuple[bytes, ...]] = []
-    for path in files:
+    col = _Collector()
+    for group, path in enumerate(files):
         db = connect(path)
         try:
-            rows = list(db.execute("SELECT id,name,type,serialization_format FROM topics"))
-            ids: list[int] = []
             tkey: dict[int, int] = {}
-            for tid, name, typ, fmt in rows:
+            for tid, name, typ, fmt in list(db.execute(
+                    "SELECT id,name,type,serialization_format FROM topics")):
                 if want is not None and name not in want:
                     continue
                 if fmt != "cdr":
@@ -679,32 +906,21 @@ def _read_db3(files: list[Path], want: Collection[str] | None) -> dict[str, RawT
                     topic_list.append((name, mt, False))
                 elif topic_list[topic_of[name]][1] != mt:
                     raise RawSourceError(f"topic {name} has several types")
-                tkey[tid] = topic_of[name]
-                ids.append(tid)
-            if not ids:
+                tkey[int(tid)] = topic_of[name]
+            if not tkey:
                 continue
-            # rosbags' query, so that SQLite returns the same order (ties included)
-            q = ("SELECT topics.id,messages.timestamp,messages.data FROM messages JOIN topics "
-                 "ON messages.topic_id=topics.id WHERE topics.id IN "
-                 f"({','.join('?' for _ in ids)}) ORDER BY timestamp")
-            res = list(db.execute(q, tuple(ids)))
+            got = None
+            if direct:
+                try:
+                    got = _db3_direct(path, db, tkey)
+                except RawSourceError:
+                    got = None
+            if got is None:
+                got = _db3_query(db, tkey)
         finally:
             db.close()
-        if not res:
-            continue
-        tid_col, ts_col, data_col = zip(*res, strict=True)
-        lut = np.full(max(tkey) + 1, -1, dtype=np.int64)
-        for tid, k in tkey.items():
-            lut[tid] = k
-        keys.append(lut[np.asarray(tid_col, dtype=np.int64)])
-        times.append(np.asarray(ts_col, dtype=np.int64))
-        datas.append(data_col)
-    col = _Collector()
-    for group, (key, t, data) in enumerate(zip(keys, times, datas, strict=True)):
-        size = np.fromiter(map(len, data), dtype=np.int64, count=len(data))
-        start = np.zeros(len(data), dtype=np.int64)
-        np.cumsum(size[:-1], out=start[1:])
-        col.append(np.frombuffer(b"".join(data), dtype=np.uint8), start, size, key, t, group)
+        buf, start, size, key, ts = got
+        col.append(buf, start, size, key, ts, group, np.arange(key.shape[0]))
     # files concatenated, each in the query's order
     return col.finish(topic_list, by_time=False)
 
