@@ -2,11 +2,16 @@
 
 Generates (in a temp dir) a recording with joint states at 100 Hz (7 joints), two IMUs at
 200 Hz and a marker at 30 Hz, writes it as a ROS1 bag, a ROS2 mcap bag, a ROS2 sqlite3 bag and a
-bare MCAP, then prints messages/s of ``read_streams`` and of ``AnyReader.messages`` +
-``deserialize`` on the same file, and the peak resident memory (``ru_maxrss``) of each, every
-measurement in a fresh child process so the figures do not mix.
+bare MCAP, then prints messages/s of ``read_streams``, of ``AnyReader.messages`` +
+``deserialize`` and of the bulk path (``rawsource.read_raw`` + ``bulk.decode_bulk`` into the
+accumulators' numeric tables) on the same file, and the peak resident memory (``ru_maxrss``) of
+each, every measurement in a fresh child process so the figures do not mix; each figure is the
+median of ``--repeat`` children. The bulk path is timed twice: ``bulk`` with numba's runtime
+initialised before the clock starts (a ``deflect run`` pays that once for the filter's kernels
+anyway), ``cold`` including it (about a second: numba loads its targets and scipy.linalg on
+the first compiled call of a process).
 
-Usage: python benchmarks/bench_reader.py [--minutes 10]
+Usage: python benchmarks/bench_reader.py [--minutes 10] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -72,11 +77,54 @@ def raw_iteration(path: Path) -> int:
     return n
 
 
+def bulk_tables(path: Path) -> int:
+    """Raw source + bulk decode into the numeric tables the reader's accumulators hold: per
+    stream header and log times, a usable flag, and the values (joints (N, J) with NaN where a
+    message lacks a joint; Imu gyro, accel, quaternion and has-orientation; pose (N, 7))."""
+    from deflect_cli.io.bulk import ImuTable, JointStateTable, PoseTable, decode_bulk
+    from deflect_cli.io.rawsource import read_raw
+
+    raw = read_raw(path, [r.topic for r in REQUESTS])
+    n = 0
+    for r in REQUESTS:
+        src = raw[r.topic]
+        tab = decode_bulk(src.msgtype, src.data, src.ros1)
+        usable = tab.ok.copy()
+        if isinstance(tab, JointStateTable):
+            names: dict[str, int] = {}
+            cols = [np.array([names.setdefault(j, len(names)) for j in lay]) for lay in tab.layouts]
+            sizes = np.array([len(lay) for lay in tab.layouts] + [0])
+            usable &= tab.position_len == sizes[tab.layout]
+            vals = np.full((len(tab), len(names)), np.nan)
+            start = tab.position_start
+            for k, c in enumerate(cols):
+                rows = np.flatnonzero(usable & (tab.layout == k))
+                vals[rows[:, None], c[None, :]] = tab.position[start[rows][:, None]
+                                                               + np.arange(c.shape[0])]
+        elif isinstance(tab, ImuTable):
+            vals = np.concatenate([tab.angular_velocity, tab.linear_acceleration,
+                                   tab.orientation], axis=1)
+            _has_q = tab.orientation_covariance[:, 0] != -1.0
+        else:
+            assert isinstance(tab, PoseTable)
+            vals = np.concatenate([tab.position, tab.orientation], axis=1)
+        _times = (tab.stamp_ns, src.log_ns)
+        n += int(np.count_nonzero(usable))
+    return n
+
+
 def child(mode: str, path: Path) -> None:
     """Run one measurement and print ``{"s": seconds, "n": messages, "rss_mb": peak}``."""
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     fn: Callable[[], int]
-    if mode == "read":
+    if mode == "bulk":  # numba's runtime up before the clock (one tiny compiled call)
+        from deflect_cli.io.bulk import decode_bulk
+
+        decode_bulk("sensor_msgs/msg/Imu", [], False)
+    if mode in ("bulk", "cold"):
+        def fn() -> int:
+            return bulk_tables(path)
+    elif mode == "read":
         def fn() -> int:
             res = read_streams(path, REQUESTS)
             return sum(c.kept for c in res.counts.values())
@@ -91,15 +139,21 @@ def child(mode: str, path: Path) -> None:
     print(json.dumps({"s": dt, "n": n, "rss_mb": peak / 1024, "rss_growth_mb": growth}))
 
 
-def measure(mode: str, path: Path) -> dict[str, float]:
-    out = subprocess.run([sys.executable, __file__, "--child", mode, str(path)],
-                         capture_output=True, text=True, check=True)
-    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+def measure(mode: str, path: Path, repeat: int) -> dict[str, float]:
+    """The median run (by time) of ``repeat`` fresh children."""
+    runs = []
+    for _ in range(repeat):
+        out = subprocess.run([sys.executable, __file__, "--child", mode, str(path)],
+                             capture_output=True, text=True, check=True)
+        runs.append(dict(json.loads(out.stdout.strip().splitlines()[-1])))
+    return sorted(runs, key=lambda r: r["s"])[len(runs) // 2]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--repeat", type=int, default=3, help="children per figure (median)")
+    ap.add_argument("--modes", default="read,raw,bulk,cold", help=argparse.SUPPRESS)
     ap.add_argument("--child", nargs=2, metavar=("MODE", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -109,8 +163,11 @@ def main() -> None:
     n_msgs = sum(len(s.series) for s in streams)
     print(f"recording: {args.minutes:g} min, {n_msgs} messages "
           "(joint states 100 Hz x7 joints, 2 IMUs 200 Hz, marker 30 Hz)")
-    print(f"{'format':<13}{'size MB':>9}{'write s':>9}{'read_streams msg/s':>20}"
-          f"{'rss MB':>9}{'raw AnyReader msg/s':>21}{'rss MB':>9}   (rss = peak of the process)")
+    modes = args.modes.split(",")
+    label = {"read": "read_streams", "raw": "raw AnyReader", "bulk": "bulk", "cold": "bulk cold"}
+    print(f"{'format':<13}{'size MB':>9}{'write s':>9}"
+          + "".join(f"{label[m] + ' msg/s':>20}{'rss MB':>8}" for m in modes)
+          + "   (rss = peak of the process)")
     with tempfile.TemporaryDirectory() as tmp:
         for fmt, name, storage in [("ros1", "r.bag", None), ("ros2-mcap", "r_mcap", "mcap"),
                                    ("ros2-sqlite3", "r_sql", "sqlite3"), ("mcap", "r.mcap", None)]:
@@ -118,11 +175,11 @@ def main() -> None:
             p = write_recording(Path(tmp) / name, streams, storage=storage)
             wt = time.perf_counter() - t0
             size = sum(f.stat().st_size for f in ([p] if p.is_file() else p.rglob("*")))
-            a = measure("read", p)
-            b = measure("raw", p)
-            assert a["n"] == b["n"] == n_msgs, (a, b, n_msgs)
-            print(f"{fmt:<13}{size / 2**20:>9.1f}{wt:>9.1f}{n_msgs / a['s']:>20,.0f}"
-                  f"{a['rss_mb']:>9.0f}{n_msgs / b['s']:>21,.0f}{b['rss_mb']:>9.0f}")
+            res = {m: measure(m, p, args.repeat) for m in modes}
+            assert all(r["n"] == n_msgs for r in res.values()), (res, n_msgs)
+            print(f"{fmt:<13}{size / 2**20:>9.1f}{wt:>9.1f}"
+                  + "".join(f"{n_msgs / res[m]['s']:>20,.0f}{res[m]['rss_mb']:>8.0f}"
+                            for m in modes), flush=True)
 
 
 if __name__ == "__main__":
