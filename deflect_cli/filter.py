@@ -177,6 +177,20 @@ def _weigh(terms_ll, active, logw_prev, w):  # type: ignore[no-untyped-def]
     return mx + np.log(tot), 1.0 / ss, dropped, False
 
 
+@numba.njit(cache=True, fastmath=FLAGS)
+def _term_means(terms_ll, use, w, out):  # type: ignore[no-untyped-def]
+    """Posterior-weighted mean of each used term's log-likelihood, Σ_n w_n ℓ_k,n (0 for a term
+    not used at this step); particles of zero weight do not count (their ℓ may be −inf)."""
+    K, N = terms_ll.shape
+    for k in range(K):
+        acc = 0.0
+        if use[k]:
+            for n in range(N):
+                if w[n] > 0.0:
+                    acc += w[n] * terms_ll[k, n]
+        out[k] = acc
+
+
 @numba.njit(cache=True)
 def _weighted_quantiles(d, w, p_lo, p_hi, bins):  # type: ignore[no-untyped-def]
     """Inverted-CDF weighted quantiles of ``d (N,)``: the smallest d whose cumulative weight
@@ -278,6 +292,7 @@ class StepResult:
     ess: float
     log_evidence_step: float
     collapsed: bool
+    loglik: FloatArray  # (K,) posterior-weighted mean log-likelihood per term, 0 where unused
 
 
 @dataclass
@@ -289,6 +304,8 @@ class FilterResult:
     hi: FloatArray
     ess: FloatArray  # (T,)
     log_evidence_step: FloatArray  # (T,)
+    loglik: FloatArray  # (T, K) per term: posterior-weighted mean log-likelihood, 0 without data
+    terms: tuple[str, ...] = ()  # the terms' names, the columns of ``loglik``
     collapsed_steps: int = 0
     dropped_terms: dict[str, int] = field(default_factory=dict)
     steps: int = 0
@@ -335,6 +352,7 @@ class ParticleFilter:
         self._theta = np.zeros((self.m, N))
         self._ll = np.zeros((len(self.terms), N))
         self._active = np.zeros(len(self.terms), dtype=np.bool_)
+        self._loglik = np.zeros(len(self.terms))
         self._w = np.full(N, 1.0 / N)
         self._logw = np.full(N, -np.log(N))
         self._noise = VonMisesNoise(settings.kappa_system)
@@ -369,8 +387,9 @@ class ParticleFilter:
         self.predict()
         inc, ess, collapsed = self.weigh(observations)
         mean, lo, hi = self.summarise()
+        loglik = self._loglik.copy()
         self.resample(ess)
-        return StepResult(mean, lo, hi, ess, inc, collapsed)
+        return StepResult(mean, lo, hi, ess, inc, collapsed, loglik)
 
     def _take_reference(self, reference: FloatArray) -> None:
         fresh = ~np.isnan(reference)
@@ -399,6 +418,7 @@ class ParticleFilter:
             self._active[k] = True
             term.loglik(self._ctx, obs, self._ll[k])
         inc, ess, dropped, collapsed = _weigh(self._ll, self._active, self._logw, self._w)
+        _term_means(self._ll, self._active & ~dropped, self._w, self._loglik)
         if dropped.any():
             for d in np.flatnonzero(dropped):
                 self.dropped_terms[self.terms[int(d)].name] += 1
@@ -445,6 +465,7 @@ class ParticleFilter:
         res = FilterResult(
             mean=np.empty((T, self.m)), lo=np.empty((T, self.m)), hi=np.empty((T, self.m)),
             ess=np.empty(T), log_evidence_step=np.empty(T),
+            loglik=np.empty((T, len(self.terms))), terms=tuple(t.name for t in self.terms),
         )
         try:
             for t in range(T):
@@ -452,6 +473,7 @@ class ParticleFilter:
                 res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
                 res.ess[t] = r.ess
                 res.log_evidence_step[t] = r.log_evidence_step
+                res.loglik[t] = r.loglik
                 res.steps = t + 1
                 if progress is not None and (t + 1) % 100 == 0:
                     progress(t + 1)
@@ -463,6 +485,7 @@ class ParticleFilter:
             res.mean, res.lo, res.hi = res.mean[:k], res.lo[:k], res.hi[:k]
             res.ess = res.ess[:k]
             res.log_evidence_step = res.log_evidence_step[:k]
+            res.loglik = res.loglik[:k]
         res.collapsed_steps = self.collapsed_steps
         res.dropped_terms = dict(self.dropped_terms)
         return res

@@ -64,14 +64,23 @@ def test_run_writes_the_contract(recording, tmp_path):
     expected = ["stamp_ns", "t"]
     for j in ARM4_JOINTS:
         expected += [j, f"{j}_lo", f"{j}_hi", f"{j}_ref"]
-    expected += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess", "log_evidence_step"]
+    expected += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "grasp_point_qx",
+                 "grasp_point_qy", "grasp_point_qz", "grasp_point_qw", "ess", "log_evidence_step",
+                 "loglik_reference", "loglik_link2", "loglik_link3", "loglik_ee"]
     assert list(est.columns) == expected
+    q = est[["grasp_point_qx", "grasp_point_qy", "grasp_point_qz", "grasp_point_qw"]].to_numpy()
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
     assert est["stamp_ns"].dtype == np.int64 and est["t"].iloc[0] == 0.0
     assert np.isfinite(est.to_numpy(dtype=float)).all()
     for j in ARM4_JOINTS:
         assert (est[f"{j}_lo"] <= est[j]).all() and (est[j] <= est[f"{j}_hi"]).all()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ticks"] == len(est)
+    # each fused sensor's share: 0 exactly where it had no data (the marker's dropouts)
+    for name in ("reference", "link2", "link3", "ee"):
+        assert (est[f"loglik_{name}"] == 0.0).sum() == summary["streams"][name]["missing_at_tick"]
+    assert summary["streams"]["ee"]["missing_at_tick"] > 0
+    assert summary["loglik_total"]["ee"] == pytest.approx(est["loglik_ee"].sum(), rel=1e-9)
     assert summary["log_evidence"] == pytest.approx(est["log_evidence_step"].sum(), rel=1e-9)
     assert summary["input"]["format"] == "mcap" and len(summary["input"]["sha256"]) == 64
     assert summary["streams"]["ee"]["missing_at_tick"] > 0  # the simulator's dropout bursts

@@ -73,12 +73,16 @@ def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.D
         cols[f"{j}_hi"] = mean[:, k] + (result.hi[:, k] - result.mean[:, k])
         cols[f"{j}_ref"] = wrap(inputs.reference_held[:n, k])
     if config.report.frames:
-        pos, _ = robot.batched_fk(config.report.frames)(mean)
+        pos, quat = robot.batched_fk(config.report.frames)(mean)
         for i, f in enumerate(config.report.frames):
             for a, c in enumerate("xyz"):
                 cols[f"{f}_{c}"] = pos[:, i, a]
+            for a, c in enumerate(("qx", "qy", "qz", "qw")):
+                cols[f"{f}_{c}"] = quat[:, i, a]
     cols["ess"] = result.ess
     cols["log_evidence_step"] = result.log_evidence_step
+    for k, name in enumerate(result.terms):
+        cols[f"loglik_{name}"] = result.loglik[:, k]
     return pd.DataFrame(cols)
 
 
@@ -120,6 +124,9 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         "collapsed_steps": result.collapsed_steps,
         "dropped_terms": result.dropped_terms,
         "log_evidence": result.log_evidence,
+        # each fused term's share: Σ over ticks of its posterior-weighted mean log-likelihood
+        "loglik_total": {name: float(np.sum(result.loglik[:, k]))
+                         for k, name in enumerate(result.terms)},
         "ess_mean": float(np.mean(result.ess)) if result.steps else 0.0,
         "run_time_s": round(run_time_s, 3),
         "config": jsonable(config.raw),
