@@ -174,7 +174,9 @@ def simulate_robot(name: str, duration: float, bend: float, seed: int, rate_hz: 
     spec = ROBOTS[name]
     robot = load_robot(spec)
     gain = gain_for_bend(robot, bend)
-    settings = SimulateSettings(duration_s=duration, gain=gain, imu_rate_hz=rate_hz)
+    # the gravity model only (no per-joint spread, no play): the truth below is θref + k·g
+    settings = SimulateSettings(duration_s=duration, gain=gain, imu_rate_hz=rate_hz,
+                                compliance_spread=0.0, backlash_deg=0.0)
     sims = [SimImu(f, f"/imu/{f}", f) for f in (imus or spec.imus)]
     sim = simulate(robot, "/joint_states", sims, [], settings, seed=seed)
     return robot, sim, gain, settings

@@ -59,6 +59,8 @@ class RobotConfig:
     joints: tuple[str, ...] = key(strings(nonempty=True))
     base_frame: str | None = key(optional(string()), None)
     hold: Mapping[str, float] = key(table_of_numbers, {})
+    # rad per N·m: θeff ≈ θref + c·g(θref) per state joint (deflect calibrate fits it)
+    compliance: Mapping[str, float] = key(table_of_numbers, {})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -76,12 +78,14 @@ class FilterConfig:
     preset: str = key(string(("deflect", "paper")), "deflect")
     particles: int = key(number(2, 10_000_000, integer=True), _FILTER.particles)
     seed: int = key(number(0, integer=True), _FILTER.seed)
-    kappa_initial: float = key(number(0.0), _FILTER.kappa_initial)
+    kappa_initial: float | None = key(optional(number(0.0)), _FILTER.kappa_initial)
     kappa_system: float = key(number(0.0), _FILTER.kappa_system)
     state: str = key(string(STATES), _FILTER.state)
     resampling: str = key(string(tuple(SCHEMES)), _FILTER.resampling)
     resample_below: float = key(number(0.0, 1.0), _FILTER.resample_below)
     level: float = key(number(0.0, 1.0, lo_open=True, hi_open=True), _FILTER.level)
+    # offset state: the prior allows the most loaded joint to deflect this much (1σ, degrees)
+    prior_bend_deg: float = key(number(0.0, 90.0), 5.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +108,7 @@ class VariantConfig:
 
 PAPER_PRESET = {"kappa_initial": 0.1, "kappa_system": 5.0, "state": "absolute",
                 "particles": 2048, "resample_below": 1.0}
+PAPER_KAPPA_W = 15.0  # the paper's κw for the reference angles (Table I)
 
 
 #: simulate.* keys whose values are not numbers >= 0 (the rest are rates, noise levels, times)
@@ -270,12 +275,20 @@ def apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
     if section == "variant" and k.startswith("set."):
         target.setdefault("set", {})[k[4:]] = value
         return
-    if "." in k and section != "direct_fusion":
-        raise ConfigError(f"--set {dotted}: '{k}' is not a key of [{section}]")
-    if section == "direct_fusion" and k.startswith("joints."):
-        target.setdefault("joints", {})[k[7:]] = value
+    table, _, sub = k.partition(".")
+    if sub:
+        if (section, table) not in _TABLE_KEYS:
+            raise ConfigError(f"--set {dotted}: '{k}' is not a key of [{section}]")
+        inner = target.setdefault(table, {})
+        if not isinstance(inner, dict):
+            raise ConfigError(f"--set {dotted}: {section}.{table} is not a table")
+        inner[sub] = value
         return
     target[k] = value
+
+
+#: keys whose value is a table of joint = value, addressed further: robot.compliance.JOINT
+_TABLE_KEYS = {("direct_fusion", "joints"), ("robot", "hold"), ("robot", "compliance")}
 
 
 def _check_table(keys: Mapping[str, Key], table: Any, where: str, base: Path | None,
@@ -326,6 +339,12 @@ def _check_array(section: str, keys: Mapping[str, Key], items: Any, where: str,
 def _check_cross(sec: dict[str, Any], raw: dict[str, Any]) -> None:
     """Checks across sections: direct fusion, unique stream names, variants."""
     joints = sec["robot"]["joints"]
+    for j in sec["robot"]["compliance"]:
+        if j not in joints:
+            raise ConfigError(
+                f"robot.compliance.{j}: not a state joint{did_you_mean(j, joints)} "
+                f"(robot.joints: {', '.join(joints)})"
+            )
     for j in sec["direct_fusion"]["joints"]:
         if j not in joints:
             raise ConfigError(
@@ -399,6 +418,9 @@ def build_config(
         for k, v in PAPER_PRESET.items():
             if k not in given:
                 sec["filter"][k] = v
+        ref_given = raw.get("reference", {}) if isinstance(raw.get("reference"), dict) else {}
+        if "kappa" not in ref_given and "reference" in sec:
+            sec["reference"]["kappa"] = PAPER_KAPPA_W
     t = sec["time"]
     if t["rate_hz"] is not None:  # a fixed rate replaces the tick stream (even via --set)
         t["tick"] = None

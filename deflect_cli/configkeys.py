@@ -19,7 +19,7 @@ from deflect_cli.errors import ConfigError
 
 __all__ = ["Check", "Key", "any_table", "boolean", "covariance", "default_of", "did_you_mean",
            "key", "matrix", "number", "number_or_numbers", "numbers", "optional", "pairs_table",
-           "schema_of", "string", "strings", "table_of_numbers"]
+           "schema_of", "string", "strings", "table_of_numbers", "unit_quaternion"]
 
 Check = Callable[[str, Any], Any]
 
@@ -153,6 +153,15 @@ def covariance(key: str, v: Any) -> Any:
     if isinstance(v, list) and v and isinstance(v[0], list):
         return matrix(3, 3)(key, v)
     return numbers(3, lo=0.0)(key, v)
+
+
+def unit_quaternion(key: str, v: Any) -> Any:
+    """An xyzw quaternion of non-zero norm, returned normalised."""
+    q = numbers(4)(key, v)
+    norm = sum(x * x for x in q) ** 0.5
+    if not norm > 1e-9:
+        raise ConfigError(f"{key}: a quaternion [x, y, z, w] of non-zero norm, got {v!r}")
+    return tuple(x / norm for x in q)
 
 
 def did_you_mean(word: str, options: Sequence[str] | Mapping[str, Any]) -> str:

@@ -1,8 +1,26 @@
 """The particle filter of the paper (Sec. III-A, III-D): predict, weigh, summarise, resample.
 
-State: ``filter.state = "absolute"`` tracks θeff itself (the paper); ``"offset"`` tracks
-Δθ = θeff − θref, so particles move with the reference and the system noise only covers how
-the deflection changes. Both use the same likelihood terms on θeff and give the same outputs.
+States. ``filter.state = "absolute"`` tracks θeff itself, as the paper does: the encoders are
+an observation, VM(κw)(θref − θeff) per joint and tick, the particles a random walk. The default
+``"offset"`` tracks the deflection Δ = θeff − μ around the model's expectation μ = θref + c·g(θref)
+(c the compliance, 0 unless calibrated; g the gravity torque). There the encoders define μ
+rather than observe anything: their term VM(κw)(−Δ) is the *prior* on the deflection, so it
+enters through the dynamics, not the weights. Δ is a stationary first-order autoregression on
+the circle, Δ_t = ρ·Δ_{t−1} + v_t, v ~ VM(κv), with ρ = √(1 − κw/κv) per joint, whose
+stationary spread is the prior's (≈ 1/√κw): a weakly observed joint is pulled back to μ
+instead of wandering, and the log evidence is that of the sensors alone.
+
+Joints no term can see. In the offset state a joint whose value changes no sensor term's
+likelihood (:func:`resolved_joints`: e.g. a base yaw joint under axis-symmetric IMU terms, a
+wrist when the only marker is truth) is not sampled: its particles stay at Δ = 0, its estimate
+is μ exactly and its interval the prior's, where sampling would only add Monte-Carlo noise of a
+posterior as wide as the prior.
+
+First tick. Particles start around μ (offset: Δ ~ VM(κ0), κ0 by default the prior's κw) and
+the first weighting is tempered (an SMC sampler: the likelihood raised to β from 0 to 1 in
+steps that keep the ESS at half the particles, with resampling and Metropolis moves between
+steps), so that a likelihood far narrower than the initial spread does not collapse the cloud
+onto one particle.
 
 Conventions: particles are stored as ``(m, N)`` (joint-major) so that loops over particles are
 contiguous; :attr:`ParticleFilter.particles` gives the usual ``(N, m)`` view. Weights are kept
@@ -26,12 +44,20 @@ from numpy.typing import NDArray
 from deflect_cli.fastmath import FLAGS, sincos
 from deflect_cli.fastmath import wrap as fm_wrap
 from deflect_cli.kinematics import RobotModel
+from deflect_cli.noise import VonMisesNoise, central_half_width
 from deflect_cli.resampling import SCHEMES
 from deflect_cli.sensors.base import StepContext, Term, frames_needed
 
 FloatArray = NDArray[np.float64]
 
 STATES = ("absolute", "offset")
+
+#: the fraction of the particles below which a tick's ESS counts as degenerate
+LOW_ESS = 0.01
+
+#: per tick, the compliance errors' jitter as a fraction of their prior spread (keeps the
+#: particles of a static parameter from collapsing onto a few values under resampling)
+E_JITTER = 0.002
 
 
 @dataclass(frozen=True)
@@ -42,7 +68,7 @@ class FilterSettings:
     """
 
     particles: int = 2048
-    kappa_initial: float = 1.0
+    kappa_initial: float | None = None  # None: the prior's κw (offset), 0.1 (absolute)
     kappa_system: float = 1000.0
     state: str = "offset"
     resampling: str = "stratified"
@@ -53,7 +79,8 @@ class FilterSettings:
     def __post_init__(self) -> None:
         if self.particles < 2:
             raise ValueError("'particles' must be >= 2")
-        if not (self.kappa_initial >= 0 and np.isfinite(self.kappa_initial)):
+        k0 = self.kappa_initial
+        if k0 is not None and not (k0 >= 0 and np.isfinite(k0)):
             raise ValueError("'kappa_initial' must be finite and >= 0")
         if not (self.kappa_system >= 0 and np.isfinite(self.kappa_system)):
             raise ValueError("'kappa_system' must be finite and >= 0")
@@ -67,55 +94,32 @@ class FilterSettings:
             raise ValueError("'level' must be in (0, 1)")
 
 
-class VonMisesNoise:
-    """Draws from VM(κ, 0) by an inverse-CDF table.
-
-    Why not ``Generator.vonmises``: its rejection sampler costs ~75 ns a draw here, more than
-    the whole rest of a filter step at N = 2048. The table holds the quantile function at
-    4097 equally spaced probabilities, computed once from the exact density by cumulative
-    quadrature on a fine grid; a draw is one uniform and a linear interpolation (error in the
-    quantile below 1e-4 of the distribution's width except in the outer 1/4096 tails).
-    """
-
-    K = 4096
-
-    def __init__(self, kappa: float) -> None:
-        self.kappa = float(kappa)
-        half = np.pi if kappa < 1.0 else min(np.pi, 14.0 / np.sqrt(kappa))
-        x = np.linspace(-half, half, 200_001)
-        # density ∝ exp(κ(cos x − 1)): scaled so that large κ does not overflow
-        dens = np.exp(self.kappa * (np.cos(x) - 1.0))
-        cdf = np.concatenate([[0.0], np.cumsum(0.5 * (dens[1:] + dens[:-1]) * np.diff(x))])
-        cdf /= cdf[-1]
-        u = np.linspace(0.0, 1.0, self.K + 1)
-        self.table = np.interp(u, cdf, x)
-
-    def add_to(self, x: FloatArray, rng: np.random.Generator) -> None:
-        """``x ← wrap(x + v)``, v ~ VM(κ, 0) elementwise, in place; x is (m, N)."""
-        # float32 uniforms: 2^-24 resolution is far finer than the 4096-step table
-        u = rng.random(x.shape, dtype=np.float32)
-        _add_noise_kernel(x, u, self.table)
-
-
-@numba.njit(cache=True, fastmath=FLAGS)
-def _add_noise_kernel(x, u, table):  # type: ignore[no-untyped-def]
-    m, N = x.shape
-    K = table.shape[0] - 1
-    for j in range(m):
-        for n in range(N):
-            s = u[j, n] * K
-            i = min(int(s), K - 1)
-            f = s - i
-            x[j, n] = fm_wrap(x[j, n] + table[i] + f * (table[i + 1] - table[i]))
-
-
 @numba.njit(cache=True, fastmath=FLAGS)
 def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
-    m, N = x.shape
+    m, N = out.shape
     for j in range(m):
         r = ref[j]
         for n in range(N):
             out[j, n] = fm_wrap(x[j, n] + r)
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _shift_wrap_e(x, e_joint, ref, g, out):  # type: ignore[no-untyped-def]
+    """θ = wrap(Δ + μ + e·g): rows 0..m−1 of x are Δ, row m + i the compliance error e of joint
+    e_joint[i]; g the gravity torque of this tick."""
+    m, N = out.shape
+    for j in range(m):
+        r = ref[j]
+        for n in range(N):
+            out[j, n] = x[j, n] + r
+    for i in range(e_joint.shape[0]):
+        j = e_joint[i]
+        gj = g[j]
+        for n in range(N):
+            out[j, n] += gj * x[m + i, n]
+    for j in range(m):
+        for n in range(N):
+            out[j, n] = fm_wrap(out[j, n])
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -306,8 +310,13 @@ class FilterResult:
     log_evidence_step: FloatArray  # (T,)
     loglik: FloatArray  # (T, K) per term: posterior-weighted mean log-likelihood, 0 without data
     terms: tuple[str, ...] = ()  # the terms' names, the columns of ``loglik``
+    resolved: tuple[bool, ...] = ()  # per joint: sampled (True) or held at μ (offset state)
     collapsed_steps: int = 0
     dropped_terms: dict[str, int] = field(default_factory=dict)
+    low_ess_steps: int = 0  # ticks whose ESS fell below LOW_ESS of the particles
+    tempering_stages: int = 0  # likelihood steps of the first tick's tempered weighting
+    # per joint carrying one: the compliance error's posterior mean and sd at the last tick
+    compliance_error: dict[str, tuple[float, float]] = field(default_factory=dict)
     steps: int = 0
     interrupted: bool = False  # stopped by the user: the arrays hold the first ``steps`` ticks
 
@@ -316,18 +325,81 @@ class FilterResult:
         return float(np.sum(self.log_evidence_step[: self.steps]))
 
 
+def resolved_joints(robot: RobotModel, terms: Sequence[Term], mu: FloatArray,
+                    observations: Sequence[FloatArray | None], rng: np.random.Generator,
+                    samples: int = 64, step: float = 0.5) -> NDArray[np.bool_]:
+    """Which joints some sensor term's likelihood depends on, tested numerically.
+
+    For each term that is not the encoders' own (``Term.encodes_reference``) and has an
+    observation, its log-likelihood is evaluated at ``samples`` configurations around ``mu``
+    (m,) and again with one joint moved by ``step`` rad; a joint that changes no term's value
+    (to 1e-9 relative) is unresolved. This finds the invariances of the terms themselves, e.g.
+    an axis-symmetric Bingham's indifference to rotations about the world vertical, so a base
+    yaw joint seen only by such IMUs is unresolved.
+
+    Returns
+    -------
+    (m,) bool
+    """
+    m = robot.m
+    data = [(t, o) for t, o in zip(terms, observations, strict=True)
+            if o is not None and not t.encodes_reference and not t.is_missing(o)]
+    out = np.zeros(m, dtype=np.bool_)
+    if not data:
+        return out
+    frames = frames_needed([t for t, _ in data])
+    fk = robot.batched_fk(frames) if frames else None
+    index = {f: i for i, f in enumerate(frames)}
+    for t, _ in data:
+        t.bind(index)
+    theta = np.asarray(mu, dtype=float)[:, None] + rng.normal(0.0, 0.3, size=(m, samples))
+    pos = np.zeros((len(frames), 3, samples))
+    quat = np.zeros((len(frames), 4, samples))
+
+    def values(th: FloatArray) -> FloatArray:
+        th = (th + np.pi) % (2 * np.pi) - np.pi
+        if fk is not None:
+            fk.evaluate_soa(np.ascontiguousarray(th), pos, quat)
+        ctx = StepContext(np.ascontiguousarray(th), pos, quat)
+        ll = np.empty((len(data), samples))
+        for k, (term, obs) in enumerate(data):
+            term.loglik(ctx, obs, ll[k])
+        return ll
+
+    base = values(theta)
+    for j in range(m):
+        moved = theta.copy()
+        moved[j] += step
+        d = np.abs(values(moved) - base)
+        scale = 1.0 + np.abs(base)
+        out[j] = bool(np.any(d > 1e-9 * scale))
+    return out
+
+
 class ParticleFilter:
-    """Particles over θeff (or Δθ), likelihood = Σ of the sensor terms' log-likelihoods.
+    """Particles over θeff (absolute) or the deflection Δ (offset); the likelihood is the sum of
+    the sensor terms' log-likelihoods (see the module docstring for the model).
 
     Parameters
     ----------
     robot : the kinematic model; ``robot.joints`` is the state
-    terms : the likelihood terms (reference angles, frame positions, frame orientations, ...)
+    terms : the likelihood terms (encoders, frame orientations, frame poses, ...)
     settings : hyperparameters
+    prior_kappa : (m,) κw per joint, the encoders' von Mises concentration: the offset state's
+        prior on the deflection (its AR(1) target spread, and κ0 by default). Default: the
+        encoder term's own (``Term.kappa`` of the term with ``encodes_reference``), else 0.
+    resolved : (m,) bool, the joints to sample in the offset state (default all; see
+        :func:`resolved_joints`); ignored in the absolute state
+    compliance_sd : (m,) the prior standard deviation (rad per N·m) of each joint's compliance
+        error e (offset state): joints with a positive value carry e in their particles, and
+        θeff = μ + Δ + e·g(θref), so the deflection follows the gravity torque as the posture
+        changes (the gravity torques per tick are given to :meth:`run`)
     """
 
     def __init__(
-        self, robot: RobotModel, terms: Sequence[Term], settings: FilterSettings
+        self, robot: RobotModel, terms: Sequence[Term], settings: FilterSettings,
+        prior_kappa: FloatArray | None = None, resolved: NDArray[np.bool_] | None = None,
+        compliance_sd: FloatArray | None = None,
     ) -> None:
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
@@ -338,6 +410,7 @@ class ParticleFilter:
         self.m = robot.m
         N = settings.particles
         self.N = N
+        self.offset = settings.state == "offset"
         frames = frames_needed(self.terms)
         self._fk = robot.batched_fk(frames) if frames else None
         if self._fk is not None:
@@ -352,40 +425,91 @@ class ParticleFilter:
         self._theta = np.zeros((self.m, N))
         self._ll = np.zeros((len(self.terms), N))
         self._active = np.zeros(len(self.terms), dtype=np.bool_)
+        # in the offset state the encoders' term is the prior (dynamics), not a weight
+        self._weighed = np.array([not (self.offset and t.encodes_reference) for t in self.terms],
+                                 dtype=np.bool_)
         self._loglik = np.zeros(len(self.terms))
         self._w = np.full(N, 1.0 / N)
         self._logw = np.full(N, -np.log(N))
-        self._noise = VonMisesNoise(settings.kappa_system)
+        if prior_kappa is None:
+            enc = [t for t in self.terms if t.encodes_reference]
+            prior_kappa = (np.broadcast_to(np.asarray(getattr(enc[0], "kappa", 0.0)), (self.m,))
+                           if enc else np.zeros(self.m))
+        self.prior_kappa = np.asarray(prior_kappa, dtype=float).copy()
+        kv = settings.kappa_system
+        # AR(1) on the circle with the prior's stationary spread: ρ² = 1 − κw/κv (offset only)
+        self._rho = (np.sqrt(np.clip(1.0 - self.prior_kappa / kv, 0.0, 1.0)) if self.offset and kv
+                     else np.ones(self.m))
+        self.resolved = (np.ones(self.m, dtype=np.bool_) if resolved is None or not self.offset
+                         else np.asarray(resolved, dtype=np.bool_).copy())
+        self._noise = VonMisesNoise(kv)
         self._scheme = SCHEMES[settings.resampling]
         self.rng = np.random.default_rng(settings.seed)
-        # initial particles ~ VM(κ0, 0)^m (paper, Sec. III-D)
-        self._x = np.zeros((self.m, N))
-        self._x_spare = np.empty((self.m, N))
-        VonMisesNoise(settings.kappa_initial).add_to(self._x, self.rng)
-        self._ref = np.full(self.m, np.nan)  # latest θref per joint, NaN until first seen
+        k0 = settings.kappa_initial
+        self._kappa0 = (np.broadcast_to(np.asarray(k0, dtype=float), (self.m,)).copy()
+                        if k0 is not None else
+                        (self.prior_kappa.copy() if self.offset else np.full(self.m, 0.1)))
+        # the compliance errors carried by the particles (offset state): rows m.. of x
+        sd = np.zeros(self.m) if compliance_sd is None or not self.offset else \
+            np.asarray(compliance_sd, dtype=float)
+        self._e_joint = np.flatnonzero((sd > 0) & self.resolved).astype(np.int64)
+        self._e_sd = sd[self._e_joint]
+        self._e_noise = VonMisesNoise(1e4)
+        self._e_z = np.zeros((self._e_sd.size, N))
+        self._e_step = 100.0 * E_JITTER * self._e_sd
+        self._g = np.zeros(self.m)  # this tick's gravity torque
+        rows = self.m + self._e_joint.shape[0]
+        self._x = np.zeros((rows, N))
+        self._x_spare = np.empty((rows, N))
+        self._started = False
+        self._ref = np.full(self.m, np.nan)  # latest μ per joint, NaN until first seen
         self._ref0 = np.zeros(self.m)  # the same, 0 until first seen: the offset state's shift
         self._ctx = StepContext(self._theta, self._pos, self._quat)
         self.dropped_terms = {t.name: 0 for t in self.terms}
         self.collapsed_steps = 0
+        self.tempering_stages = 0
+        # the interval of an unsampled joint: the prior's central interval around μ
+        self._prior_half = np.array([central_half_width(k, settings.level)
+                                     for k in self.prior_kappa])
 
     @property
     def particles(self) -> FloatArray:
-        """The current particles (N, m): θeff, or Δθ for the offset state."""
-        return self._x.T
+        """The current particles (N, m): θeff, or Δ for the offset state."""
+        return self._x[: self.m].T
+
+    @property
+    def compliance_error(self) -> dict[int, tuple[float, float]]:
+        """Per joint carrying one: the weighted mean and standard deviation of its compliance
+        error e (rad per N·m) in the current particles."""
+        out = {}
+        for i, j in enumerate(self._e_joint):
+            e = self._x[self.m + i]
+            mean = float(np.sum(self._w * e))
+            out[int(j)] = (mean, float(np.sqrt(max(np.sum(self._w * (e - mean) ** 2), 0.0))))
+        return out
 
     @property
     def weights(self) -> FloatArray:
         return self._w
 
-    def step(self, reference: FloatArray, observations: Sequence[FloatArray | None]) -> StepResult:
+    def step(self, reference: FloatArray, observations: Sequence[FloatArray | None],
+             gravity: FloatArray | None = None) -> StepResult:
         """One tick: predict, weigh by every observed term, summarise, resample.
 
-        reference : (m,) θref at this tick, NaN for joints without a fresh value
+        reference : (m,) μ at this tick (θref, plus c·g(θref) with a compliance model), NaN for
+            joints without a fresh value
         observations : one per term (same order), None or containing NaN when missing
+        gravity : (m,) g(θref) at this tick (for the compliance errors; None: unchanged)
         """
         self._take_reference(reference)
-        self.predict()
-        inc, ess, collapsed = self.weigh(observations)
+        if gravity is not None:
+            self._g[...] = gravity
+        if not self._started:
+            self._start()
+            inc, ess, collapsed = self.weigh_tempered(observations)
+        else:
+            self.predict()
+            inc, ess, collapsed = self.weigh(observations)
         mean, lo, hi = self.summarise()
         loglik = self._loglik.copy()
         self.resample(ess)
@@ -396,28 +520,70 @@ class ParticleFilter:
         self._ref[fresh] = reference[fresh]
         self._ref0[fresh] = reference[fresh]
 
-    def predict(self) -> None:
-        """x ← wrap(x + v), v ~ VM(κv, 0)^m (paper, Sec. IV-A, "Our Settings"); θeff of every
-        particle (the offset state adds θref); FK of every frame a term needs."""
-        self._noise.add_to(self._x, self.rng)
-        if self.settings.state == "offset":
+    def _start(self) -> None:
+        """Initial particles ~ VM(κ0) per joint around μ (offset: Δ around 0; absolute: θeff
+        around the first θref, where the paper centres them at 0 with κ0 = 0.1 — nearly
+        uniform either way) (paper, Sec. III-D)."""
+        for j in range(self.m):
+            row = self._x[j:j + 1]
+            row[...] = 0.0
+            if self.resolved[j]:
+                VonMisesNoise(float(self._kappa0[j])).add_to(row, self.rng)
+            if not self.offset:
+                row += self._ref0[j]
+        self._x[: self.m] = (self._x[: self.m] + np.pi) % (2 * np.pi) - np.pi
+        self._x[self.m:] = self._e_sd[:, None] * self.rng.standard_normal((self._e_sd.size,
+                                                                           self.N))
+        self._started = True
+        self._evaluate_theta()
+
+    def _evaluate_theta(self) -> None:
+        """θeff of every particle (the offset state adds μ), and the FK its terms need."""
+        if self._e_joint.size:
+            _shift_wrap_e(self._x, self._e_joint, self._ref0, self._g, self._theta)
+        elif self.offset:
             _shift_wrap(self._x, self._ref0, self._theta)
         else:
             self._theta[...] = self._x
         if self._fk is not None:
             self._fk.evaluate_soa(self._theta, self._pos, self._quat)
 
-    def weigh(self, observations: Sequence[FloatArray | None]) -> tuple[float, float, bool]:
-        """Σ of the observed terms' log-likelihoods, times the predictive weights, normalised
-        (paper, Sec. III-A, the weights β with the maximum subtracted); the collapse rule.
-        Returns (log-evidence increment, ESS, collapsed)."""
+    def predict(self) -> None:
+        """x ← wrap(ρ·x + v), v ~ VM(κv, 0)^m (paper, Sec. IV-A, "Our Settings": ρ = 1; the
+        offset state's ρ < 1 reverts to the prior); the compliance errors e get a small jitter
+        (E_JITTER of their prior per tick) so that resampling does not exhaust them; then θeff
+        and FK."""
+        m = self.m
+        d = self._x[:m]
+        if self.offset:
+            d *= self._rho[:, None]
+        self._noise.add_to(d, self.rng)
+        if not self.resolved.all():
+            d[~self.resolved] = 0.0
+        if self._e_joint.size:
+            # N(0, 1) from the von Mises table of κ = 1e4 scaled by 100: Gaussian to far beyond
+            # 5σ, and a quarter of numpy's normal sampler's cost here
+            z = self._e_z
+            z.fill(0.0)
+            self._e_noise.add_to(z, self.rng)
+            self._x[m:] += self._e_step[:, None] * z
+        self._evaluate_theta()
+
+    def _term_logliks(self, observations: Sequence[FloatArray | None]) -> None:
         for k, (term, obs) in enumerate(zip(self.terms, observations, strict=True)):
             if obs is None or term.is_missing(obs):
                 self._active[k] = False
                 continue
             self._active[k] = True
             term.loglik(self._ctx, obs, self._ll[k])
-        inc, ess, dropped, collapsed = _weigh(self._ll, self._active, self._logw, self._w)
+
+    def weigh(self, observations: Sequence[FloatArray | None]) -> tuple[float, float, bool]:
+        """Σ of the observed terms' log-likelihoods, times the predictive weights, normalised
+        (paper, Sec. III-A, the weights β with the maximum subtracted); the collapse rule.
+        Returns (log-evidence increment, ESS, collapsed)."""
+        self._term_logliks(observations)
+        inc, ess, dropped, collapsed = _weigh(self._ll, self._active & self._weighed,
+                                              self._logw, self._w)
         _term_means(self._ll, self._active & ~dropped, self._w, self._loglik)
         if dropped.any():
             for d in np.flatnonzero(dropped):
@@ -426,12 +592,97 @@ class ParticleFilter:
             self.collapsed_steps += 1
         return float(inc), float(ess), bool(collapsed)
 
+    def _log_prior0(self, x: FloatArray) -> FloatArray:
+        """log of the initial particles' density (N,), up to a constant: VM(κ0) per joint and
+        N(0, sd²) per compliance error (the tempering's moves target prior × likelihood^β)."""
+        m = self.m
+        centre = np.zeros(m) if self.offset else self._ref0
+        d = x[:m] - centre[:, None]
+        lp = np.sum(self._kappa0[:, None] * np.cos(d), axis=0)
+        if self._e_joint.size:
+            z = x[m:] / self._e_sd[:, None]
+            lp = lp - 0.5 * np.sum(z * z, axis=0)
+        return np.asarray(lp)
+
+    def weigh_tempered(self, observations: Sequence[FloatArray | None],
+                       moves: int = 3, max_stages: int = 60) -> tuple[float, float, bool]:
+        """The first weighting as a sequence of tempered steps (module docstring): each step
+        raises β as far as keeps the incremental weights' ESS at N/2, then resamples and moves
+        every particle by ``moves`` random-walk Metropolis steps targeting prior × L^β.
+        Returns (log-evidence increment, ESS, collapsed) like :meth:`weigh`."""
+        self._term_logliks(observations)
+        use = self._active & self._weighed
+        total = _total(self._ll, use)
+        if not np.isfinite(total).any():  # nothing usable: the plain rule (drops, collapse)
+            return self.weigh(observations)
+        N = self.N
+        beta, log_z = 0.0, 0.0
+        stages = 0
+        lp = self._log_prior0(self._x)
+        while beta < 1.0 and stages < max_stages:
+            stages += 1
+            t = np.where(np.isfinite(total), total, -np.inf)
+            nb = _next_beta(t, beta, 0.5 * N)
+            inc = (nb - beta) * t
+            mx = np.max(inc)
+            w = np.exp(inc - mx)
+            log_z += mx + np.log(np.mean(w))
+            beta = nb
+            if beta >= 1.0:
+                self._w[:] = w / np.sum(w)
+                break
+            idx = self._scheme(w / np.sum(w), self.rng)
+            self._x = self._x[:, idx].copy()
+            total, lp = total[idx], lp[idx]
+            spread = self._spread() + 1e-9
+            fixed = np.concatenate([~self.resolved, np.zeros(self._e_sd.size, dtype=bool)])
+            for _ in range(moves):
+                prop = self._x + spread[:, None] * self.rng.standard_normal(self._x.shape)
+                prop[fixed] = self._x[fixed]
+                prop[: self.m] = (prop[: self.m] + np.pi) % (2 * np.pi) - np.pi
+                keep_x = self._x
+                self._x = prop
+                self._evaluate_theta()
+                self._term_logliks(observations)
+                t_new = _total(self._ll, use)
+                lp_new = self._log_prior0(prop)
+                log_a = (lp_new + beta * t_new) - (lp + beta * total)
+                ok = np.log(self.rng.random(N)) < np.where(np.isfinite(log_a), log_a, -np.inf)
+                self._x = np.where(ok[None, :], prop, keep_x)
+                total = np.where(ok, t_new, total)
+                lp = np.where(ok, lp_new, lp)
+        self._x = np.ascontiguousarray(self._x)
+        self._x_spare = np.empty_like(self._x)
+        self.tempering_stages = stages
+        # the final state's likelihoods and weights, for the summary and the term shares
+        self._evaluate_theta()
+        self._term_logliks(observations)
+        _term_means(self._ll, self._active, self._w, self._loglik)
+        ess = 1.0 / float(np.sum(self._w * self._w))
+        return float(log_z), ess, False
+
+    def _spread(self) -> FloatArray:
+        """Per state row, a scale for the Metropolis moves: half the particles' spread (the
+        circular one for angles, the standard deviation for compliance errors)."""
+        m = self.m
+        x = self._x
+        R = np.hypot(np.mean(np.cos(x[:m]), axis=1), np.mean(np.sin(x[:m]), axis=1))
+        sd = np.sqrt(-2.0 * np.log(np.clip(R, 1e-12, 1.0)))
+        return np.asarray(0.5 * np.concatenate([sd, np.std(x[m:], axis=1)]))
+
     def summarise(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Weighted circular mean of θeff per joint and the interval around it."""
+        """Weighted circular mean of θeff per joint and the interval around it (an unsampled
+        joint: μ, and the prior's interval)."""
         mean = np.empty(self.m)
         lo = np.empty(self.m)
         hi = np.empty(self.m)
         _summarise(self._theta, self._w, self.settings.level, mean, lo, hi)
+        if not self.resolved.all():
+            fixed = ~self.resolved
+            mu = (self._ref0[fixed] + np.pi) % (2 * np.pi) - np.pi
+            mean[fixed] = mu
+            lo[fixed] = mu - self._prior_half[fixed]
+            hi[fixed] = mu + self._prior_half[fixed]
         return mean, lo, hi
 
     def resample(self, ess: float) -> None:
@@ -452,11 +703,14 @@ class ParticleFilter:
         observations: Sequence[FloatArray],
         progress: Callable[[int], None] | None = None,
         keep_on_interrupt: bool = False,
+        gravity: FloatArray | None = None,
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
-        reference : (T, m) θref per tick (NaN where missing)
+        reference : (T, m) μ per tick (θref, plus c·g(θref) with a compliance model; NaN where
+            missing)
         observations : one (T, k) array per term, NaN rows where missing
+        gravity : (T, m) g(θref) per tick, for the compliance errors (see :meth:`step`)
         progress : called with the number of steps done, every 100 steps
         keep_on_interrupt : on KeyboardInterrupt, return the steps done so far (``interrupted``
             set, arrays cut to ``steps`` rows) instead of raising
@@ -466,14 +720,17 @@ class ParticleFilter:
             mean=np.empty((T, self.m)), lo=np.empty((T, self.m)), hi=np.empty((T, self.m)),
             ess=np.empty(T), log_evidence_step=np.empty(T),
             loglik=np.empty((T, len(self.terms))), terms=tuple(t.name for t in self.terms),
+            resolved=tuple(bool(r) for r in self.resolved),
         )
         try:
             for t in range(T):
-                r = self.step(reference[t], [o[t] for o in observations])
+                r = self.step(reference[t], [o[t] for o in observations],
+                              None if gravity is None else gravity[t])
                 res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
                 res.ess[t] = r.ess
                 res.log_evidence_step[t] = r.log_evidence_step
                 res.loglik[t] = r.loglik
+                res.low_ess_steps += r.ess < LOW_ESS * self.N
                 res.steps = t + 1
                 if progress is not None and (t + 1) % 100 == 0:
                     progress(t + 1)
@@ -488,4 +745,32 @@ class ParticleFilter:
             res.loglik = res.loglik[:k]
         res.collapsed_steps = self.collapsed_steps
         res.dropped_terms = dict(self.dropped_terms)
+        res.tempering_stages = self.tempering_stages
+        res.compliance_error = {self.robot.joints[j]: v for j, v in self.compliance_error.items()}
         return res
+
+
+def _total(terms_ll: FloatArray, use: NDArray[np.bool_]) -> FloatArray:
+    """Σ of the used terms' log-likelihoods per particle (NaN as −inf)."""
+    t = np.sum(terms_ll[use], axis=0) if use.any() else np.zeros(terms_ll.shape[1])
+    return np.where(np.isnan(t), -np.inf, t)
+
+
+def _next_beta(total: FloatArray, beta: float, target_ess: float) -> float:
+    """The largest β' in (β, 1] whose incremental weights exp((β' − β)·total) keep ESS ≥ target
+    (bisection; ESS falls as β' grows)."""
+    def ess(b: float) -> float:
+        inc = (b - beta) * total
+        w = np.exp(inc - np.max(inc))
+        return float(np.sum(w) ** 2 / np.sum(w * w))
+
+    if ess(1.0) >= target_ess:
+        return 1.0
+    lo, hi = beta, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if ess(mid) >= target_ess:
+            lo = mid
+        else:
+            hi = mid
+    return max(lo, beta + 1e-12)

@@ -197,6 +197,18 @@ class RobotModel:
             return pin.SE3.Identity()
         return self.data.oMf[self.model.getFrameId(self.base_frame)]
 
+    def base_rotation(self) -> FloatArray:
+        """The base frame's orientation in the model root (xyzw, w >= 0; identity without a
+        ``base_frame``). The root is the gravity-aligned world: IMU orientations live there,
+        while positions and marker poses are reported in the base frame."""
+        if self.base_frame is None:
+            return np.array([0.0, 0.0, 0.0, 1.0])
+        data = self.model.createData()
+        pin.framesForwardKinematics(self.model, data, self.q_hold)
+        q = pin.Quaternion(data.oMf[self.model.getFrameId(self.base_frame)].rotation).coeffs()
+        q = np.asarray(q, dtype=float).copy()
+        return -q if q[3] < 0 else q
+
     def frame_pose(
         self, theta: Sequence[float] | FloatArray, frame: str
     ) -> tuple[FloatArray, FloatArray]:

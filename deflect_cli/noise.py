@@ -227,3 +227,11 @@ def _add_noise_kernel(x, words, body, tail):  # type: ignore[no-untyped-def]
                 v = tail[i] + (s - i) * (tail[i + 1] - tail[i])
             v *= 1.0 - 2.0 * (b >> 31)
             x[j, n] = fm_wrap(x[j, n] + v)
+
+
+def central_half_width(kappa: float, level: float) -> float:
+    """The half-width h of VM(κ, 0)'s central interval of probability ``level``:
+    P(|X| <= h) = level (π for κ = 0)."""
+    if kappa <= 0:
+        return float(np.pi * level)
+    return float(_TailFunction(float(kappa)).quantile(np.array([1.0 - level]))[0])

@@ -74,7 +74,7 @@ class PoseSeries:
 
 Series = JointStateSeries | ImuSeries | PoseSeries
 
-Interpolation = Literal["latest", "slerp", "per_column"]
+Interpolation = Literal["latest", "linear", "slerp", "pose", "per_column"]
 #: which clock a stream is read on: its messages' header stamps or the record (log) time
 TimeSource = Literal["header", "log"]
 
@@ -86,10 +86,11 @@ class ObservationSeries:
     stamp_ns : (n,) int64 sorted
     values : (n, k) float64, what the sensor's likelihood term reads; a row with NaN is missing
     max_age_ns : a sample older than this at a tick is missing there
-    interpolation : ``"latest"`` (the latest sample at or before the tick), ``"slerp"``
-        (values are xyzw quaternions, slerped between the samples around the tick when both are
-        within ``max_age_ns``), ``"per_column"`` (each column's latest non-NaN value: joint
-        angles from messages that may lack some joints)
+    interpolation : ``"latest"`` (the latest sample at or before the tick); interpolated
+        between the samples around the tick when both are within ``max_age_ns``: ``"linear"``
+        (vectors), ``"slerp"`` (xyzw quaternions), ``"pose"`` (position xyz linear, then an xyzw
+        quaternion slerped); ``"per_column"`` (each column's latest non-NaN value: joint angles
+        from messages that may lack some joints)
     """
 
     stamp_ns: IntArray

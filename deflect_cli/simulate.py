@@ -190,6 +190,9 @@ class SimulateSettings:
     duration_s: float = 40.0
     gain: float | None = None  # k in θeff = θref + k·g(θref); None: from max_bend_deg
     max_bend_deg: float = 5.0  # largest |θeff − θref| over the trajectory when gain is None
+    # per-joint compliance c_j = k·f_j, f_j log-normal with this σ (0: the same k everywhere)
+    compliance_spread: float = 0.3
+    backlash_deg: float = 0.05  # each joint's play: ±this, following the direction of motion
     joint_rate_hz: float = 50.0
     imu_rate_hz: float = 200.0
     marker_rate_hz: float = 30.0
@@ -504,7 +507,7 @@ def _gravity_and_jacobian(robot: RobotModel, theta: FloatArray) -> tuple[FloatAr
 
 def effective_motion(
     robot: RobotModel,
-    gain: float,
+    gain: float | FloatArray,
     theta: FloatArray,
     dtheta: FloatArray,
     ddtheta: FloatArray,
@@ -526,6 +529,7 @@ def effective_motion(
 
     Parameters
     ----------
+    gain : k, or per joint (m,) the compliances c_j (then θeff = θref + c ⊙ g(θref))
     theta, dtheta, ddtheta : (T, m) θref (unwrapped), θ̇ref, θ̈ref
 
     Returns
@@ -555,6 +559,34 @@ def effective_motion(
     return te, dte, ddte
 
 
+def backlash(trajectory: Trajectory, t: ArrayLike, play: FloatArray,
+             blend: float = 0.2) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Each joint's play: an offset of ±``play`` (m,) rad that follows the direction of the
+    joint's last move, and its first two time derivatives, each (T, m).
+
+    A joint starts on the + side; a move of a joint to the other direction swaps the side over
+    the first ``blend`` of the move (min-jerk, so the IMUs see a smooth motion); holds, and moves
+    of other joints, keep it. This is deflection the gravity model cannot explain."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    S, m = trajectory.delta.shape
+    side_after = np.ones((S, m))  # the side each segment ends on
+    side = np.ones(m)
+    for i in range(S):
+        d = trajectory.delta[i]
+        side = np.where(d > 0, 1.0, np.where(d < 0, -1.0, side))
+        side_after[i] = side
+    side_before = np.vstack([np.ones((1, m)), side_after[:-1]])
+    seg = np.clip(np.searchsorted(trajectory.start_s, t, side="right") - 1, 0, S - 1)
+    T = trajectory.duration_s[seg] * blend
+    tau = np.clip((t - trajectory.start_s[seg]) / T, 0.0, 1.0)
+    b, db, ddb = _min_jerk(tau)
+    jump = side_after[seg] - side_before[seg]
+    off = play * (side_before[seg] + b[:, None] * jump)
+    doff = play * (db / T)[:, None] * jump
+    ddoff = play * (ddb / (T * T))[:, None] * jump
+    return off, doff, ddoff
+
+
 def gravity_envelope(robot: RobotModel, trajectory: Trajectory, duration_s: float) -> FloatArray:
     """Largest |g_j(θref(t))| per state joint over ``t ∈ [0, duration_s]`` (N·m).
 
@@ -574,7 +606,8 @@ def gravity_envelope(robot: RobotModel, trajectory: Trajectory, duration_s: floa
 
 
 def _gain(settings: SimulateSettings, g_max: FloatArray) -> float:
-    """k: ``settings.gain`` if given, else max_bend_deg / (largest |g| over the trajectory)."""
+    """k: ``settings.gain`` if given, else max_bend_deg / (largest |f_j·g_j| over the
+    trajectory), ``g_max`` already scaled by the joints' compliance factors f_j."""
     if settings.gain is not None:
         if not math.isfinite(settings.gain):
             raise ConfigError(f"simulate.gain must be a finite number, got {settings.gain}")
@@ -810,17 +843,34 @@ def simulate(
 
     traj = reference_trajectory(robot, settings)
     sigmas = _ImuSigmas.from_settings(settings)
+    if not (math.isfinite(settings.compliance_spread) and settings.compliance_spread >= 0):
+        raise ConfigError("simulate.compliance_spread must be a finite number >= 0")
+    if not (math.isfinite(settings.backlash_deg) and settings.backlash_deg >= 0):
+        raise ConfigError("simulate.backlash_deg must be a finite number >= 0")
+    # per-joint compliance: c_j = k·f_j; k scales the largest bend to max_bend_deg
+    factor = np.exp(settings.compliance_spread
+                    * _rng(seed, "compliance", reference_topic).standard_normal(robot.m))
     g_max = gravity_envelope(robot, traj, settings.duration_s)
-    k = _gain(settings, g_max)
+    k = _gain(settings, g_max * factor)
+    c = k * factor
+    play = np.full(robot.m, math.radians(settings.backlash_deg))
     names = robot.joints
-    bends = {j: math.degrees(abs(k) * float(g)) for j, g in zip(names, g_max, strict=True)}
+    bends = {j: math.degrees(abs(cj) * float(g)) for j, cj, g in zip(names, c, g_max, strict=True)}
     base_id = robot.base_frame or str(robot.model.frames[1].name)
+
+    def bent(t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """θeff, θ̇eff, θ̈eff (T, m) at times t_s: gravity through c, plus the play."""
+        te, dte, ddte = effective_motion(robot, c, *traj.evaluate(t_s))
+        off, doff, ddoff = backlash(traj, t_s, play)
+        return te + off, dte + doff, ddte + ddoff
 
     # Encoders see θref (paper: the joint reference angles); truth is θeff at the same stamps.
     rng_js = _rng(seed, "joints", reference_topic)
     js_stamps = _stamps(settings.start_ns, settings.duration_s, settings.joint_rate_hz, rng_js)
-    th, _, _ = traj.evaluate(_seconds(js_stamps, settings.start_ns))
-    th_eff = np.stack([t_ + k * robot.gravity(t_) for t_ in th]) if len(th) else th
+    t_js = _seconds(js_stamps, settings.start_ns)
+    th, _, _ = traj.evaluate(t_js)
+    th_eff = (np.stack([t_ + c * robot.gravity(t_) for t_ in th]) + backlash(traj, t_js, play)[0]
+              if len(th) else th)
     enc = th + rng_js.normal(0.0, settings.encoder_noise_rad, size=th.shape)
     reference = JointStateSeries(js_stamps, names, wrap(th))
     truth = JointStateSeries(js_stamps, names, wrap(th_eff))
@@ -840,7 +890,7 @@ def simulate(
         q_m, R_m = _mount(_rng(seed, "mount", imu.topic), settings.imu_mount_error_deg)
         st = _stamps(settings.start_ns, settings.duration_s, settings.imu_rate_hz, rng)
         t_s = _seconds(st, settings.start_ns)
-        te, dte, ddte = effective_motion(robot, k, *traj.evaluate(t_s))
+        te, dte, ddte = bent(t_s)
         gyro, acc, _ = _imu_readings(robot, imu.frame, te, dte, ddte)
         if settings.imu_mount_error_deg != 0.0:
             # The IMU's axes are the frame's rotated by R_m: v_imu = R_mᵀ v_frame (row form v·R_m).
@@ -882,8 +932,9 @@ def simulate(
         rng = _rng(seed, "marker", mk.topic)
         st = _stamps(settings.start_ns, settings.duration_s, settings.marker_rate_hz, rng)
         ts = _seconds(st, settings.start_ns)
-        th_m, _, _ = traj.evaluate(ts)
-        poses = [robot.frame_pose(t_ + k * robot.gravity(t_), mk.frame) for t_ in th_m]
+        th_m = np.stack([t_ + c * robot.gravity(t_) for t_ in traj.evaluate(ts)[0]]) \
+            + backlash(traj, ts, play)[0]
+        poses = [robot.frame_pose(t_, mk.frame) for t_ in th_m]
         P = np.array([p for p, _ in poses]).reshape(-1, 3)
         Q = np.array([q for _, q in poses]).reshape(-1, 4)
         n = st.shape[0]
@@ -920,11 +971,13 @@ def simulate(
     )
     streams.extend(truth_markers)
     truth_parameters: dict[str, Any] = {
-        "model": "theta_eff = theta_ref + compliance * g(theta_ref); g: the URDF's generalised "
-        "gravity torque (Pinocchio), N·m; compliance in rad/(N·m)",
+        "model": "theta_eff = theta_ref + compliance * g(theta_ref) + play * side; g: the URDF's "
+        "generalised gravity torque (Pinocchio), N·m; compliance in rad/(N·m); side ±1 follows "
+        "the direction of each joint's last move",
         "gain": k,
         "gain_from": "gain" if settings.gain is not None else "max_bend_deg",
-        "compliance": {j: k for j in names},
+        "compliance": {j: float(cj) for j, cj in zip(names, c, strict=True)},
+        "backlash_rad": {j: float(b) for j, b in zip(names, play, strict=True)},
         "largest_bend_deg": bends,
         "imus": imu_truth,
     }

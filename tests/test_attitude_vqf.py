@@ -99,9 +99,20 @@ def true_orientations(robot: RobotModel, sim: Simulation, settings: SimulateSett
     """
     assert sim.trajectory is not None
     t = (imu.stamp_ns - settings.start_ns).astype(np.float64) / 1e9
+    theta = _theta_eff(robot, sim, t)
+    return np.array([robot.frame_pose(th, frame)[1] for th in theta])
+
+
+def _theta_eff(robot: RobotModel, sim: Simulation, t: np.ndarray) -> np.ndarray:
+    """The simulator's truth model: θref + c ⊙ g(θref) + play·side (its truth parameters)."""
+    from deflect_cli.simulate import backlash
+
+    assert sim.trajectory is not None
     theta, _, _ = sim.trajectory.evaluate(t)
-    return np.array([robot.frame_pose(th + sim.gain * robot.gravity(th), frame)[1]
-                     for th in theta])
+    c = np.array([sim.truth_parameters["compliance"][j] for j in robot.joints])
+    play = np.array([sim.truth_parameters["backlash_rad"][j] for j in robot.joints])
+    return np.array([th + c * robot.gravity(th) for th in theta]) + backlash(
+        sim.trajectory, t, play)[0]
 
 
 def test_truth_helper_agrees_with_the_ground_truth_stream(arm4_sim) -> None:
@@ -109,8 +120,7 @@ def test_truth_helper_agrees_with_the_ground_truth_stream(arm4_sim) -> None:
     robot, sim, settings = arm4_sim
     js = sim.truth_theta
     t = (js.stamp_ns - settings.start_ns).astype(np.float64) / 1e9
-    theta, _, _ = sim.trajectory.evaluate(t)
-    theta_eff = np.array([th + sim.gain * robot.gravity(th) for th in theta])
+    theta_eff = _theta_eff(robot, sim, t)
     d = (theta_eff - js.position + np.pi) % (2 * np.pi) - np.pi
     assert np.max(np.abs(d)) < 1e-9
 

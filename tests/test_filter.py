@@ -53,7 +53,7 @@ def test_static_pose_recovers_truth(arm4):
     # known truth: observations made from the model at TRUTH (IMUs with 0.6° Bingham noise, a
     # 1 mm end-effector marker); the reference is off by 2-4°. The wrist is seen only through
     # the end-effector position, so it is the least determined joint.
-    res = _static_run(arm4, "offset", seed=0, kappa_initial=10.0, kappa_system=3e5)
+    res = _static_run(arm4, "offset", seed=0, kappa_initial=10.0, kappa_system=1e6)
     err = np.degrees(np.abs(res.mean - TRUTH))
     assert np.all(err < 0.5), err
     assert np.all((res.lo <= TRUTH) & (TRUTH <= res.hi)), (res.lo, res.hi)
@@ -81,20 +81,21 @@ def test_system_noise_is_von_mises(kappa):
 
 def test_log_evidence_matches_exact_grid_filter():
     # one joint, reference term only: an exact Bayes filter on a fine circular grid gives
-    # log p(u_1:T); the particle estimate with many particles must agree
+    # log p(u_1:T); the particle estimate with many particles must agree. The model: x_1 ~
+    # VM(κ0) around the first reference (weighed at once, tempered), then predict and weigh.
     robot = RobotModel("arm4", ["link2_pitch_joint"])
     k0, kv, kw = 2.0, 30.0, 15.0
     us = np.array([0.5, 0.55, 0.4, 0.7, 0.6])
     G = 4096
     grid = np.linspace(-np.pi, np.pi, G, endpoint=False)
     h = 2 * np.pi / G
-    prior = np.exp(vonmises_logpdf(grid, k0))
+    prior = np.exp(vonmises_logpdf(grid, k0, us[0]))
     kern = np.exp(vonmises_logpdf(grid, kv))
     logz = 0.0
     p = prior
-    for u in us:
-        # predict: circular convolution with the system noise (FFT on the periodic grid)
-        p = np.real(np.fft.ifft(np.fft.fft(p) * np.fft.fft(np.fft.ifftshift(kern)))) * h
+    for t, u in enumerate(us):
+        if t:  # predict: circular convolution with the system noise (FFT on the periodic grid)
+            p = np.real(np.fft.ifft(np.fft.fft(p) * np.fft.fft(np.fft.ifftshift(kern)))) * h
         lik = np.exp(vonmises_logpdf(u - grid, kw))
         z = np.sum(p * lik) * h
         logz += np.log(z)

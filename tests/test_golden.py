@@ -8,6 +8,10 @@ the same commit and says why, here:
 * 214e3812…: the compiled kernels keep NaN/inf semantics (fast-math without ``nnan``/``ninf``),
   so a joint missing from a message no longer poisons the others; LLVM's freedom to assume
   finite values had changed the last bits of some operations.
+* f5de1694…: the accuracy changes: offline VQF as the default attitude stage, observations
+  interpolated at the ticks, the offset state's deflection model (compliance errors in the
+  particles, the encoders as its prior, tempered first tick, unresolved joints held at μ), and
+  the von Mises sampler with exact tails.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "214e3812b5d4ce7bf79d02855461a9a1e303398734469d85ba716f1b682d753f"
+PINNED_SHA256 = "f5de16945e5b786ab20e815623e9cd04d0274d3bf6249cabce740d39bc24d703"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

@@ -45,6 +45,8 @@ CLEAN = SimulateSettings(
     duration_s=12.0,
     hold_s=1.0,
     gain=K,
+    compliance_spread=0.0,
+    backlash_deg=0.0,
     encoder_noise_rad=0.0,
     gyro_noise_density_dps_rthz=0.0,
     gyro_bias_instability_dph=0.0,
@@ -57,7 +59,8 @@ CLEAN = SimulateSettings(
 )
 # Default noise and gain (from max_bend_deg), more dropout bursts so that a short run surely
 # has some.
-NOISY = SimulateSettings(duration_s=12.0, hold_s=1.0, marker_dropout_rate_hz=0.5)
+NOISY = SimulateSettings(duration_s=12.0, hold_s=1.0, marker_dropout_rate_hz=0.5,
+                         compliance_spread=0.0, backlash_deg=0.0)
 
 
 @pytest.fixture(scope="module")

@@ -96,7 +96,9 @@ def _imu(sim: Simulation, topic: str) -> ImuSeries:
 def test_default_gain_bends_by_max_bend_deg(name: str) -> None:
     urdf, joints = _robot(name)
     robot = RobotModel(urdf, joints)
-    sim = simulate(robot, "/joint_states", [], [], SimulateSettings(), seed=0)
+    # the gravity part only (no play): c_j = k·f_j, each joint its own compliance
+    sim = simulate(robot, "/joint_states", [], [], SimulateSettings(backlash_deg=0.0), seed=0)
+    c = np.array([sim.truth_parameters["compliance"][j] for j in joints])
     bends = sim.largest_bend_deg
     assert list(bends) == list(joints)
     assert max(bends.values()) == pytest.approx(5.0, rel=1e-12)  # the default max_bend_deg
@@ -105,16 +107,16 @@ def test_default_gain_bends_by_max_bend_deg(name: str) -> None:
     # largest torque is held (the holds are sampled by the 50 Hz stream).
     ref, truth = sim.reference.position, sim.truth_theta.position
     g = _independent_gravity(urdf, joints, ref)
-    np.testing.assert_allclose(wrap(truth - ref), sim.gain * g, atol=1e-12, rtol=0)
+    np.testing.assert_allclose(wrap(truth - ref), c * g, atol=1e-12, rtol=0)
     bend = np.degrees(np.abs(wrap(truth - ref)))
     assert bend.max() == pytest.approx(5.0, rel=1e-3)
     assert bend.max() <= 5.0 + 1e-9
     np.testing.assert_allclose(bend.max(axis=0), list(bends.values()), rtol=1e-2, atol=1e-3)
-    assert sim.gain == pytest.approx(math.radians(5.0) / np.abs(g).max(), rel=1e-3)
+    assert np.abs(c * g).max() == pytest.approx(math.radians(5.0), rel=1e-3)
     # The true parameters, as the CLI will write them beside the recording.
     tp = json.loads(json.dumps(sim.truth_parameters))
     assert tp["gain"] == sim.gain and tp["gain_from"] == "max_bend_deg"
-    assert tp["compliance"] == {j: sim.gain for j in joints}
+    assert tp["compliance"] == {j: float(cj) for j, cj in zip(joints, c, strict=True)}
     assert tp["largest_bend_deg"] == bends
     # measured: arm4 k = 0.0303 (link2 5.0°, link3 1.6°), UR5 k = 0.00147 (shoulder_lift 5.0°,
     # elbow 1.3°), Panda k = 0.00170 (joint2 5.0°, joint4 1.75°)
@@ -126,7 +128,8 @@ def test_explicit_gain_wins_and_bends_scale_with_max_bend(arm4: RobotModel) -> N
     double = simulate(arm4, "/js", [], [], replace(base, max_bend_deg=10.0), seed=0)
     assert double.gain == pytest.approx(2 * auto.gain, rel=1e-12)
     assert max(double.largest_bend_deg.values()) == pytest.approx(10.0, rel=1e-12)
-    paper = simulate(arm4, "/js", [], [], replace(base, gain=0.033, max_bend_deg=1.0), seed=0)
+    paper = simulate(arm4, "/js", [], [], replace(base, gain=0.033, max_bend_deg=1.0,
+                                                  compliance_spread=0.0), seed=0)
     assert paper.gain == 0.033 and paper.truth_parameters["gain_from"] == "gain"
     # the paper's k bends arm4's link2 by 5.45° at 85°
     assert paper.largest_bend_deg["link2_pitch_joint"] == pytest.approx(5.45, abs=0.01)
@@ -251,7 +254,8 @@ def test_turn_on_biases_have_the_configured_spread(arm4: RobotModel) -> None:
 
 # ---------------------------------------------------------------- mounting and clocks
 def test_mount_error_rotates_the_readings(arm4: RobotModel) -> None:
-    base = SimulateSettings(duration_s=12.0, hold_s=1.0, imu_rate_hz=100.0, **NO_IMU_ERRORS)
+    base = SimulateSettings(duration_s=12.0, hold_s=1.0, imu_rate_hz=100.0, **NO_IMU_ERRORS,
+                            compliance_spread=0.0, backlash_deg=0.0)
     plain = simulate(arm4, "/js", IMUS, [], base, seed=5)
     mounted = simulate(arm4, "/js", IMUS, [], replace(base, imu_mount_error_deg=3.0), seed=5)
     model = pin.buildModelFromUrdf(str(arm4.urdf_path))
@@ -320,3 +324,45 @@ def test_time_offset_shifts_the_imu_stamps_and_nothing_else(arm4: RobotModel,
         assert tp["time_offset_s"] == pytest.approx(offset_s, abs=1e-9)
         assert tp["gyro_bias_initial_rad_s"] == ref.truth_parameters["imus"][imu.name][
             "gyro_bias_initial_rad_s"]
+
+
+# ---------------------------------------------------------------- what the gravity model misses
+def test_joints_have_their_own_compliance_and_play(arm4: RobotModel) -> None:
+    # truth = θref + c ⊙ g(θref) + play·side: c per joint (log-normal spread around k), the play
+    # ±b following each joint's last direction of motion; checked against an independent
+    # Pinocchio model and the trajectory's own moves
+    settings = SimulateSettings(duration_s=30.0, compliance_spread=0.3, backlash_deg=0.2)
+    sim = simulate(arm4, "/js", [], [], settings, seed=3)
+    c = np.array([sim.truth_parameters["compliance"][j] for j in arm4.joints])
+    assert np.std(np.log(c / sim.gain)) > 0.05  # the joints differ
+    model = pin.buildModelFromUrdf(str(arm4.urdf_path))
+    data = model.createData()
+    js, traj = sim.truth_theta, sim.trajectory
+    assert traj is not None
+    t = (js.stamp_ns - settings.start_ns) / 1e9
+    th = traj.evaluate(t)[0]
+    # the side of each joint: the sign of its last non-zero move, + before any
+    seg = np.clip(np.searchsorted(traj.start_s, t, side="right") - 1, 0, len(traj.start_s) - 1)
+    side = np.ones((len(t), arm4.m))
+    for i, k in enumerate(seg):
+        past = traj.delta[: k + 1]
+        for j in range(arm4.m):
+            moved = np.flatnonzero(past[:, j] != 0)
+            if moved.size:
+                last = moved[-1]
+                done = (t[i] - traj.start_s[last]) >= 0.2 * traj.duration_s[last]
+                if last < k or done:
+                    side[i, j] = np.sign(past[last, j])
+                else:
+                    side[i, j] = np.nan  # inside the blend: skip
+    ok = ~np.isnan(side).any(axis=1)
+    g = np.array([arm4.gravity(x) for x in th])  # independent check of g below
+    q = pin.neutral(model)
+    for i in range(0, len(th), 97):
+        q[:] = arm4.q_full(th[i])
+        gi = pin.computeGeneralizedGravity(model, data, q)[arm4.state_velocity_indices()]
+        np.testing.assert_allclose(g[i], gi, atol=1e-12)
+    want = th + c * g + math.radians(0.2) * side
+    d = (js.position - want + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(d[ok]).max() < 1e-9
+    assert (side[ok] < 0).any()  # the play changed sides during the recording

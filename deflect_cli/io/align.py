@@ -2,9 +2,12 @@
 
 Rule: at tick ``t`` an observation series gives its latest sample with stamp ``<= t`` and no
 older than its ``max_age_ns``, else it is missing there (NaN row). ``per_column`` series (the
-reference joint angles) are looked up per column (each joint's latest non-NaN value). ``slerp``
-series (quaternions) are slerped between the samples just before and just after the tick when
-both are within ``max_age_ns`` of it, else the latest rule applies. Everything is vectorised
+reference joint angles) are looked up per column (each joint's latest non-NaN value).
+Interpolated series — ``linear`` (vectors), ``slerp`` (xyzw quaternions), ``pose`` (position
+linear, quaternion slerp) — take the samples just before and just after the tick when both are
+within ``max_age_ns`` of it, else the latest rule applies: deflect works offline, so the sample
+after a tick is available, and a marker at 30 Hz seen 30 ms late on an arm moving 0.8 rad/s is
+a centimetre off. Everything is vectorised
 with :func:`numpy.searchsorted`.
 
 Conventions: time int64 ns; quaternions xyzw; positions metres.
@@ -122,19 +125,38 @@ def _per_column(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
     return out
 
 
-def _slerped(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
+def _bracket(s: ObservationSeries, ticks: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                               np.ndarray, np.ndarray]:
+    """Latest index j (−1: none within max_age), next index j1, and where and how far (frac)
+    to interpolate between them: only when both samples are within max_age of the tick."""
     age = s.max_age_ns
     j = latest_index(s.stamp_ns, ticks, age)
-    q = _take(s.values, j)
-    if len(s) > 1:
-        j1 = np.searchsorted(s.stamp_ns, ticks, side="right")
-        t0 = s.stamp_ns[np.maximum(j, 0)]
-        t1 = s.stamp_ns[np.minimum(j1, len(s) - 1)]
-        use = (j >= 0) & (j1 < len(s)) & (t1 - ticks <= age) & (t0 < ticks)
-        if use.any():
-            frac = (ticks[use] - t0[use]) / (t1[use] - t0[use])
-            q[use] = quat.slerp(s.values[j[use]], s.values[j1[use]], frac)
-    return q
+    n = len(s)
+    j1 = np.searchsorted(s.stamp_ns, ticks, side="right")
+    t0 = s.stamp_ns[np.maximum(j, 0)] if n else np.zeros_like(ticks)
+    t1 = s.stamp_ns[np.minimum(j1, n - 1)] if n else np.zeros_like(ticks)
+    use = (j >= 0) & (j1 < n) & (t1 - ticks <= age) & (t0 < ticks) if n > 1 else \
+        np.zeros(ticks.shape, dtype=bool)
+    frac = np.zeros(ticks.shape)
+    if use.any():
+        frac[use] = (ticks[use] - t0[use]) / (t1[use] - t0[use])
+    return j, np.minimum(j1, max(n - 1, 0)), use, frac
+
+
+def _interpolated(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
+    j, j1, use, frac = _bracket(s, ticks)
+    v = _take(s.values, j)
+    if not use.any():
+        return v
+    a, b, f = s.values[j[use]], s.values[j1[use]], frac[use]
+    if s.interpolation == "slerp":
+        v[use] = quat.slerp(a, b, f)
+    elif s.interpolation == "linear":
+        v[use] = a + f[:, None] * (b - a)
+    else:  # pose: position linear, quaternion slerp
+        v[use, :3] = a[:, :3] + f[:, None] * (b[:, :3] - a[:, :3])
+        v[use, 3:] = quat.slerp(a[:, 3:], b[:, 3:], f)
+    return v
 
 
 def align_one(s: ObservationSeries, ticks_ns: np.ndarray) -> np.ndarray:
@@ -142,11 +164,11 @@ def align_one(s: ObservationSeries, ticks_ns: np.ndarray) -> np.ndarray:
     ticks = np.asarray(ticks_ns, dtype=np.int64)
     if s.interpolation == "per_column":
         return _per_column(s, ticks)
-    if s.interpolation == "slerp":
-        return _slerped(s, ticks)
+    if s.interpolation in ("slerp", "linear", "pose"):
+        return _interpolated(s, ticks)
     if s.interpolation != "latest":
-        raise ValueError(f"align: interpolation {s.interpolation!r}; use latest, slerp or "
-                         "per_column")
+        raise ValueError(f"align: interpolation {s.interpolation!r}; use latest, linear, slerp, "
+                         "pose or per_column")
     return _take(s.values, latest_index(s.stamp_ns, ticks, s.max_age_ns))
 
 

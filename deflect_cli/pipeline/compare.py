@@ -51,6 +51,9 @@ class MethodResult:
     name: str
     theta: np.ndarray  # (T, m)
     log_evidence: float | None = None
+    lo: np.ndarray | None = None  # (T, m) the filter's interval, where a method has one
+    hi: np.ndarray | None = None
+    level: float = 0.95
 
 
 def score(inputs: Inputs, methods: Sequence[MethodResult]) -> pd.DataFrame:
@@ -67,6 +70,16 @@ def score(inputs: Inputs, methods: Sequence[MethodResult]) -> pd.DataFrame:
                 col = d[:, k][np.isfinite(d[:, k])]
                 joint_err[f"{j}_rms_deg"] = (float(np.sqrt(np.mean(col ** 2))) if col.size
                                              else math.nan)
+            if mr.lo is not None and mr.hi is not None:
+                # interval coverage: the ticks whose truth lies in [lo, hi] (on the circle)
+                truth = inputs.truth_joints
+                ok = np.isfinite(truth)
+                inside = np.mod(truth - mr.lo, 2 * np.pi) <= (mr.hi - mr.lo) + 1e-12
+                pct = round(100 * mr.level)
+                for k, j in enumerate(robot.joints):
+                    n = int(ok[:, k].sum())
+                    joint_err[f"{j}_coverage_{pct}"] = (
+                        float(np.mean(inside[ok[:, k], k])) if n else math.nan)
         for i, f in enumerate(frames or [""]):
             row: dict[str, Any] = {"method": mr.name, "frame": f}
             if frames:
@@ -129,7 +142,8 @@ def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = Non
                 raise ConfigError(f"variant.{name}.set: changes the ticks; variants must keep "
                                   "the base config's tick stream")
         res = run_filter(cfg, own, progress)
-        methods.append(MethodResult(name, res.mean.copy(), res.log_evidence))
+        methods.append(MethodResult(name, res.mean.copy(), res.log_evidence, res.lo.copy(),
+                                    res.hi.copy(), cfg.filter.level))
     return methods
 
 

@@ -46,17 +46,73 @@ def filter_settings(config: Config) -> FilterSettings:
         raise ConfigError(f"filter: {err}") from err
 
 
+def _gravity(inputs: Inputs) -> np.ndarray:
+    """g(θref) per tick (T, m), Pinocchio's generalised gravity at the held reference."""
+    return np.array([inputs.robot.gravity(th) for th in inputs.reference_held])
+
+
+def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> np.ndarray:
+    """μ per tick (T, m): θref, plus c·g(θref) where ``robot.compliance`` gives a joint's
+    compliance c (rad/N·m; g the gravity torque at the held reference). NaN where θref is."""
+    ref = inputs.table.reference
+    c = np.array([config.robot.compliance.get(j, 0.0) for j in inputs.robot.joints])
+    if not c.any():
+        return ref
+    g = _gravity(inputs) if g is None else g
+    return np.asarray(ref + c * g)
+
+
+def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> np.ndarray:
+    """Per joint, the prior spread (rad per N·m) of its compliance error e (offset state): the
+    most loaded joint of the recording may bend by ``filter.prior_bend_deg`` at its largest
+    torque (1σ), whatever the joint; a joint with a compliance model keeps a quarter of its
+    compliance as the model's error; a joint that carries no torque has none."""
+    top = float(np.max(np.abs(g))) if g.size else 0.0
+    gmax = np.max(np.abs(g), axis=0) if g.size else np.zeros(len(joints))
+    sd = np.where(gmax > 1e-9 * max(top, 1e-300),
+                  np.radians(config.filter.prior_bend_deg) / top if top > 0 else 0.0, 0.0)
+    for k, j in enumerate(joints):
+        c = config.robot.compliance.get(j)
+        if c is not None and gmax[k] > 0:
+            sd[k] = 0.25 * abs(c)
+    return np.asarray(sd)
+
+
+def _first_rows(arrays: list[np.ndarray]) -> list[np.ndarray | None]:
+    out: list[np.ndarray | None] = []
+    for a in arrays:
+        ok = np.flatnonzero(~np.isnan(a).any(axis=1))
+        out.append(a[ok[0]] if ok.size else None)
+    return out
+
+
 def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
                keep_on_interrupt: bool = False) -> FilterResult:
     """The particle filter over an aligned recording (see ParticleFilter.run): each term reads
-    the observation aligned under its name."""
-    terms = build_terms(config, inputs.robot)
+    the observation aligned under its name; the offset state's centre is μ (:func:`model_mean`)
+    and joints no term resolves are held there."""
+    from deflect_cli.filter import resolved_joints
+
+    robot = inputs.robot
+    terms = build_terms(config, robot)
     table = inputs.table
-    pf = ParticleFilter(inputs.robot, terms, filter_settings(config))
+    settings = filter_settings(config)
+    offset = settings.state == "offset"
+    g = _gravity(inputs) if offset or config.robot.compliance else None
+    mu = model_mean(config, inputs, g)
+    observations = [table.obs[t.name] for t in terms]
+    resolved = e_sd = None
+    if offset:
+        assert g is not None
+        mu0 = np.where(np.isnan(mu[0]), inputs.reference_held[0], mu[0])
+        resolved = resolved_joints(robot, terms, mu0, _first_rows(observations),
+                                   np.random.default_rng(settings.seed))
+        e_sd = compliance_prior(config, g, robot.joints)
+    pf = ParticleFilter(robot, terms, settings, resolved=resolved, compliance_sd=e_sd)
     T = table.stamp_ns.shape[0]
     cb = None if progress is None else (lambda k: progress(k, T))
-    return pf.run(table.reference, [table.obs[t.name] for t in terms], progress=cb,
-                  keep_on_interrupt=keep_on_interrupt)
+    return pf.run(mu, observations, progress=cb, keep_on_interrupt=keep_on_interrupt,
+                  gravity=g)
 
 
 def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.DataFrame:
@@ -107,9 +163,33 @@ def jsonable(v: Any) -> Any:
     return v
 
 
+#: a run whose ESS was degenerate on more than this fraction of its ticks is flagged
+DEGENERATE_FRACTION = 0.03
+
+
+def degeneracy_warning(config: Config, result: FilterResult) -> str | None:
+    """A one-line warning when the particle cloud degenerated on many ticks (its intervals
+    then cover the truth less often than they say), with the likely causes."""
+    from deflect_cli.filter import LOW_ESS
+
+    if not result.steps or result.low_ess_steps <= DEGENERATE_FRACTION * result.steps:
+        return None
+    share = 100.0 * result.low_ess_steps / result.steps
+    return (f"the particle cloud degenerated (ESS below {100 * LOW_ESS:g}% of "
+            f"{config.filter.particles} particles) on {share:.0f}% of the ticks: its intervals "
+            "are too narrow. Likely: the system noise is wide for the sensors' precision "
+            "(raise filter.kappa_system), or a sensor's noise is set tighter than it is "
+            "(imu.NAME.bingham, marker.NAME.covariance; deflect calibrate measures them); "
+            "more filter.particles helps either way")
+
+
 def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
                  run_time_s: float) -> dict[str, Any]:
     info = inputs.info
+    warnings = list(inputs.warnings)
+    degenerate = degeneracy_warning(config, result)
+    if degenerate is not None:
+        warnings.append(degenerate)
     return {
         "deflect": __version__,
         "versions": versions(),
@@ -120,8 +200,17 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         "interrupted": result.interrupted,
         "ticks_before_reference": inputs.ticks_before_reference,
         "streams": inputs.streams,
-        "warnings": inputs.warnings,
+        "warnings": warnings,
+        "low_ess_steps": result.low_ess_steps,
         "collapsed_steps": result.collapsed_steps,
+        "tempering_stages": result.tempering_stages,
+        # joints no fused sensor resolves: held at θref + c·g(θref), interval the prior's
+        "unresolved_joints": [j for j, r in zip(inputs.robot.joints, result.resolved,
+                                                strict=True) if not r],
+        # the filter's own estimate of each loaded joint's compliance error (rad per N·m) at
+        # the end of the recording: mean and standard deviation
+        "compliance_error": {j: {"mean": m, "sd": sd}
+                             for j, (m, sd) in result.compliance_error.items()},
         "dropped_terms": result.dropped_terms,
         "log_evidence": result.log_evidence,
         # each fused term's share: Σ over ticks of its posterior-weighted mean log-likelihood

@@ -67,6 +67,9 @@ class Term(ABC):
     obs_size: int
     position_frames: tuple[str, ...] = ()
     orientation_frames: tuple[str, ...] = ()
+    #: the encoders' own term: in the filter's offset state it is the prior on the deflection
+    #: (dynamics), not a weight
+    encodes_reference: bool = False
 
     def bind(self, frame_index: Mapping[str, int]) -> None:
         """Learn where the filter's FK puts this term's frames."""

@@ -8,7 +8,8 @@ message's own orientation (``"message"``). Each stage's output is rotated
 about the world z axis to agree with the model at the first complete reference
 (``align_yaw``): a 6-axis IMU has no absolute heading, so what remains later is drift.
 
-Term: Bingham(M, λ) on ``q_obs ⊙ Rot(F; x)⁻¹`` (paper, Sec. III-C). The residual is taken in
+Term: Bingham(M, λ) on ``q_obs ⊙ Rot(F; x)⁻¹`` (paper, Sec. III-C), both in the gravity-aligned
+world (the model root, whatever ``robot.base_frame`` is). The residual is taken in
 this order (observation times the inverse prediction) so that it is a rotation expressed in the
 world: with λ = (l, l, 0, 0) and M = I every rotation about the world z axis has the same
 density, which absorbs a 6-axis IMU's yaw drift (paper, "Probabilistic Representation of IMU
@@ -27,7 +28,16 @@ from numpy.typing import ArrayLike
 from deflect_cli import quat
 from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
 from deflect_cli.attitude.vqf import vqf, vqf_offline
-from deflect_cli.configkeys import boolean, key, matrix, number, numbers, optional, string
+from deflect_cli.configkeys import (
+    boolean,
+    key,
+    matrix,
+    number,
+    numbers,
+    optional,
+    string,
+    unit_quaternion,
+)
 from deflect_cli.distributions import bingham_log_normalizer
 from deflect_cli.errors import ConfigError, TopicError
 from deflect_cli.io.reader import StreamRequest
@@ -60,21 +70,37 @@ class ImuSettings:
     name: str = key(string())
     topic: str = key(string())
     frame: str = key(string())  # URDF frame whose axes are the IMU's
-    orientation: str = key(string(ORIENTATION_STAGES), "madgwick")
+    orientation: str = key(string(ORIENTATION_STAGES), "vqf_offline")
     madgwick_gain: float = key(number(0.0), MadgwickSettings().gain)
     # λ in xyzw order with M = I: the paper's axis-symmetric form (Table I)
     bingham: tuple[float, ...] = key(numbers(4, hi=0.0), (-800.0, -800.0, 0.0, 0.0))
     bingham_M: tuple[tuple[float, ...], ...] | None = key(optional(matrix(4, 4)), None)
     max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
-    interpolation: str = key(string(("latest", "slerp")), "latest")
+    # slerp between the samples around a tick (offline: the next sample is known), or latest
+    interpolation: str = key(string(("slerp", "latest")), "slerp")
     time_source: TimeSource | None = key(optional(string(("header", "log"))), None)
     align_yaw: bool = key(boolean, True)
+    # xyzw: the IMU's axes relative to `frame` (v in IMU axes is R(mount)·v in the frame's)
+    mount: tuple[float, ...] = key(unit_quaternion, (0.0, 0.0, 0.0, 1.0))
+    time_offset: float = key(number(-10.0, 10.0), 0.0)  # s, added to the IMU's stamps
+
+
+def _right_product_matrix(c: FloatArray) -> FloatArray:
+    """The 4×4 matrix R with s ⊙ c = R s for xyzw quaternions (right multiplication by c)."""
+    return np.stack([quat.mul(e, c) for e in np.eye(4)], axis=1)
 
 
 class FrameOrientation(Term):
-    """Observed orientation of a frame: Bingham(M, λ) on q_obs ⊙ Rot(F; x)⁻¹ (module doc)."""
+    """Observed orientation of a frame: Bingham(M, λ) on q_obs ⊙ Rot(F; x)⁻¹ (module doc).
 
-    def __init__(self, name: str, frame: str, lam: ArrayLike, M: ArrayLike | None = None) -> None:
+    ``world_from_base`` (xyzw): when the filter's FK is in a base frame tilted from the
+    gravity-aligned world (``robot.base_frame``), the prediction is q_wb ⊙ Rot_b(F; x), and
+    the residual r = q_obs ⊙ Rot_b⁻¹ ⊙ q_wb⁻¹ = R s with s what the kernel computes: the
+    density exp(rᵀ A r) is exp(sᵀ (Rᵀ A R) s), so only A changes.
+    """
+
+    def __init__(self, name: str, frame: str, lam: ArrayLike, M: ArrayLike | None = None,
+                 world_from_base: ArrayLike | None = None) -> None:
         lam_arr = np.asarray(lam, dtype=float)
         if lam_arr.shape != (4,) or not np.all(np.isfinite(lam_arr)):
             raise ValueError("'lam' must be 4 finite values (xyzw order)")
@@ -89,6 +115,9 @@ class FrameOrientation(Term):
         self.lam = lam_arr - lam_arr.max()
         self.M = M_arr
         self._A = M_arr @ np.diag(self.lam) @ M_arr.T  # density ∝ exp(rᵀ A r)
+        if world_from_base is not None:
+            R = _right_product_matrix(quat.conj(np.asarray(world_from_base, dtype=float)))
+            self._A = R.T @ self._A @ R
         self._log_norm = float(bingham_log_normalizer(self.lam))
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
@@ -111,7 +140,8 @@ def align_yaw(robot: RobotModel, pose: PoseSeries, frame: str, ref: JointStateSe
     i_ref = int(np.flatnonzero(valid)[0])
     t0 = ref.stamp_ns[i_ref]
     i = int(min(np.searchsorted(pose.stamp_ns, t0), len(pose) - 1))
-    q_model = robot.frame_pose(ref.position[i_ref, [col[j] for j in robot.joints]], frame)[1]
+    q_base = robot.frame_pose(ref.position[i_ref, [col[j] for j in robot.joints]], frame)[1]
+    q_model = quat.mul(robot.base_rotation(), q_base)  # in the gravity-aligned world
     r = quat.mul(q_model, quat.conj(pose.quat_xyzw[i]))
     delta = 2.0 * np.arctan2(r[2], r[3])
     qz = np.array([0.0, 0.0, np.sin(delta / 2), np.cos(delta / 2)])
@@ -153,6 +183,12 @@ class ImuKind(SensorKind):
 
     def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:
         pose = self._orientation(item, ctx)
+        if item.time_offset != 0.0:  # onto the reference clock
+            pose = PoseSeries(pose.stamp_ns + int(round(item.time_offset * 1e9)), pose.position,
+                              pose.quat_xyzw)
+        if item.mount != (0.0, 0.0, 0.0, 1.0):  # the frame's orientation: q_imu ⊙ q_mount⁻¹
+            pose = PoseSeries(pose.stamp_ns, pose.position,
+                              quat.mul(pose.quat_xyzw, quat.conj(np.asarray(item.mount))))
         if item.align_yaw:
             ref = ctx.reference
             assert ref is not None  # the reference kind runs first
@@ -167,6 +203,7 @@ class ImuKind(SensorKind):
     def terms(self, item: ImuSettings, robot: RobotModel) -> list[Term]:
         M = None if item.bingham_M is None else np.asarray(item.bingham_M)
         try:
-            return [FrameOrientation(item.name, item.frame, item.bingham, M)]
+            return [FrameOrientation(item.name, item.frame, item.bingham, M,
+                                     world_from_base=robot.base_rotation())]
         except ValueError as err:
             raise ConfigError(f"imu.{item.name}: {err}") from err

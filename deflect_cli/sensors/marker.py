@@ -54,6 +54,8 @@ class MarkerSettings:
     child_frame: str | None = key(optional(string()), None)
     max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
     time_source: TimeSource | None = key(optional(string(("header", "log"))), None)
+    # the pose between the samples around a tick (position linear, orientation slerp), or latest
+    interpolation: str = key(string(("linear", "latest")), "linear")
     # λ (xyzw, M = I) of a Bingham term on the orientation: the marker is fused as a full pose
     orientation_bingham: tuple[float, ...] | None = key(optional(numbers(4, hi=0.0)), None)
 
@@ -140,7 +142,7 @@ class MarkerKind(SensorKind):
             return
         ctx.observations[item.name] = ObservationSeries(
             pose.stamp_ns, np.concatenate([pose.position, pose.quat_xyzw], axis=1),
-            ctx.age_ns(item.max_age))
+            ctx.age_ns(item.max_age), "pose" if item.interpolation == "linear" else "latest")
         ctx.tick_streams.setdefault(item.topic, pose.stamp_ns)
 
     def terms(self, item: MarkerSettings, robot: RobotModel) -> list[Term]:

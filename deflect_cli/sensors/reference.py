@@ -47,6 +47,8 @@ class ReferenceAngles(Term):
     unlike other terms a partly missing observation is used for the joints it has.
     """
 
+    encodes_reference = True
+
     def __init__(self, m: int, kappa: float | ArrayLike, name: str = "reference") -> None:
         kappa_arr = np.broadcast_to(np.asarray(kappa, dtype=float), (m,)).copy()
         if np.any(kappa_arr < 0) or not np.all(np.isfinite(kappa_arr)):
