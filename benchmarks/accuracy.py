@@ -86,8 +86,8 @@ def evaluate(name: str, marker_mm: float, seed: int, duration: float,
     from deflect_cli.angles import wrap
     from deflect_cli.config import build_config
     from deflect_cli.filter import resolved_joints
-    from deflect_cli.pipeline.compare import MethodResult, score
     from deflect_cli.pipeline import prepare, run_filter
+    from deflect_cli.pipeline.compare import MethodResult, score
     from deflect_cli.pipeline.run import build_terms
     from deflect_cli.pipeline.simulate import simulate, write_simulation
 
