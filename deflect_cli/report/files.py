@@ -1,35 +1,175 @@
-"""Output files: the output directory, and files written whole (a temporary file, then a rename)."""
+"""Output files: the output directory, and files written whole (a temporary file, then a rename).
+
+Conventions
+-----------
+* **Whole or absent.** Every file is written to a temporary name beside it (``.NAME.XXXX``)
+  and renamed over ``NAME`` once complete (:func:`atomic_open`, :func:`write_atomic`): a full
+  disk, a kill or Ctrl-C leaves the previous file or none, never a cut-off one.
+* **The umask decides the mode.** Files are created ``0o666 & ~umask`` (0644 under the usual
+  022), like any ``open()``; :func:`tempfile.mkstemp`'s fixed 0600 is not kept.
+* **What deflect owns in OUT.** :data:`OUTPUTS` lists (as glob patterns relative to OUT) every
+  file that ``deflect run`` or ``deflect compare`` writes. ``--force`` (and every report
+  writer, before it writes) removes those and nothing else: a user's own files in OUT stay,
+  and a report never mixes with the stale files of an earlier one (``report.plots = false``
+  after a run with plots leaves no old plots behind; a run over an old compare leaves no
+  ``metrics.csv`` that ``deflect report`` would take for this folder's).
+* **No empty OUT after a failure.** :func:`output_dir` checks OUT before any work and creates
+  nothing; the writers create it when they write. If the command fails before writing, the
+  directories it would have created do not exist afterwards.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+import threading
+from collections.abc import Iterator
 from pathlib import Path
+from typing import IO, Any
 
 from deflect_cli.errors import UsageError
 
+__all__ = ["OUTPUTS", "atomic_open", "begin", "clear_outputs", "file_mode", "output_dir",
+           "prepare_out", "umask", "write_atomic"]
 
-def prepare_out(out: str | Path, force: bool) -> Path:
-    """The output directory: created, or refused when non-empty without ``force``."""
-    p = Path(out)
-    if p.exists() and not p.is_dir():
-        raise UsageError(f"-o {p}: exists and is not a directory")
-    if p.is_dir() and any(p.iterdir()) and not force:
-        raise UsageError(f"-o {p}: directory is not empty (use --force to overwrite)")
-    p.mkdir(parents=True, exist_ok=True)
-    return p
+_PLOT_EXTS = ("png", "pdf", "svg")
+_RUN_PLOTS = ("joints", "frames", "ess")
+_COMPARE_PLOTS = ("position_error", "joints_compare")
+
+#: Every file ``deflect run`` and ``deflect compare`` write, as globs relative to OUT (the
+#: temporary ``.NAME.*`` files of an interrupted write are matched too).
+OUTPUTS: tuple[str, ...] = (
+    "estimate.csv", "summary.json", "config.toml", "estimate.mcap", "tum/*.tum",  # run
+    "metrics.csv", "errors.csv", "estimates/*.csv",  # compare (and summary.json)
+    *(f"plots/{stem}.{ext}" for stem in (*_RUN_PLOTS, *_COMPARE_PLOTS) for ext in _PLOT_EXTS),
+)
+
+#: Subdirectories of OUT that only deflect writes into: removed when emptied.
+_OWNED_DIRS = ("plots", "tum", "estimates")
+
+_umask_lock = threading.Lock()
 
 
-def write_atomic(path: Path, data: str | bytes) -> None:
-    """Write a file so that it is either complete or absent (temp file + rename)."""
-    mode = "wb" if isinstance(data, bytes) else "w"
+def umask() -> int:
+    """The process's umask, read without changing it where the system allows (Linux's
+    /proc), else by setting and restoring it under a lock."""
+    with contextlib.suppress(OSError, ValueError):
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    with _umask_lock:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def file_mode() -> int:
+    """The mode a new regular file gets from ``open()`` under the current umask."""
+    return 0o666 & ~umask()
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | Path, mode: str = "w", **kwargs: Any) -> Iterator[IO[Any]]:
+    """A file handle on a temporary file beside ``path`` that becomes ``path`` (fsync, rename)
+    when the block ends normally; on any exception (Ctrl-C included) it is removed and ``path``
+    is left as it was. ``mode`` is ``"w"`` or ``"wb"``; ``kwargs`` go to :func:`os.fdopen`
+    (``newline``, ``encoding``). The file's mode follows the umask."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open: mode {mode!r}; use 'w' or 'wb'")
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     try:
-        with os.fdopen(fd, mode) as fh:
-            fh.write(data)
+        os.fchmod(fd, file_mode())
+        with os.fdopen(fd, mode, **kwargs) as fh:
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write a file so that it is either complete or absent (temp file + rename)."""
+    with atomic_open(path, "wb" if isinstance(data, bytes) else "w") as fh:
+        fh.write(data)
+
+
+def _owned_files(out: Path) -> list[Path]:
+    found: dict[Path, None] = {}
+    for pattern in OUTPUTS:
+        folder, _, name = pattern.rpartition("/")
+        base = out / folder if folder else out
+        if not base.is_dir():
+            continue
+        for p in (*base.glob(name), *base.glob(f".{name}.*")):
+            if p.is_file() or p.is_symlink():
+                found[p] = None
+    return list(found)
+
+
+def clear_outputs(out: str | Path) -> list[Path]:
+    """Remove what an earlier ``deflect run`` or ``compare`` wrote in ``out`` (:data:`OUTPUTS`),
+    and deflect's own subdirectories once empty; other files stay. Returns the removed files."""
+    out = Path(out)
+    removed = _owned_files(out)
+    for p in removed:
+        p.unlink(missing_ok=True)
+    for d in _OWNED_DIRS:
+        with contextlib.suppress(OSError):  # not there, or holds a user's file: keep it
+            (out / d).rmdir()
+    return removed
+
+
+def _check_out(p: Path, force: bool) -> None:
+    if p.exists() and not p.is_dir():
+        raise UsageError(f"-o {p}: exists and is not a directory")
+    if p.is_dir() and any(p.iterdir()) and not force:
+        raise UsageError(f"-o {p}: directory is not empty (use --force to overwrite)")
+
+
+def prepare_out(out: str | Path, force: bool) -> Path:
+    """The output directory, created now: refused when non-empty without ``force``; with
+    ``force``, what an earlier run or compare wrote there is removed (:func:`clear_outputs`)."""
+    p = Path(out)
+    _check_out(p, force)
+    p.mkdir(parents=True, exist_ok=True)
+    if force:
+        clear_outputs(p)
+    return p
+
+
+@contextlib.contextmanager
+def output_dir(out: str | Path, force: bool) -> Iterator[Path]:
+    """OUT checked now (as :func:`prepare_out`) but created only by the writers: the block
+    computes and writes the report into the yielded path. If the block raises (an error,
+    Ctrl-C, ``sys.exit``) the directories it created are removed again when they are empty,
+    so a failed command leaves no empty OUT behind. Stale outputs are removed by the writers
+    when they start writing (:func:`begin`), not before: a failing ``--force`` run keeps the
+    previous report."""
+    p = Path(out)
+    _check_out(p, force)
+    missing: list[Path] = []
+    q = p.absolute()
+    while not q.exists():
+        missing.append(q)
+        q = q.parent
+    try:
+        yield p
+    except BaseException:
+        for d in missing:  # innermost first
+            with contextlib.suppress(OSError):
+                if d.is_dir() and not any(d.iterdir()):
+                    d.rmdir()
+        raise
+
+
+def begin(out: str | Path) -> Path:
+    """Make ``out`` ready for a report: created, and what an earlier report wrote removed."""
+    p = Path(out)
+    p.mkdir(parents=True, exist_ok=True)
+    clear_outputs(p)
+    return p

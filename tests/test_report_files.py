@@ -1,0 +1,157 @@
+"""deflect_cli.report.files: files whole or absent with the umask's mode, what --force removes,
+and no empty OUT after a failure; figures written whole."""
+
+from __future__ import annotations
+
+import os
+import stat
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from deflect_cli.errors import UsageError
+from deflect_cli.report import files, plots
+from deflect_cli.report.files import (
+    atomic_open,
+    clear_outputs,
+    output_dir,
+    prepare_out,
+    write_atomic,
+)
+
+
+@pytest.fixture
+def umask() -> Iterator[None]:
+    old = os.umask(0o022)
+    try:
+        yield
+    finally:
+        os.umask(old)
+
+
+def mode(p: Path) -> int:
+    return stat.S_IMODE(p.stat().st_mode)
+
+
+@pytest.mark.parametrize("mask,want", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664),
+                                       (0o027, 0o640)])
+def test_files_get_the_umasks_mode(tmp_path: Path, umask: None, mask: int, want: int) -> None:
+    os.umask(mask)
+    assert files.umask() == mask
+    write_atomic(tmp_path / "a.json", "{}")
+    write_atomic(tmp_path / "b.bin", b"\x00\x01")
+    assert mode(tmp_path / "a.json") == want and mode(tmp_path / "b.bin") == want
+    assert (tmp_path / "b.bin").read_bytes() == b"\x00\x01"
+    # the same mode as a plain open() would give
+    (tmp_path / "plain").write_text("x")
+    assert mode(tmp_path / "plain") == want
+    # figures too
+    fig = plots._new_figure(2.0)
+    fig.subplots().plot([0, 1], [0, 1])
+    png = plots._save(fig, tmp_path / "f.png")
+    assert mode(png) == want
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:
+    path = tmp_path / "x.csv"
+    write_atomic(path, "old\n")
+    with pytest.raises(KeyboardInterrupt), atomic_open(path, "w") as fh:
+        fh.write("new, half")
+        raise KeyboardInterrupt
+    assert path.read_text() == "old\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x.csv"]
+
+
+def test_an_interrupted_figure_leaves_no_cut_off_file(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    from matplotlib.figure import Figure
+
+    real = Figure.savefig
+
+    def savefig_then_ctrl_c(self: Figure, fname: object, **kwargs: object) -> None:
+        real(self, fname, **kwargs)  # the bytes are written, then Ctrl-C before the rename
+        raise KeyboardInterrupt
+
+    fig = plots._new_figure(2.0)
+    fig.subplots().plot([0, 1], [0, 1])
+    monkeypatch.setattr(Figure, "savefig", savefig_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        plots._save(fig, tmp_path / "joints.png")
+    assert list(tmp_path.iterdir()) == []  # neither joints.png nor a temporary
+
+
+def _previous_report(out: Path) -> None:
+    for name in ("estimate.csv", "summary.json", "config.toml", "estimate.mcap", "metrics.csv",
+                 "errors.csv", "plots/joints.png", "plots/ess.svg", "plots/position_error.pdf",
+                 "estimates/filter.csv", "tum/grasp_point.tum", "plots/.joints.png.abc123"):
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_text("old")
+
+
+def test_force_removes_what_deflect_wrote_and_nothing_else(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    _previous_report(out)
+    (out / "notes.txt").write_text("mine")
+    (out / "plots" / "my_figure.png").write_text("mine")
+    (out / "tum" / "truth.txt").write_text("mine")
+    with pytest.raises(UsageError, match="--force"):
+        prepare_out(out, False)
+    prepare_out(out, True)
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert left == ["notes.txt", "plots/my_figure.png", "tum/truth.txt"]
+    assert not (out / "estimates").exists()  # deflect's own folder, emptied: removed
+    # clear_outputs says what it removed
+    _previous_report(out)
+    assert len(clear_outputs(out)) == 12
+
+
+def test_output_dir_creates_nothing_until_written_and_cleans_up_on_failure(
+        tmp_path: Path) -> None:
+    out = tmp_path / "a" / "b" / "out"
+    with pytest.raises(RuntimeError), output_dir(out, False) as p:
+        assert p == out and not (tmp_path / "a").exists()
+        raise RuntimeError("reading failed")
+    assert not (tmp_path / "a").exists()
+    # the writers created it, then failed: the empty directories go too
+    with pytest.raises(SystemExit), output_dir(out, False) as p:
+        files.begin(p)
+        raise SystemExit(130)
+    assert list(tmp_path.iterdir()) == []
+    # something written: kept
+    with output_dir(out, False) as p:
+        files.begin(p)
+        write_atomic(p / "estimate.csv", "x\n")
+    assert (out / "estimate.csv").read_text() == "x\n"
+    # checked before the work: non-empty without --force
+    with pytest.raises(UsageError, match=r"-o .*out: directory is not empty"), \
+            output_dir(out, False):
+        pytest.fail("the block must not run")
+    # an existing OUT is never removed, and a failing --force keeps the previous report
+    with pytest.raises(RuntimeError), output_dir(out, True):
+        raise RuntimeError("failed")
+    assert (out / "estimate.csv").read_text() == "x\n"
+    (tmp_path / "f").write_text("")
+    with pytest.raises(UsageError, match="not a directory"), output_dir(tmp_path / "f", True):
+        pass
+
+
+def test_writers_replace_an_earlier_report(tmp_path: Path) -> None:
+    # a run without plots over a run with plots: no stale plot stays (report.plots = false)
+    from types import SimpleNamespace
+
+    from deflect_cli import report
+
+    out = tmp_path / "out"
+    _previous_report(out)
+    (out / "notes.txt").write_text("mine")
+    est = pd.DataFrame({"stamp_ns": np.arange(3, dtype=np.int64), "t": [0.0, 1.0, 2.0]})
+    cfg = SimpleNamespace(report=SimpleNamespace(frames=(), plots=False, mcap=False),
+                          to_toml=lambda: "", source=None)
+    result = SimpleNamespace(config=cfg, estimate=est, summary={"ticks": 3})
+    written = report.write_run(result, out)  # type: ignore[arg-type]
+    assert sorted(p.name for p in written) == ["config.toml", "estimate.csv", "summary.json"]
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert left == ["config.toml", "estimate.csv", "notes.txt", "summary.json"]
