@@ -244,7 +244,7 @@ def test_plot_compare_curves_are_unwrapped(tmp_path: Path, monkeypatch: pytest.M
     monkeypatch.setattr(plots, "_save", spy)
     plot_compare(t, errors, estimates, JOINTS, truth, tmp_path)
     err_lines, err_ylim, joint_lines, _ = saved
-    assert len(err_lines[0]) == 3 and err_ylim[0][0] == 0.0
+    assert len(err_lines[0]) == 3 and err_ylim[0][0] > 0.0  # a log axis
     yaw_lines = joint_lines[0]
     assert len(yaw_lines) == 4  # truth + 3 methods
     for y in yaw_lines:
@@ -329,3 +329,166 @@ def test_sweep_nan_and_mixed_values(tmp_path: Path) -> None:
 def test_sweep_key_filename() -> None:
     assert sweep_key_filename("filter.n_particles") == "sweep_filter_n_particles.png"
     assert sweep_key_filename("a/b c") == "sweep_a_b_c.png"
+
+
+# ------------------------------------------------------------------------------------------
+# Truth, missing data, θref's own wrap, comparisons people read, formats
+# ------------------------------------------------------------------------------------------
+
+
+def _lines(ax) -> dict[str, np.ndarray]:  # type: ignore[no-untyped-def]
+    return {ln.get_label(): np.asarray(ln.get_ydata(), dtype=float) for ln in ax.get_lines()}
+
+
+def test_run_plots_draw_the_truth_when_given(tmp_path: Path) -> None:
+    est = _estimate(nan=False)
+    truth = np.column_stack([wrap(est[j].to_numpy() + 0.05) for j in JOINTS])
+    fig = plots._plot_joints(est, est["t"].to_numpy(), JOINTS, truth)
+    for k, ax in enumerate(fig.axes[: len(JOINTS)]):
+        lines = _lines(ax)
+        # on the estimate's turn: 0.05 rad (2.9°) above it, the yaw past 180° included
+        np.testing.assert_allclose(lines["ground truth"] - lines["θeff (estimate)"],
+                                   np.degrees(0.05), atol=1e-9)
+    assert "ground truth" not in _lines(plots._plot_joints(est, est["t"].to_numpy(),
+                                                           JOINTS).axes[0])
+    tp = {"tool0": np.column_stack([est[f"tool0_{c}"] + 0.001 for c in "xyz"])}
+    fig = plots._plot_frames(est, est["t"].to_numpy(), FRAMES, tp)
+    x = _lines(fig.axes[0])
+    np.testing.assert_allclose(x["ground truth"] - x["estimate (FK at θeff)"], 1.0, atol=1e-9)
+    assert "ground truth" not in _lines(fig.axes[3])  # wrist has no truth
+    paths = plot_run(est, JOINTS, FRAMES, tmp_path, truth_joints=truth, truth_position=tp)
+    assert [p.name for p in paths] == ["joints.png", "frames.png", "ess.png"]
+
+
+def test_missing_spans() -> None:
+    t = np.arange(10) * 0.1
+    miss = np.zeros(10, dtype=bool)
+    miss[[0, 1, 5, 9]] = True
+    np.testing.assert_allclose(plots.missing_spans(t, miss),
+                               [(-0.05, 0.2), (0.45, 0.1), (0.85, 0.1)])
+    assert plots.missing_spans(t, np.zeros(10, dtype=bool)) == []
+
+
+def test_joints_png_shades_the_ticks_each_sensor_had_no_data(tmp_path: Path) -> None:
+    est = _estimate(nan=False)
+    t = est["t"].to_numpy()
+    est["loglik_reference"] = -1.0
+    est["loglik_ee"] = -2.0
+    est.loc[40:59, "loglik_ee"] = 0.0  # the marker hidden for 20 ticks
+    est.loc[120, "loglik_ee"] = 0.0
+    fig = plots._plot_joints(est, t, JOINTS)
+    panel = fig.axes[-1]
+    assert [tk.get_text() for tk in panel.get_yticklabels()] == ["reference", "ee (10%)"]
+    ref_bars, ee_bars = panel.collections
+    assert len(ref_bars.get_paths()) == 0
+    extents = sorted((round(p.get_extents().x0, 9), round(p.get_extents().x1, 9))
+                     for p in ee_bars.get_paths())
+    dt = t[1] - t[0]
+    np.testing.assert_allclose(extents, [(t[40] - dt / 2, t[59] + dt / 2),
+                                         (t[120] - dt / 2, t[120] + dt / 2)], atol=1e-9)
+    # its height: one joint row each, plus the panel
+    (path,) = plot_run(est, JOINTS, [], tmp_path)[:1]
+    _assert_size(path, plots.FIG_WIDTH, plots._stack_height(len(JOINTS))
+                 + 2 * plots.SENSOR_ROW_HEIGHT + plots.SENSOR_MARGIN_HEIGHT)
+
+
+def test_reference_is_drawn_on_its_own_wrap() -> None:
+    # the estimate of a joint turns twice (a weakly seen wrist) while its encoder reads 0:
+    # θref is one flat line, not 0°, -360°, -720° as it follows the estimate
+    n = 400
+    mean = wrap(np.linspace(0.0, -4.2 * np.pi, n))
+    ref = np.zeros(n)
+    _, _, _, ref_u = unwrap_for_display(mean, mean - 0.1, mean + 0.1, ref)
+    assert np.ptp(ref_u) == 0.0
+    assert ref_u[0] % _TWO_PI_ == 0.0
+    est = pd.DataFrame({"t": np.arange(n) * 0.01, "j": mean, "j_lo": mean - 0.1,
+                        "j_hi": mean + 0.1, "j_ref": ref})
+    line = _lines(plots._plot_joints(est, est["t"].to_numpy(), ["j"]).axes[0])
+    assert np.ptp(line["θref (encoder)"]) == 0.0
+
+
+_TWO_PI_ = 2 * np.pi
+
+
+def _failing_method_inputs() -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 40.0, 2000)
+    errors = {
+        "naive_fk": 60.0 + 10 * rng.random(t.size),
+        "direct_fusion_xyz": np.where((t > 20) & (t < 25), 460.0, 1.5) + rng.random(t.size),
+        "filter": 2.5 + rng.random(t.size),
+        "paper_preset": 18.0 + 15 * rng.random(t.size),
+    }
+    errors["filter"][:5] = np.nan
+    return t, errors
+
+
+def test_position_error_scale_legend_and_draw_order() -> None:
+    t, errors = _failing_method_inputs()
+    fig = plots._position_error_figure(t, errors, "grasp_point", "filter")
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log"
+    lines = ax.get_lines()
+    # the filter is drawn last and on top, thicker
+    assert lines[-1].get_label().startswith("filter:")
+    assert lines[-1].get_zorder() > max(ln.get_zorder() for ln in lines[:-1])
+    assert lines[-1].get_linewidth() > max(ln.get_linewidth() for ln in lines[:-1])
+    # the legend: the statistics the console prints (metrics' mean and p95), same rounding
+    legend = fig.legends[0]
+    labels = [tx.get_text() for tx in legend.get_texts()]
+    for name, e in errors.items():
+        f = e[np.isfinite(e)]
+        assert f"{name}: mean {f.mean():.2f}, p95 {np.percentile(f, 95):.2f} mm" in labels
+    # the 2.5 mm filter is readable next to the 460 mm failure: well above the bottom
+    lo, hi = (np.log10(v) for v in ax.get_ylim())
+    frac = (np.log10(np.nanmedian(errors["filter"])) - lo) / (hi - lo)
+    assert frac > 0.1  # on the linear axis from 0 it was 0.6%
+    # legend outside the axes
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    box = legend.get_window_extent(renderer)
+    assert box.x0 >= ax.get_window_extent(renderer).x1
+
+
+def test_joints_compare_legend_hides_no_title_and_filter_on_top() -> None:
+    t, errors = _failing_method_inputs()
+    truth = np.column_stack([np.sin(t / 5), np.cos(t / 5), 0.1 * t / 40])
+    estimates = {name: truth + 0.01 * k for k, name in enumerate(errors)}
+    fig = plots._joints_compare_figure(t, estimates, JOINTS, truth, "filter")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()  # type: ignore[attr-defined]
+    (legend,) = fig.legends
+    box = legend.get_window_extent(renderer)
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_window_extent(renderer))
+        assert not box.overlaps(ax.title.get_window_extent(renderer))
+        labels = [ln.get_label() for ln in ax.get_lines()]
+        assert labels[-1] == "filter" and labels[0] == "ground truth"
+        z = {ln.get_label(): ln.get_zorder() for ln in ax.get_lines()}
+        assert z["filter"] > max(v for k, v in z.items() if k not in ("filter", "ground truth"))
+
+
+@pytest.mark.parametrize("fmt,magic", [("png", b"\x89PNG"), ("pdf", b"%PDF"),
+                                       ("svg", b"<?xml")])
+def test_plot_format(tmp_path: Path, fmt: str, magic: bytes) -> None:
+    paths = plot_run(_estimate(n=20), JOINTS, FRAMES, tmp_path / "run", fmt=fmt)
+    t, errors, estimates, truth = _compare_inputs()
+    paths += plot_compare(t, errors, estimates, JOINTS, truth, tmp_path / "cmp", fmt=fmt)
+    paths += plot_sweep(_sweep_table(), ["n_particles"], "x", tmp_path / "sw", fmt=fmt)
+    assert [p.suffix for p in paths] == [f".{fmt}"] * 6
+    for p in paths:
+        assert p.read_bytes().startswith(magic)
+    if fmt != "svg":  # the same figure gives the same bytes (no dates; SVG ids are random)
+        again = plot_run(_estimate(n=20), JOINTS, FRAMES, tmp_path / "again", fmt=fmt)
+        assert [p.read_bytes() for p in again] == [p.read_bytes() for p in paths[:3]]
+    with pytest.raises(ValueError, match="report.plot_format: 'jpg'"):
+        plot_run(_estimate(n=20), JOINTS, FRAMES, tmp_path, fmt="jpg")
+
+
+def test_sweep_axis_is_log_for_log_spaced_values() -> None:
+    label = "objective"
+    for values, scale in (([100.0, 1000.0, 1e4], "log"), ([64, 2048], "log"),
+                          ([10.0, 20.0, 30.0, 40.0], "linear"), ([1.0, 5.0], "linear"),
+                          ([5.0, 15.0, 50.0], "log"), ([10.0, 55.0, 100.0], "linear")):
+        df = pd.DataFrame({"k": values, "objective": np.arange(len(values), dtype=float)})
+        assert plots._sweep_figure(df, "k", label).axes[0].get_xscale() == scale, values
