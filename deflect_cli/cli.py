@@ -13,6 +13,7 @@ import click
 from deflect_cli import __version__
 from deflect_cli.commands.compare import compare
 from deflect_cli.commands.inspect import inspect
+from deflect_cli.commands.report import report
 from deflect_cli.commands.run import run
 from deflect_cli.commands.simulate import simulate
 from deflect_cli.commands.sweep import sweep
@@ -25,7 +26,7 @@ def main() -> None:
     os.environ.setdefault("MPLBACKEND", "Agg")
 
 
-for _command in (run, compare, sweep, simulate, inspect):
+for _command in (run, compare, sweep, simulate, inspect, report):
     main.add_command(_command)
 
 

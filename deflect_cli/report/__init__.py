@@ -1,9 +1,16 @@
 """Reports: what a command computed, written to its output directory.
 
 Each command's result (:mod:`deflect_cli.pipeline`) is written by the writers listed for it
-below, in order, each enabled by the config's ``[report]`` table (``report.plots``, ...);
-a new output (a recording of the estimate, a trajectory file) is one writer function and one
-line. Every file is written whole (:func:`~.files.write_atomic`).
+below, in order, each enabled by the config's ``[report]`` table (``report.plots``,
+``report.mcap``, ``report.tum``; ``report.plot_format`` picks png, pdf or svg); a new output is
+one writer function and one line. Every file is written whole (:func:`~.files.write_atomic`)
+with the umask's mode. Before writing, :func:`write_run` and :func:`write_compare` create OUT and
+remove what an earlier run or compare wrote there (:func:`~.files.begin`), so OUT holds one
+report; :func:`~.files.output_dir` lets a command check OUT before computing and leave no empty
+directory when it fails.
+
+``report.mcap``, ``report.tum`` and ``report.plot_format`` are read with ``getattr`` and their
+defaults (true, false, "png") until the config declares them.
 """
 
 from __future__ import annotations
@@ -16,12 +23,15 @@ from deflect_cli.config import ReportConfig
 from deflect_cli.pipeline.compare import CompareResult
 from deflect_cli.pipeline.run import RunResult
 from deflect_cli.pipeline.sweep import SweepResult
-from deflect_cli.report.files import prepare_out, write_atomic
+from deflect_cli.report.files import begin, output_dir, prepare_out, write_atomic
 
-__all__ = ["COMPARE_WRITERS", "RUN_WRITERS", "prepare_out", "write_atomic", "write_compare",
-           "write_run", "write_sweep"]
+__all__ = ["COMPARE_WRITERS", "RUN_WRITERS", "output_dir", "plot_format", "prepare_out",
+           "write_atomic", "write_compare", "write_run", "write_sweep"]
 
 Enabled = Callable[[ReportConfig], bool]
+
+#: estimate.csv's and the compare tables' float format: 12 significant digits (1e-12 rad at π)
+FLOAT_FORMAT = "%.12g"
 
 
 def _always(report: ReportConfig) -> bool:
@@ -29,7 +39,20 @@ def _always(report: ReportConfig) -> bool:
 
 
 def _plots(report: ReportConfig) -> bool:
-    return report.plots
+    return bool(report.plots)
+
+
+def _mcap(report: ReportConfig) -> bool:
+    return bool(getattr(report, "mcap", True))
+
+
+def _tum(report: ReportConfig) -> bool:
+    return bool(getattr(report, "tum", False)) and bool(report.frames)
+
+
+def plot_format(report: ReportConfig) -> str:
+    """``report.plot_format``: png (default), pdf or svg."""
+    return str(getattr(report, "plot_format", "png"))
 
 
 # --------------------------------------------------------------------------- run
@@ -37,13 +60,16 @@ def _plots(report: ReportConfig) -> bool:
 
 def run_estimate(result: RunResult, out: Path) -> list[Path]:
     path = out / "estimate.csv"
-    write_atomic(path, result.estimate.to_csv(index=False, float_format="%.9g"))
+    write_atomic(path, result.estimate.to_csv(index=False, float_format=FLOAT_FORMAT))
     return [path]
 
 
 def run_summary(result: RunResult, out: Path) -> list[Path]:
     path = out / "summary.json"
-    write_atomic(path, json.dumps(result.summary, indent=2))
+    summary = dict(result.summary)
+    source = result.config.source
+    summary.setdefault("config_file", None if source is None else str(source))
+    write_atomic(path, json.dumps(summary, indent=2))
     return [path]
 
 
@@ -53,23 +79,46 @@ def run_config(result: RunResult, out: Path) -> list[Path]:
     return [path]
 
 
+def run_mcap(result: RunResult, out: Path) -> list[Path]:
+    from deflect_cli.report.recording import write_estimate_mcap
+
+    return [write_estimate_mcap(out / "estimate.mcap", result.estimate, result.inputs.robot,
+                                result.config.report.frames)]
+
+
+def run_tum(result: RunResult, out: Path) -> list[Path]:
+    from deflect_cli.report.recording import write_tum
+
+    return write_tum(out / "tum", result.estimate, result.config.report.frames)
+
+
 def run_plots(result: RunResult, out: Path) -> list[Path]:
     from deflect_cli.report.plots import plot_run
 
-    return plot_run(result.estimate, result.inputs.robot.joints, result.config.report.frames,
-                    out / "plots")
+    inputs = result.inputs
+    n = len(result.estimate)  # the ticks done (all, or those before an interrupt)
+    truth_joints = None if inputs.truth_joints is None else inputs.truth_joints[:n]
+    truth_position = {f: p[:n] for f, p in inputs.truth_position.items()
+                      if f in result.config.report.frames}
+    return plot_run(result.estimate, inputs.robot.joints, result.config.report.frames,
+                    out / "plots", truth_joints=truth_joints, truth_position=truth_position,
+                    fmt=plot_format(result.config.report))
 
 
 RUN_WRITERS: list[tuple[Enabled, Callable[[RunResult, Path], list[Path]]]] = [
     (_always, run_estimate),
     (_always, run_summary),
     (_always, run_config),
+    (_mcap, run_mcap),
+    (_tum, run_tum),
     (_plots, run_plots),
 ]
 
 
 def write_run(result: RunResult, out: Path) -> list[Path]:
-    """``deflect run``'s report in ``out``: estimate.csv, summary.json, config.toml, plots/."""
+    """``deflect run``'s report in ``out``: estimate.csv, summary.json, config.toml,
+    estimate.mcap, tum/F.tum, plots/."""
+    begin(out)
     files: list[Path] = []
     for enabled, writer in RUN_WRITERS:
         if enabled(result.config.report):
@@ -86,6 +135,35 @@ def compare_metrics(result: CompareResult, out: Path) -> list[Path]:
     return [path]
 
 
+def compare_summary(result: CompareResult, out: Path) -> list[Path]:
+    from deflect_cli.report.tables import compare_summary as summary
+
+    path = out / "summary.json"
+    write_atomic(path, json.dumps(summary(result), indent=2))
+    return [path]
+
+
+def compare_errors(result: CompareResult, out: Path) -> list[Path]:
+    from deflect_cli.report.tables import errors_table
+
+    path = out / "errors.csv"
+    write_atomic(path, errors_table(result).to_csv(index=False, float_format=FLOAT_FORMAT))
+    return [path]
+
+
+def compare_estimates(result: CompareResult, out: Path) -> list[Path]:
+    from deflect_cli.report.tables import method_estimates, method_filename
+
+    folder = out / "estimates"
+    folder.mkdir(exist_ok=True)
+    paths = []
+    for name, table in method_estimates(result).items():
+        path = folder / method_filename(name)
+        write_atomic(path, table.to_csv(index=False, float_format=FLOAT_FORMAT))
+        paths.append(path)
+    return paths
+
+
 def compare_plots(result: CompareResult, out: Path) -> list[Path]:
     from deflect_cli.angles import wrap
     from deflect_cli.report.plots import plot_compare
@@ -96,17 +174,22 @@ def compare_plots(result: CompareResult, out: Path) -> list[Path]:
     frame, errors = result.position_errors()
     return plot_compare(t, errors, {mr.name: wrap(mr.theta) for mr in result.methods},
                         inputs.robot.joints, inputs.truth_joints, out / "plots",
-                        frame=frame or "end effector")
+                        frame=frame or "end effector", fmt=plot_format(result.config.report))
 
 
 COMPARE_WRITERS: list[tuple[Enabled, Callable[[CompareResult, Path], list[Path]]]] = [
     (_always, compare_metrics),
+    (_always, compare_summary),
+    (_always, compare_errors),
+    (_always, compare_estimates),
     (_plots, compare_plots),
 ]
 
 
 def write_compare(result: CompareResult, out: Path) -> list[Path]:
-    """``deflect compare``'s report in ``out``: metrics.csv, plots/."""
+    """``deflect compare``'s report in ``out``: metrics.csv, summary.json, errors.csv,
+    estimates/METHOD.csv, plots/."""
+    begin(out)
     files: list[Path] = []
     for enabled, writer in COMPARE_WRITERS:
         if enabled(result.config.report):
@@ -126,5 +209,3 @@ def write_sweep(result: SweepResult) -> list[Path]:
         files += plot_sweep(result.ok, result.keys, result.objective_label,
                             result.out / "plots")
     return files
-
-
