@@ -14,9 +14,21 @@ Conventions
 * The CSV is the only state. Each finished cell is appended to it as one line as soon as it
   finishes (open, append, flush, fsync, close), so a kill loses at most the cell being written.
   Columns: ``log``, one column per parameter key, the metrics, then ``cell_key``, ``status``
-  (``"ok"`` or ``"error"``) and ``error`` (a one-line message, empty when ``status`` is ok).
+  (``"ok"``; ``"error"``: evaluate raised; ``"failed"``: the objective is NaN or infinite,
+  e.g. truth that never overlaps the ticks) and ``error`` (a one-line message or reason,
+  empty when ``status`` is ok; evaluate may explain a non-finite objective in a ``"reason"``
+  metric, which goes here instead of a column).
 * Resuming is by :attr:`Cell.key`: a cell whose key is in the CSV with status ``"ok"`` is
-  skipped; error rows are retried. Deleting a row recomputes exactly that cell.
+  skipped; error and failed rows are retried. Deleting a row recomputes exactly that cell.
+  Keys hold the values as the config sees them: numbers canonical (``100``, ``100.0`` and
+  ``1e2`` are one cell), so the same grid typed differently resumes instead of duplicating.
+  A CSV over other parameter keys than the grid's is refused (``force`` starts it anew).
+* One sweep at a time per directory: :func:`lock_dir` takes an exclusive lock
+  (:func:`fcntl.flock` on ``.sweep.lock``, holding the owner's pid, host and start time) for
+  the whole sweep; a second sweep on the same directory is refused at once, naming the lock
+  and its owner, so no two processes ever rewrite the same CSV.
+* Local workers exit with their parent: each watches its parent's pid and ends itself when
+  the parent is gone (a killed sweep leaves no orphaned worker computing on).
 * At the end the file is rewritten sorted by the objective (ascending, errors and NaN last,
   ties broken by ``cell_key``), atomically (temporary file in the same directory, then
   :func:`os.replace`), with one row per cell key.
@@ -31,13 +43,16 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import csv
+import datetime
 import itertools
 import json
 import math
 import multiprocessing
 import os
+import socket
 import tempfile
-from collections.abc import Callable, Iterable, Sequence
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,12 +65,17 @@ from deflect_cli.errors import UsageError
 
 __all__ = [
     "CONNECT_TIMEOUT_S",
+    "LOCK_NAME",
     "Cell",
+    "canonical",
+    "cell_table",
     "completed_keys",
     "grid_cells",
+    "lock_dir",
     "parse_grid",
     "random_cells",
     "run_sweep",
+    "split_key",
 ]
 
 #: Seconds to wait for a Dask scheduler before ``--scheduler`` is reported as unreachable.
@@ -66,6 +86,15 @@ _TAIL = ("cell_key", "status", "error")
 
 #: Ratio HI/LO above which a two-number range is drawn log-uniformly by :func:`random_cells`.
 _LOG_UNIFORM_RATIO = 100.0
+
+#: The lock file :func:`lock_dir` keeps in a sweep's directory while it runs.
+LOCK_NAME = ".sweep.lock"
+
+#: Seconds between a worker's checks that its parent is alive.
+PARENT_POLL_S = 0.5
+
+#: Status values of a row.
+OK, ERROR, FAILED = "ok", "error", "failed"
 
 
 # --------------------------------------------------------------------------------------------
@@ -92,6 +121,51 @@ def _toml_repr(value: object, *, quote: bool) -> str:
     return str(value)
 
 
+def canonical(value: object) -> str:
+    """A parameter value as the config sees it, as text: numbers as the float they equal
+    (``100``, ``100.0``, ``1e2`` → ``100.0``; integers beyond 2**53 exactly), booleans
+    ``true``/``false``, strings JSON-quoted, arrays and tables element by element. Equal text
+    means the config gets equal values."""
+    if isinstance(value, bool | np.bool_):
+        return "true" if value else "false"
+    if isinstance(value, int | np.integer):
+        v = int(value)
+        return repr(float(v)) if abs(v) <= 2**53 else str(v)
+    if isinstance(value, float | np.floating):
+        return repr(float(value) + 0.0)  # -0.0 is 0.0 to the config
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(canonical(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {canonical(v)}" for k, v in sorted(value.items())) + "}"
+    return str(value)
+
+
+def _params_key(params: Iterable[tuple[str, object]]) -> str:
+    return json.dumps({k: canonical(v) for k, v in sorted(params)}, separators=(",", ":"))
+
+
+def split_key(key: str) -> tuple[dict[str, str], str]:
+    """A cell key's parameters (key → its value's text) and recording path."""
+    params, end = json.JSONDecoder().raw_decode(key)
+    if not isinstance(params, dict) or key[end:end + 1] != "|":
+        raise ValueError(f"not a cell key: {key!r}")
+    return params, key[end + 1:]
+
+
+def _recanonical(key: str) -> str:
+    """A key read from a CSV in today's canonical form (older files wrote ``5`` and ``5.0``
+    as different cells)."""
+    from deflect_cli.config import parse_value
+
+    try:
+        params, log = split_key(key)
+    except ValueError:
+        return key
+    return _params_key((k, parse_value(str(v))) for k, v in params.items()) + "|" + log
+
+
 @dataclass(frozen=True)
 class Cell:
     """One point of the search space evaluated on one recording.
@@ -114,11 +188,15 @@ class Cell:
     def key(self) -> str:
         """Stable identity of ``(params, log)`` used for resuming.
 
-        JSON of the parameters sorted by key with TOML-ish values (so ``5`` and ``5.0``
-        differ, as they do for the config), then ``"|"`` and the recording path.
+        JSON of the parameters sorted by key with their :func:`canonical` values (so ``100``,
+        ``100.0`` and ``1e2`` are the same cell), then ``"|"`` and the recording path.
         """
-        by_key = {k: _toml_repr(v, quote=True) for k, v in sorted(self.params)}
-        return json.dumps(by_key, separators=(",", ":")) + "|" + self.log
+        return self.params_key + "|" + self.log
+
+    @property
+    def params_key(self) -> str:
+        """The parameters' part of :attr:`key`: the same on every recording."""
+        return _params_key(self.params)
 
     def as_dict(self) -> dict[str, object]:
         """The parameters as a ``{key: value}`` dict (for ``--set``-style overrides)."""
@@ -324,8 +402,11 @@ def _cell_text(value: object) -> str:
 
 def _atomic_write(path: Path, header: Sequence[str], rows: Iterable[dict[str, str]]) -> None:
     """Write a CSV through a temporary file in the same directory and :func:`os.replace`."""
+    from deflect_cli.report.files import file_mode
+
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, file_mode())  # the umask's mode, as open() would give, not mkstemp's 0600
         with os.fdopen(fd, "w", newline="", encoding="utf-8") as f:
             writer = csv.DictWriter(f, fieldnames=list(header), restval="", extrasaction="ignore")
             writer.writeheader()
@@ -353,6 +434,9 @@ def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
     header = lines[0]
     rows = [dict(zip(header, line, strict=False)) for line in lines[1:] if line]
     rows = [r for r in rows if len(r) == len(header)]
+    for r in rows:
+        if "cell_key" in r:
+            r["cell_key"] = _recanonical(r["cell_key"])
     return header, rows
 
 
@@ -393,7 +477,162 @@ def _merge_header(header: list[str], new: Iterable[str]) -> list[str]:
 def completed_keys(out_csv: Path) -> set[str]:
     """Cell keys recorded in ``out_csv`` with status ``"ok"`` (those :func:`run_sweep` skips)."""
     _, rows = _read_csv(Path(out_csv))
-    return {r["cell_key"] for r in rows if r.get("status") == "ok"}
+    return {r["cell_key"] for r in rows if r.get("status") == OK}
+
+
+def _param_names(rows: Iterable[dict[str, str]]) -> set[str] | None:
+    """The parameter keys of a CSV's rows (from their cell keys), or None without rows."""
+    for r in rows:
+        with contextlib.suppress(ValueError):
+            return set(split_key(r.get("cell_key", ""))[0])
+    return None
+
+
+def cell_table(out_csv: Path, param_keys: Sequence[str],
+               objective: str = "objective") -> pd.DataFrame:
+    """One row per parameter cell of ``out_csv`` (``sweep_cells.csv``), over its recordings.
+
+    Columns: each parameter key (its value, parsed as the config does), ``objective`` (the
+    mean over the recordings where the cell is ok), ``logs`` (how many those are),
+    ``logs_failed`` (recordings where it errored or failed), the mean of every other numeric
+    metric over the same recordings, ``status`` (``"ok"`` when the cell is ok on every
+    recording of the sweep, ``"incomplete"`` when on some, ``"failed"`` on none) and
+    ``cell_key`` (:attr:`Cell.params_key`). Sorted: complete cells by the mean objective, then
+    incomplete ones (their mean is over fewer recordings, not comparable), then failed ones.
+    """
+    from deflect_cli.config import parse_value
+
+    header, rows = _read_csv(Path(out_csv))
+    logs = {r["log"] for r in rows}
+    skip = {"log", *param_keys, *_TAIL}
+    metrics = [c for c in header if c not in skip]
+    groups: dict[str, list[dict[str, str]]] = {}
+    for r in rows:
+        ck = r["cell_key"]
+        try:
+            _, log = split_key(ck)
+        except ValueError:
+            continue  # not a cell key: not a row this engine wrote
+        groups.setdefault(ck[: len(ck) - len(log) - 1], []).append(r)
+    out: list[dict[str, object]] = []
+    for key, group in groups.items():
+        ok = [r for r in group if r.get("status") == OK]
+        first = (ok or group)[0]
+        row: dict[str, object] = {k: parse_value(first[k]) if first.get(k, "") != "" else None
+                                  for k in param_keys}
+        for m in metrics:
+            values = []
+            for r in ok:
+                with contextlib.suppress(ValueError):
+                    values.append(float(r.get(m, "") or "nan"))
+            finite = [v for v in values if not math.isnan(v)]
+            if finite or m == objective:
+                row[m] = float(np.mean(finite)) if finite else math.nan
+        ok_logs = {r["log"] for r in ok}
+        row["logs"] = len(ok_logs)
+        row["logs_failed"] = len({r["log"] for r in group} - ok_logs)
+        row["status"] = (OK if ok_logs == logs else "incomplete" if ok_logs else FAILED)
+        row["cell_key"] = key
+        out.append(row)
+    rank = {OK: 0, "incomplete": 1, FAILED: 2}
+    out.sort(key=lambda r: (rank[str(r["status"])], _sort_value(r.get(objective)),
+                            str(r["cell_key"])))
+    kept = [m for m in metrics if m != objective and any(m in r for r in out)]
+    columns = [*param_keys, objective, "logs", "logs_failed", *kept, "status", "cell_key"]
+    return pd.DataFrame(out, columns=list(dict.fromkeys(columns)))
+
+
+def _sort_value(v: object) -> tuple[bool, float]:
+    try:
+        f = float(v)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return (True, 0.0)
+    return (math.isnan(f), 0.0 if math.isnan(f) else f)
+
+
+# --------------------------------------------------------------------------------------------
+# The lock
+# --------------------------------------------------------------------------------------------
+
+_held: dict[str, tuple[int, int]] = {}  # resolved directory -> (fd, depth): re-entrant
+_held_guard = threading.Lock()
+
+
+def _owner(lock: Path) -> str:
+    try:
+        text = lock.read_text(encoding="utf-8").split()
+    except OSError:
+        return "another process"
+    if len(text) >= 3:
+        return f"pid {text[0]} on {text[1]} since {text[2]}"
+    return "another process"
+
+
+@contextlib.contextmanager
+def lock_dir(directory: str | Path) -> Iterator[Path]:
+    """Hold the sweep lock of ``directory`` (created if missing) for the block.
+
+    The lock is :data:`LOCK_NAME` in the directory, locked with ``flock(LOCK_EX | LOCK_NB)``
+    and holding ``PID HOST START``; it is removed when released. Re-entrant within a process.
+    The kernel drops the lock when its holder dies, so a killed sweep never leaves a stale
+    lock (the file it leaves is taken over by the next sweep).
+
+    Raises
+    ------
+    UsageError
+        Another process holds it: ``-o DIR: another sweep is running on it (DIR/.sweep.lock
+        held by pid N on HOST since T); ...``.
+    """
+    import fcntl
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    path = d / LOCK_NAME
+    name = str(d.resolve())
+    with _held_guard:
+        if name in _held:
+            fd, depth = _held[name]
+            _held[name] = (fd, depth + 1)
+            acquired = False
+        else:
+            acquired = True
+    if acquired:
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise UsageError(
+                    f"-o {d}: another sweep is running on it ({path} held by {_owner(path)}); "
+                    "wait for it to finish, or use another -o"
+                ) from None
+            # the holder before us may have removed the file between our open and flock:
+            # then we hold a lock on a file nobody else sees; take the one at the path
+            try:
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        started = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()} {socket.gethostname()} {started}\n".encode())
+        with _held_guard:
+            _held[name] = (fd, 1)
+    try:
+        yield path
+    finally:
+        with _held_guard:
+            fd, depth = _held[name]
+            if depth > 1:
+                _held[name] = (fd, depth - 1)
+            else:
+                del _held[name]
+                with contextlib.suppress(OSError):
+                    path.unlink()
+                os.close(fd)  # releases the flock
 
 
 def _finalise(path: Path, objective: str) -> pd.DataFrame:
@@ -455,10 +694,21 @@ def _make_row(
     status = str(result.get("status"))
     error = str(result.get("error", ""))
     metrics = result.get("metrics")
-    if status == "ok" and isinstance(metrics, dict):
+    if status == OK and isinstance(metrics, dict):
+        metrics = dict(metrics)
+        reason = " ".join(str(metrics.pop("reason", "") or "").split())
         if objective not in metrics:
             have = ", ".join(map(str, metrics)) or "nothing"
-            status, error = "error", f"no metric '{objective}' in evaluate's result (have: {have})"
+            status, error = ERROR, f"no metric '{objective}' in evaluate's result (have: {have})"
+        else:
+            try:
+                value = float(metrics[objective])  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                value = math.nan
+            if not math.isfinite(value):  # never ranked as a result, and retried on resume
+                status = FAILED
+                error = f"{objective} is {metrics[objective]}" + (f": {reason}" if reason
+                                                                  else "")
         for k, v in metrics.items():
             if str(k) not in row:  # a metric never overwrites log or a parameter
                 row[str(k)] = v
@@ -513,6 +763,8 @@ def run_sweep(
     scheduler: str | None = None,
     objective: str = "objective",
     on_row: Callable[[dict[str, Any]], None] | None = None,
+    on_start: Callable[[int, int], None] | None = None,
+    force: bool = False,
 ) -> pd.DataFrame:
     """Evaluate the unfinished cells, appending each result to ``out_csv`` as it completes.
 
@@ -537,6 +789,12 @@ def run_sweep(
     on_row : callable, optional
         Called in this process with each finished row (a dict with ``log``, the parameters,
         the metrics, ``cell_key``, ``status``, ``error``) after it is on disk.
+    on_start : callable, optional
+        ``on_start(skipped, pending)`` before any work: cells already ok in ``out_csv`` (not
+        recomputed) and cells to evaluate.
+    force : bool
+        Start anew: an existing ``out_csv`` is removed first (under the lock). Without it, a
+        CSV whose parameter keys differ from the cells' is refused.
 
     Returns
     -------
@@ -547,7 +805,8 @@ def run_sweep(
     Raises
     ------
     UsageError
-        ``--workers`` not positive, or ``--scheduler`` unreachable.
+        ``--workers`` not positive, ``--scheduler`` unreachable, another sweep holding the
+        directory's lock (:func:`lock_dir`), or ``out_csv`` over other parameter keys.
     KeyboardInterrupt
         Re-raised after cancelling pending work; the finished rows are on disk and a rerun of
         the same command continues. A note "N of M cells done" is attached to it.
@@ -555,10 +814,36 @@ def run_sweep(
     out = Path(out_csv)
     if scheduler is None and workers is not None and (isinstance(workers, bool) or workers < 1):
         raise UsageError(f"--workers {workers}: expected a positive integer")
-    out.parent.mkdir(parents=True, exist_ok=True)
+    with lock_dir(out.parent):
+        return _run_locked(cells, evaluate, out, workers, scheduler, objective, on_row,
+                           on_start, force)
 
+
+def _run_locked(
+    cells: Sequence[Cell],
+    evaluate: Callable[[Cell], dict[str, object]],
+    out: Path,
+    workers: int | None,
+    scheduler: str | None,
+    objective: str,
+    on_row: Callable[[dict[str, Any]], None] | None,
+    on_start: Callable[[int, int], None] | None,
+    force: bool,
+) -> pd.DataFrame:
+    if force:
+        out.unlink(missing_ok=True)
     header, rows = _read_csv(out)
-    done = {r["cell_key"] for r in rows if r.get("status") == "ok"}
+    have = _param_names(rows)
+    want = {k for cell in cells for k, _ in cell.params}
+    if cells and have is not None and have != want:
+        def names(keys: set[str]) -> str:
+            return ", ".join(sorted(keys)) or "no parameters"
+
+        raise UsageError(
+            f"-o {out.parent}: {out.name} holds a sweep over {names(have)}, not over "
+            f"{names(want)}: use --force to replace it, or another -o"
+        )
+    done = {r["cell_key"] for r in rows if r.get("status") == OK}
     pending: list[Cell] = []
     queued: set[str] = set()
     all_keys: set[str] = set()
@@ -571,6 +856,8 @@ def run_sweep(
     param_keys = list(dict.fromkeys(k for cell in cells for k, _ in cell.params))
     log = _CsvLog(out, header, rows, ["log", *param_keys, objective])
     finished = len(all_keys) - len(pending)
+    if on_start is not None:
+        on_start(finished, len(pending))
 
     def record(cell: Cell, result: dict[str, object]) -> None:
         nonlocal finished
@@ -596,6 +883,36 @@ def run_sweep(
     return _finalise(out, objective)
 
 
+def _exit_with_parent(parent: int) -> None:
+    """Worker initialiser: end this process as soon as ``parent`` (the sweep) is gone.
+
+    A daemon thread polls the parent pid every :data:`PARENT_POLL_S` s: when the sweep is
+    killed (SIGKILL leaves it no chance to stop its pool) the worker is re-parented and
+    exits with ``os._exit`` instead of computing its cell on for nobody. On Linux the kernel
+    is asked too (``prctl(PR_SET_PDEATHSIG, SIGKILL)``); the poll covers the rest, and a
+    parent that died before this ran."""
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent:
+                os._exit(1)
+            threading.Event().wait(PARENT_POLL_S)
+
+    if os.getppid() != parent:
+        os._exit(1)
+    threading.Thread(target=watch, name="deflect-parent-watch", daemon=True).start()
+
+
 def _run_pool(
     pending: list[Cell],
     evaluate: Callable[[Cell], dict[str, object]],
@@ -608,14 +925,16 @@ def _run_pool(
     # spawn starts a clean interpreter on every platform, and its ~1 s start-up per worker is
     # small next to a filter run. (forkserver would avoid that cost but is POSIX-only.)
     context = multiprocessing.get_context("spawn")
-    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    pool = concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                                  initializer=_exit_with_parent,
+                                                  initargs=(os.getpid(),))
     try:
         futures = {pool.submit(_run_cell, evaluate, cell): cell for cell in pending}
         for future in concurrent.futures.as_completed(futures):
             try:
                 result = future.result()
             except Exception as exc:  # a worker died, or evaluate/cell did not pickle
-                result = {"status": "error", "error": _one_line(exc)}
+                result = {"status": ERROR, "error": _one_line(exc)}
             record(futures[future], result)
     except BaseException:
         _terminate_pool(pool)

@@ -344,7 +344,7 @@ def test_run_plots_draw_the_truth_when_given(tmp_path: Path) -> None:
     est = _estimate(nan=False)
     truth = np.column_stack([wrap(est[j].to_numpy() + 0.05) for j in JOINTS])
     fig = plots._plot_joints(est, est["t"].to_numpy(), JOINTS, truth)
-    for k, ax in enumerate(fig.axes[: len(JOINTS)]):
+    for ax in fig.axes[: len(JOINTS)]:
         lines = _lines(ax)
         # on the estimate's turn: 0.05 rad (2.9°) above it, the yaw past 180° included
         np.testing.assert_allclose(lines["ground truth"] - lines["θeff (estimate)"],

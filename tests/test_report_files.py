@@ -53,6 +53,11 @@ def test_files_get_the_umasks_mode(tmp_path: Path, umask: None, mask: int, want:
     fig.subplots().plot([0, 1], [0, 1])
     png = plots._save(fig, tmp_path / "f.png")
     assert mode(png) == want
+    # and the sweep engine's CSV (rewritten whole, then appended to)
+    from deflect_cli.sweep_engine import _atomic_write
+
+    _atomic_write(tmp_path / "sweep.csv", ["a"], [{"a": "1"}])
+    assert mode(tmp_path / "sweep.csv") == want
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path: Path) -> None:

@@ -146,7 +146,7 @@ def test_estimate_mcap_reads_with_rosbags_and_draws_the_estimated_robot(run_out:
     counts: dict[str, int] = {}
     joint_states, tfs = [], []
     with AnyReader([run_out / "estimate.mcap"]) as reader:
-        for conn, t, raw in reader.messages():
+        for conn, _, raw in reader.messages():
             counts[conn.topic] = counts.get(conn.topic, 0) + 1
             msg = reader.deserialize(raw, conn.msgtype)
             if conn.topic == JOINT_STATES:

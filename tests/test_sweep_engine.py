@@ -16,7 +16,12 @@ from __future__ import annotations
 import csv
 import functools
 import hashlib
+import json
 import math
+import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -26,13 +31,19 @@ import pytest
 
 from deflect_cli.errors import UsageError
 from deflect_cli.sweep_engine import (
+    LOCK_NAME,
     Cell,
+    _toml_repr,
+    cell_table,
     completed_keys,
     grid_cells,
+    lock_dir,
     parse_grid,
     random_cells,
     run_sweep,
 )
+
+ROOT = Path(__file__).resolve().parents[1]
 
 LOGS = ["logs/a.mcap", "logs/b.bag"]
 GRID: list[tuple[str, list[object]]] = [
@@ -81,6 +92,35 @@ def interrupting(marker_dir: str, after: int, cell: Cell) -> dict[str, object]:
     if len(list(Path(marker_dir).iterdir())) >= after:
         raise KeyboardInterrupt
     return marked(marker_dir, cell)
+
+
+def no_truth(marker_dir: str, fail_particles: int, cell: Cell) -> dict[str, object]:
+    """``marked`` whose objective is NaN for one value of filter.particles, with a reason."""
+    _marker(Path(marker_dir), cell)
+    out = quadratic(cell)
+    if dict(cell.params)["filter.particles"] == fail_particles:
+        out.update(objective=math.nan, reason="no truth within max_age of any tick")
+    return out
+
+
+def constant(cell: Cell) -> dict[str, object]:
+    return {"objective": 1.0}
+
+
+def blocking(marker_dir: str, release: str, cell: Cell) -> dict[str, object]:
+    """``marked`` that waits (at most 2 minutes) until the file ``release`` exists."""
+    _marker(Path(marker_dir), cell)
+    deadline = time.monotonic() + 120
+    while not Path(release).exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return quadratic(cell)
+
+
+def sleeper(pid_dir: str, cell: Cell) -> dict[str, object]:
+    """Records its worker's pid, then computes for five minutes."""
+    (Path(pid_dir) / str(os.getpid())).write_text(cell.key)
+    time.sleep(300)
+    return quadratic(cell)
 
 
 def calls(marker_dir: Path) -> list[str]:
@@ -185,12 +225,14 @@ def test_grid_cells_product_and_order(cells: list[Cell]) -> None:
     assert grid_cells([], LOGS) == [Cell((), LOGS[0]), Cell((), LOGS[1])]
 
 
-def test_cell_key_is_stable_and_typed() -> None:
+def test_cell_key_is_stable_and_canonical() -> None:
     a = Cell((("b.x", 5.0), ("a.y", [1, 2]), ("c.z", "s")), "r.mcap")
     b = Cell((("a.y", [1, 2]), ("c.z", "s"), ("b.x", 5.0)), "r.mcap")
-    assert a.key == b.key == '{"a.y":"[1, 2]","b.x":"5.0","c.z":"\\"s\\""}|r.mcap'
-    assert Cell((("b.x", 5),), "r").key != Cell((("b.x", 5.0),), "r").key
+    assert a.key == b.key == '{"a.y":"[1.0, 2.0]","b.x":"5.0","c.z":"\\"s\\""}|r.mcap'
+    # the value as the config sees it: 5 and 5.0 are one cell; the string "5" is not
+    assert Cell((("b.x", 5),), "r").key == Cell((("b.x", 5.0),), "r").key
     assert Cell((("b.x", 5),), "r").key != Cell((("b.x", "5"),), "r").key
+    assert Cell((("b.x", True),), "r").key != Cell((("b.x", 1),), "r").key
     assert Cell((("b.x", 5),), "r").key != Cell((("b.x", 5),), "s").key
 
 
@@ -422,3 +464,225 @@ def test_dask_malformed_address_is_a_usage_error(
 ) -> None:
     with pytest.raises(UsageError, match=r"expected a scheduler address such as tcp://"):
         run_sweep(cells, quadratic, tmp_path / "s.csv", scheduler=address)
+
+
+# --------------------------------------------------------------------------------------------
+# Keys as the config sees them, other grids, failed cells, the per-cell table
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_grid_typed_differently_resumes_without_duplicates(tmp_path: Path,
+                                                              markers: Path) -> None:
+    out = tmp_path / "sweep.csv"
+    evaluate = functools.partial(marked, str(markers))
+    first = grid_cells(parse_grid(["filter.particles=64",
+                                   "filter.kappa_system=100.0,1000.0,1e4"]), LOGS)
+    run_sweep(first, evaluate, out, workers=1)
+    assert len(calls(markers)) == 6
+    starts: list[tuple[int, int]] = []
+    again = grid_cells(parse_grid(["filter.particles=64.0",
+                                   "filter.kappa_system=100,1000,10000"]), LOGS)
+    table = run_sweep(again, evaluate, out, workers=1, on_start=lambda *a: starts.append(a))
+    assert len(calls(markers)) == 6 and starts == [(6, 0)]  # nothing recomputed
+    assert len(table) == 6 and len(csv_rows(out)) == 6
+
+
+def test_rows_of_an_older_sweep_csv_are_matched_by_value(tmp_path: Path, markers: Path) -> None:
+    # sweep.csv written when keys were the typed text ("100" and "100.0" differed)
+    out = tmp_path / "sweep.csv"
+    cells = grid_cells(parse_grid(["filter.particles=64", "filter.kappa_system=100,1000"]),
+                       LOGS[:1])
+    run_sweep(cells, quadratic, out, workers=1)
+    rows = csv_rows(out)
+    for r, c in zip(sorted(rows, key=lambda r: r["filter.kappa_system"]),
+                    sorted(cells, key=lambda c: str(c.params[1][1])), strict=True):
+        old = {k: _toml_repr(v, quote=True) for k, v in sorted(c.params)}
+        r["cell_key"] = json.dumps(old, separators=(",", ":")) + "|" + c.log
+    with open(out, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    assert '"filter.kappa_system":"100"' in out.read_text().replace('""', '"')
+    typed = grid_cells(parse_grid(["filter.particles=64", "filter.kappa_system=1e2,1e3"]),
+                       LOGS[:1])
+    table = run_sweep(typed, functools.partial(marked, str(markers)), out, workers=1)
+    assert calls(markers) == [] and len(table) == 2
+    assert set(table["cell_key"]) == {c.key for c in typed}  # rewritten canonical
+
+
+def test_a_grid_over_other_keys_is_refused_unless_forced(tmp_path: Path,
+                                                         cells: list[Cell]) -> None:
+    out = tmp_path / "sweep.csv"
+    run_sweep(cells[:4], quadratic, out, workers=1)
+    other = grid_cells(parse_grid(["reference.kappa=5.0,15.0"]), LOGS[:1])
+    with pytest.raises(UsageError, match=r"sweep.csv holds a sweep over filter.kappa_system, "
+                                         r"filter.particles, not over reference.kappa: use "
+                                         r"--force"):
+        run_sweep(other, constant, out, workers=1)
+    assert len(csv_rows(out)) == 4  # untouched
+    table = run_sweep(other, constant, out, workers=1, force=True)
+    assert list(table.columns[:2]) == ["log", "reference.kappa"] and len(table) == 2
+    assert "filter.particles" not in table.columns
+
+
+def test_a_nan_objective_is_a_failed_row_and_retried(tmp_path: Path, markers: Path,
+                                                     cells: list[Cell]) -> None:
+    out = tmp_path / "sweep.csv"
+    evaluate = functools.partial(no_truth, str(markers), 64)
+    table = run_sweep(cells, evaluate, out, workers=1)
+    failing = {c.key for c in cells if dict(c.params)["filter.particles"] == 64}
+    failed = table[table["status"] == "failed"]
+    assert set(failed["cell_key"]) == failing
+    assert (failed["error"] == "objective is nan: no truth within max_age of any tick").all()
+    assert list(table["status"])[-len(failing):] == ["failed"] * len(failing)  # ranked last
+    assert "reason" not in table.columns and failed["log_evidence"].notna().all()
+    assert "ok" not in set(failed["status"])
+    for p in markers.iterdir():
+        p.unlink()
+    run_sweep(cells, evaluate, out, workers=1)
+    assert calls(markers) == sorted(failing)  # retried, never taken as done
+
+
+def test_cell_table_means_each_cell_over_its_recordings(tmp_path: Path, reference: pd.DataFrame,
+                                                       cells: list[Cell]) -> None:
+    out = tmp_path / "sweep.csv"
+    run_sweep(cells, quadratic, out, workers=1)
+    keys = [k for k, _ in GRID]
+    table = cell_table(out, keys)
+    assert len(table) == 9 and list(table.columns[:5]) == [*keys, "objective", "logs",
+                                                           "logs_failed"]
+    assert (table["logs"] == 2).all() and (table["status"] == "ok").all()
+    assert table["objective"].is_monotonic_increasing
+    best = table.iloc[0]
+    assert (best["filter.particles"], best["filter.kappa_system"]) == (64, 5.0)
+    by_cell = reference.groupby(keys)["objective"].mean()
+    for row in table.itertuples(index=False):
+        assert row.objective == pytest.approx(by_cell[(row[0], row[1])], rel=1e-12)
+    np.testing.assert_allclose(table["log_evidence"], -table["objective"], rtol=1e-12)
+    # a cell that failed on one recording ranks after every complete cell
+    rows = csv_rows(out)
+    for r in rows:
+        if r["log"] == LOGS[1] and r["filter.particles"] == "64" and r["filter.kappa_system"] \
+                == "5.0":
+            r["status"], r["objective"] = "failed", "nan"
+    with open(out, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    table = cell_table(out, keys)
+    last = table.iloc[-1]
+    assert (last["filter.particles"], last["status"], last["logs"], last["logs_failed"]) == (
+        64, "incomplete", 1, 1)
+    assert (table["status"].iloc[:-1] == "ok").all()
+
+
+def test_on_start_says_what_is_skipped(tmp_path: Path, cells: list[Cell]) -> None:
+    out = tmp_path / "sweep.csv"
+    starts: list[tuple[int, int]] = []
+    run_sweep(cells[:4], quadratic, out, workers=1, on_start=lambda *a: starts.append(a))
+    run_sweep(cells, quadratic, out, workers=1, on_start=lambda *a: starts.append(a))
+    assert starts == [(0, 4), (4, len(cells) - 4)]
+
+
+# --------------------------------------------------------------------------------------------
+# Two processes: the lock, and workers that outlive their parent
+# --------------------------------------------------------------------------------------------
+
+
+def _python(script: str, *args: str) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen([sys.executable, "-c", script, *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for(predicate, what: str, timeout: float = 120.0) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+_BLOCKING_SWEEP = """
+import functools, sys
+from pathlib import Path
+from tests.test_sweep_engine import GRID, LOGS, blocking
+from deflect_cli.sweep_engine import grid_cells, run_sweep
+out, markers, release = sys.argv[1:4]
+run_sweep(grid_cells(GRID, LOGS)[:4], functools.partial(blocking, markers, release), Path(out),
+          workers=1)
+"""
+
+
+def test_a_second_sweep_on_the_same_out_is_refused_and_no_row_is_lost(
+        tmp_path: Path, markers: Path, cells: list[Cell]) -> None:
+    out = tmp_path / "out" / "sweep.csv"
+    release = tmp_path / "release"
+    first = _python(_BLOCKING_SWEEP, str(out), str(markers), str(release))
+    try:
+        _wait_for(lambda: len(list(markers.iterdir())) >= 1, "the first sweep to start")
+        lock = out.parent / LOCK_NAME
+        assert lock.read_text().split()[0] == str(first.pid)
+        with pytest.raises(UsageError) as info:
+            run_sweep(cells[4:], quadratic, out, workers=1)
+        msg = str(info.value)
+        assert str(lock) in msg and f"pid {first.pid} on " in msg and "\n" not in msg
+        assert msg.startswith(f"-o {out.parent}: another sweep is running on it")
+    finally:
+        release.write_text("")
+        _, err = first.communicate(timeout=120)
+    assert first.returncode == 0, err.decode()
+    rows = csv_rows(out)
+    assert len(rows) == 4 and all(r["status"] == "ok" for r in rows)
+    assert not (out.parent / LOCK_NAME).exists()  # released
+    table = run_sweep(cells, quadratic, out, workers=1)  # now it may: every row kept
+    assert len(table) == len(cells) and set(table["cell_key"]) == {c.key for c in cells}
+
+
+def test_lock_is_reentrant_and_released(tmp_path: Path) -> None:
+    with lock_dir(tmp_path) as lock, lock_dir(tmp_path):
+        assert lock.exists()
+        assert lock.read_text().split()[0] == str(os.getpid())
+    assert not lock.exists()
+    with lock_dir(tmp_path):  # again
+        pass
+
+
+_SLEEPING_SWEEP = """
+import functools, sys
+from pathlib import Path
+from tests.test_sweep_engine import GRID, LOGS, sleeper
+from deflect_cli.sweep_engine import grid_cells, run_sweep
+out, pids = sys.argv[1:3]
+run_sweep(grid_cells(GRID, LOGS)[:2], functools.partial(sleeper, pids), Path(out), workers=2)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_exit_when_their_parent_is_killed(tmp_path: Path) -> None:
+    pid_dir = tmp_path / "pids"
+    pid_dir.mkdir()
+    parent = _python(_SLEEPING_SWEEP, str(tmp_path / "sweep.csv"), str(pid_dir))
+    workers: list[int] = []
+    try:
+        _wait_for(lambda: len(list(pid_dir.iterdir())) == 2, "two workers computing")
+        workers = [int(p.name) for p in pid_dir.iterdir()]
+        assert all(_alive(w) for w in workers)
+        parent.send_signal(signal.SIGKILL)  # no chance to stop its pool
+        parent.wait(timeout=30)
+        _wait_for(lambda: not any(_alive(w) for w in workers), "the orphaned workers to exit",
+                  timeout=30)
+    finally:
+        for w in workers:  # first: an orphan holds the parent's stdout open
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)
+        parent.kill()
+        parent.communicate(timeout=30)

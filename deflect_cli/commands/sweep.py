@@ -1,5 +1,5 @@
 """``deflect sweep CONFIG LOG... -o OUT --grid KEY=V1,V2``: a hyperparameter grid (or random
-draws) over recordings, in parallel, resumable."""
+draws) over recordings, in parallel, resumable; one sweep at a time per OUT (a lock)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,21 @@ import click
 
 from deflect_cli.commands.common import common, existing_file, guarded, log_path, set_option
 from deflect_cli.errors import DeflectError, UsageError
+
+
+def _param_text(params: dict[str, Any]) -> str:
+    from deflect_cli.sweep_engine import _toml_repr
+
+    return " ".join(f"{k}={_toml_repr(v, quote=True)}" for k, v in params.items()) or "(none)"
+
+
+def _sweep_start(csv: Path) -> Any:
+    def start(skipped: int, todo: int) -> None:
+        if skipped:
+            click.echo(f"deflect: skipping {skipped} cell{'s' if skipped != 1 else ''} already "
+                       f"in {csv} (ok); {todo} to compute", err=True)
+
+    return start
 
 
 def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:
@@ -33,15 +48,19 @@ def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:
 @click.option("--workers", type=click.IntRange(min=1), help="Local worker processes "
               "(default: the core count).")
 @click.option("--scheduler", metavar="ADDRESS", help="Run on a Dask cluster (tcp://host:port).")
+@click.option("--force", is_flag=True, help="Discard OUT's earlier sweep (sweep.csv, "
+              "sweep_cells.csv, its plots) and start anew, even over other keys.")
 @set_option
 @common
 @guarded
 def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...],
           random_n: int | None, seed: int, workers: int | None, scheduler: str | None,
-          overrides: tuple[str, ...], quiet: bool, debug: bool) -> None:
-    """A hyperparameter grid (or --random N) over recordings: sweep.csv, plots/.
+          force: bool, overrides: tuple[str, ...], quiet: bool, debug: bool) -> None:
+    """A hyperparameter grid (or --random N) over recordings: sweep.csv (a row per cell and
+    recording), sweep_cells.csv (a row per cell: its mean over the recordings), plots/.
 
-    Rerunning the same command on the same OUT skips the cells already in sweep.csv.
+    Rerunning the same command on the same OUT skips the cells already in sweep.csv; a grid
+    over other keys than OUT's sweep needs --force. One sweep at a time on an OUT.
     """
     from deflect_cli import pipeline, report  # noqa: F401 - pipeline.sweep is a submodule
     from deflect_cli.pipeline.sweep import sweep as run_sweep
@@ -51,21 +70,32 @@ def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...
     try:
         result = run_sweep(config, [str(p) for p in logs], out, grids, list(overrides),
                            random_n=random_n, seed=seed, workers=workers, scheduler=scheduler,
-                           on_row=None if quiet else _sweep_row)
+                           on_row=None if quiet else _sweep_row,
+                           on_start=None if quiet else _sweep_start(out / "sweep.csv"),
+                           force=force, finish=report.write_sweep)
     except KeyboardInterrupt as err:
         done = "; ".join(getattr(err, "__notes__", [])) or "finished cells are kept"
         click.echo(f"deflect: interrupted ({done}); the rows are in {out / 'sweep.csv'}: "
                    "rerun the same command to continue", err=True)
         sys.exit(130)
-    report.write_sweep(result)
     t = result.table
-    failed = t[t["status"] == "error"] if "status" in t.columns else t.iloc[:0]
+    failed = result.failed
     if len(t) and len(failed) == len(t):
         raise DeflectError(f"sweep: every cell failed, e.g. {failed['error'].iloc[0]} "
                            f"(rows in {result.csv})")
     if not quiet:
-        click.echo(f"{len(t)} rows in {result.csv}; best objective "
-                   f"{t['objective'].iloc[0]:.4g}" if len(t) else f"no rows in {result.csv}")
+        best = result.best
+        n_logs = len(set(t["log"])) if len(t) else 0
+        click.echo(f"{len(t)} rows in {result.csv} ({len(result.cells)} cells × {n_logs} "
+                   f"recording{'s' if n_logs != 1 else ''}; per cell: sweep_cells.csv)")
+        if best is not None:
+            click.echo(f"best: {_param_text(best['params'])}: {result.objective_label} "
+                       f"{best['objective']:.4g} (mean over {best['logs']} recording"
+                       f"{'s' if best['logs'] != 1 else ''})")
+        else:
+            click.echo("best: no cell is ok on every recording (see sweep_cells.csv)")
         if len(failed):
-            click.echo(f"deflect: note: {len(failed)} cells failed (status 'error' in "
-                       f"{result.csv.name}; rerun to retry them)", err=True)
+            kinds = ", ".join(f"{n} {s}" for s, n in failed["status"].value_counts().items())
+            click.echo(f"deflect: note: {len(failed)} cells not ok ({kinds}; the reason is in "
+                       f"the 'error' column of {result.csv.name}; rerun to retry them)",
+                       err=True)

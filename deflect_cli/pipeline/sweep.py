@@ -1,13 +1,16 @@
 """``deflect sweep`` as library functions: what one cell evaluates (the objective), and the
 sweep over cells × recordings on the generic engine (:mod:`deflect_cli.sweep_engine`, which
-keeps ``sweep.csv`` as its state). Nothing here prints; plots are the report's."""
+keeps ``sweep.csv`` as its state, under a lock on OUT). Nothing here prints; ``sweep_cells.csv``
+(one row per parameter cell, its mean over the recordings) and the plots are the report's,
+written by the ``finish`` callback while the lock is still held."""
 
 from __future__ import annotations
 
 import functools
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +45,10 @@ def evaluate_cell(config_path: str, base_overrides: Sequence[str],
             row[c] = float(metrics[c].iloc[0])
     row["objective"] = row["position_mean_mm"] if has_truth else -res.log_evidence
     row["objective_kind"] = "position_mean_mm" if has_truth else "-log_evidence"
+    if not math.isfinite(row["objective"]):  # the engine marks the cell failed, with this
+        row["reason"] = (
+            "no truth position within max_age of any tick (do the truth stamps overlap the "
+            "ticks?)" if has_truth else f"log evidence is {res.log_evidence}")
     row["run_time_s"] = round(time.perf_counter() - t0, 3)
     return row
 
@@ -51,9 +58,14 @@ def sweep_evaluate(config_path: str, base_overrides: Sequence[str], cell: Any) -
     return evaluate_cell(config_path, base_overrides, list(cell.params), cell.log)
 
 
+#: sweep's own files in OUT, removed by ``--force`` (with plots/sweep_*.{png,pdf,svg})
+SWEEP_FILES = ("sweep.csv", "sweep_cells.csv")
+
+
 @dataclass
 class SweepResult:
-    """The sweep's table (every cell of ``csv``, sorted by the objective) and its grid."""
+    """The sweep's table (every cell × recording of ``csv``, sorted by the objective), its
+    per-cell table (:func:`~deflect_cli.sweep_engine.cell_table`) and its grid."""
 
     out: Path
     csv: Path
@@ -61,23 +73,73 @@ class SweepResult:
     keys: list[str]  # the swept keys
     objective_label: str
     plots: bool  # the config's report.plots
+    cells: pd.DataFrame = field(default_factory=pd.DataFrame)
+    skipped: int = 0  # cells already ok in sweep.csv, not recomputed
+    computed: int = 0  # cells evaluated by this sweep
+    plot_format: str = "png"
 
     @property
     def ok(self) -> pd.DataFrame:
         t = self.table
         return t[t["status"] == "ok"] if "status" in t.columns else t
 
+    @property
+    def failed(self) -> pd.DataFrame:
+        """Rows that are not ok (status "error": it raised; "failed": no finite objective)."""
+        t = self.table
+        return t[t["status"] != "ok"] if "status" in t.columns else t.iloc[:0]
+
+    @property
+    def cells_ok(self) -> pd.DataFrame:
+        """Parameter cells with at least one ok recording (those the plots show)."""
+        c = self.cells
+        return c[c["status"] != "failed"] if "status" in c.columns else c
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        """The winning cell: its parameters (as the config takes them), mean objective and
+        number of recordings; None when no cell is ok on every recording."""
+        c = self.cells
+        if not len(c) or c["status"].iloc[0] != "ok":
+            return None
+        row = c.iloc[0]
+        return {"params": {k: _plain(row[k]) for k in self.keys},
+                "objective": float(row["objective"]), "logs": int(row["logs"])}
+
+
+def _plain(v: Any) -> Any:
+    item = getattr(v, "item", None)
+    return item() if callable(item) else v
+
+
+def _clear(out_dir: Path) -> None:
+    """``--force``: remove the sweep's own files (not the user's, not run/compare outputs)."""
+    for name in SWEEP_FILES:
+        (out_dir / name).unlink(missing_ok=True)
+    plots = out_dir / "plots"
+    if plots.is_dir():
+        for p in plots.glob("sweep_*"):
+            if p.suffix in (".png", ".pdf", ".svg") and p.is_file():
+                p.unlink()
+
 
 def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: Sequence[str],
           base_overrides: Sequence[str], *, random_n: int | None = None, seed: int = 0,
           workers: int | None = None, scheduler: str | None = None,
-          on_row: Callable[[dict[str, Any], int, int], None] | None = None) -> SweepResult:
-    """Every cell validated first, then evaluated in parallel, resumably, into OUT/sweep.csv."""
+          on_row: Callable[[dict[str, Any], int, int], None] | None = None,
+          on_start: Callable[[int, int], None] | None = None, force: bool = False,
+          finish: Callable[[SweepResult], Any] | None = None) -> SweepResult:
+    """Every cell validated first, then evaluated in parallel, resumably, into OUT/sweep.csv,
+    under OUT's sweep lock (a second sweep on OUT is refused). ``on_start(skipped, todo)``
+    before the work; ``on_row(row, done, todo)`` per finished cell; ``finish(result)`` (the
+    report's writer) still under the lock. ``force``: OUT's earlier sweep is discarded
+    (sweep.csv, sweep_cells.csv, plots/sweep_*), else a sweep over other keys is refused."""
     from deflect_cli.config import load_config
     from deflect_cli.io.sources import detect_format
     from deflect_cli.sweep_engine import (
-        completed_keys,
+        cell_table,
         grid_cells,
+        lock_dir,
         parse_grid,
         random_cells,
         run_sweep,
@@ -98,23 +160,36 @@ def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: 
     out_dir = Path(out)
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"-o {out_dir}: exists and is not a directory")
-    out_dir.mkdir(parents=True, exist_ok=True)
     csv = out_dir / "sweep.csv"
-    todo = len(cells) - len(completed_keys(csv) & {c.key for c in cells}) if csv.exists() \
-        else len(cells)
-    counter = {"done": 0}
+    keys = [k for k, _ in grid]
+    counter = {"done": 0, "todo": len(cells), "skipped": 0}
+
+    def start_cb(skipped: int, todo: int) -> None:
+        counter.update(skipped=skipped, todo=todo)
+        if on_start is not None:
+            on_start(skipped, todo)
 
     def row_cb(row: dict[str, Any]) -> None:
         counter["done"] += 1
         if on_row is not None:
-            on_row(row, counter["done"], todo)
+            on_row(row, counter["done"], counter["todo"])
 
     evaluate = functools.partial(sweep_evaluate, str(Path(config_path).resolve()),
                                  list(base_overrides))
-    table = run_sweep(cells, evaluate, csv, workers=workers, scheduler=scheduler, on_row=row_cb)
-    kinds = table.get("objective_kind")
-    label = str(kinds.dropna().iloc[0]) if kinds is not None and kinds.notna().any() \
-        else "objective"
-    label = {"position_mean_mm": "mean truth position error (mm)",
-             "-log_evidence": "−log evidence"}.get(label, label)
-    return SweepResult(out_dir, csv, table, [k for k, _ in grid], label, cfg.report.plots)
+    with lock_dir(out_dir):
+        if force:
+            _clear(out_dir)
+        table = run_sweep(cells, evaluate, csv, workers=workers, scheduler=scheduler,
+                          on_row=row_cb, on_start=start_cb)
+        kinds = table.get("objective_kind")
+        label = str(kinds.dropna().iloc[0]) if kinds is not None and kinds.notna().any() \
+            else "objective"
+        label = {"position_mean_mm": "mean truth position error (mm)",
+                 "-log_evidence": "−log evidence"}.get(label, label)
+        result = SweepResult(out_dir, csv, table, keys, label, cfg.report.plots,
+                             cells=cell_table(csv, keys), skipped=counter["skipped"],
+                             computed=counter["done"],
+                             plot_format=str(getattr(cfg.report, "plot_format", "png")))
+        if finish is not None:
+            finish(result)
+    return result

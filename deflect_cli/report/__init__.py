@@ -201,11 +201,16 @@ def write_compare(result: CompareResult, out: Path) -> list[Path]:
 
 
 def write_sweep(result: SweepResult) -> list[Path]:
-    """``deflect sweep``'s plots (sweep.csv is the engine's own, written as cells finish)."""
+    """``deflect sweep``'s per-cell table ``sweep_cells.csv`` and plots (sweep.csv is the
+    engine's own, written as cells finish)."""
     files = [result.csv]
-    if result.plots and len(result.table):
+    cells_csv = result.out / "sweep_cells.csv"
+    write_atomic(cells_csv, result.cells.to_csv(index=False))
+    files.append(cells_csv)
+    ok = result.cells_ok
+    if result.plots and len(ok):
         from deflect_cli.report.plots import plot_sweep
 
-        files += plot_sweep(result.ok, result.keys, result.objective_label,
-                            result.out / "plots")
+        files += plot_sweep(ok, result.keys, result.objective_label, result.out / "plots",
+                            fmt=result.plot_format)
     return files
