@@ -160,3 +160,32 @@ def test_writers_replace_an_earlier_report(tmp_path: Path) -> None:
     assert sorted(p.name for p in written) == ["config.toml", "estimate.csv", "summary.json"]
     left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
     assert left == ["config.toml", "estimate.csv", "notes.txt", "summary.json"]
+
+
+def test_readme_picture_is_small_and_a_real_compare_plot() -> None:
+    import matplotlib.image as mpimg
+
+    from .conftest import ROOT
+
+    path = ROOT / "docs" / "compare_position_error.png"
+    assert path.stat().st_size < 150_000
+    img = mpimg.imread(path)
+    assert img.shape[:2] == (round(4.5 * plots.DPI), round(plots.FIG_WIDTH * plots.DPI))
+    assert "docs/compare_position_error.png" in (ROOT / "README.md").read_text()
+
+
+@pytest.mark.xfail(strict=True, reason="needs commands/run.py to check OUT with "
+                   "report.output_dir(out, force) instead of report.prepare_out")
+def test_a_failed_run_leaves_no_empty_out(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from deflect_cli.cli import main
+
+    from .conftest import ROOT
+
+    out = tmp_path / "new" / "out"
+    res = CliRunner().invoke(main, ["run", str(ROOT / "configs" / "arm4_imu_ee.toml"),
+                                    str(ROOT / "sample_logs" / "arm4.mcap"), "-o", str(out),
+                                    "--set", "imu.link2.topic=/nope"])
+    assert res.exit_code == 2 and "/nope" in res.stderr
+    assert not (tmp_path / "new").exists()
