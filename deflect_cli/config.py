@@ -98,6 +98,9 @@ class DirectFusionConfig:
 class ReportConfig:
     frames: tuple[str, ...] = key(strings(), ())
     plots: bool = key(boolean, True)
+    plot_format: str = key(string(("png", "pdf", "svg")), "png")
+    mcap: bool = key(boolean, True)  # OUT/estimate.mcap: θeff as JointState, frames as /tf
+    tum: bool = key(boolean, False)  # OUT/tum/F.tum: each report frame for evo
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -174,8 +174,6 @@ def test_readme_picture_is_small_and_a_real_compare_plot() -> None:
     assert "docs/compare_position_error.png" in (ROOT / "README.md").read_text()
 
 
-@pytest.mark.xfail(strict=True, reason="needs commands/run.py to check OUT with "
-                   "report.output_dir(out, force) instead of report.prepare_out")
 def test_a_failed_run_leaves_no_empty_out(tmp_path: Path) -> None:
     from click.testing import CliRunner
 

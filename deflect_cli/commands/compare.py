@@ -22,14 +22,14 @@ def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed
     from deflect_cli.config import load_config
 
     cfg = load_config(config, with_seed(overrides, seed))
-    out_dir = report.prepare_out(out, force)
-    try:
-        with progress_bar("filtering", quiet) as bar:
-            result = pipeline.compare(cfg, log, progress=bar)
-            report.write_compare(result, out_dir)
-    except KeyboardInterrupt:
-        click.echo(f"deflect: interrupted before metrics were written to {out}", err=True)
-        sys.exit(130)
+    with report.output_dir(out, force) as out_dir:
+        try:
+            with progress_bar("filtering", quiet) as bar:
+                result = pipeline.compare(cfg, log, progress=bar)
+                report.write_compare(result, out_dir)
+        except KeyboardInterrupt:
+            click.echo(f"deflect: interrupted before metrics were written to {out}", err=True)
+            sys.exit(130)
     if not quiet:
         m = result.metrics
         cols = [c for c in ("method", "frame", "position_mean_mm", "position_p95_mm",

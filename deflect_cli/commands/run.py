@@ -29,15 +29,15 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
     from deflect_cli.config import load_config
 
     cfg = load_config(config, with_seed(overrides, seed))
-    out_dir = report.prepare_out(out, force)
-    try:
-        with progress_bar("filtering", quiet) as bar:
-            result = pipeline.run(cfg, log, progress=bar)
-            report.write_run(result, out_dir)
-    except KeyboardInterrupt:
-        click.echo("deflect: interrupted before the report was written: nothing written to "
-                   f"{out}", err=True)
-        sys.exit(130)
+    with report.output_dir(out, force) as out_dir:
+        try:
+            with progress_bar("filtering", quiet) as bar:
+                result = pipeline.run(cfg, log, progress=bar)
+                report.write_run(result, out_dir)
+        except KeyboardInterrupt:
+            click.echo("deflect: interrupted before the report was written: nothing written "
+                       f"to {out}", err=True)
+            sys.exit(130)
     s = result.summary
     if result.interrupted:
         click.echo(f"deflect: interrupted after {s['ticks_done']} of {s['ticks']} ticks: the "

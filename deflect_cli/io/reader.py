@@ -34,6 +34,8 @@ class StreamRequest:
     time_source : ``"header"`` stamps (default) or ``"log"`` (record) time
     parent_frame, child_frame : frame selection for transforms, odometry and /tf chains
     optional : an absent topic is skipped (no series) instead of an error
+    truth : the stream is a truth for scoring (never fused): the pipeline may read it as
+        optional where truth is only nice to have (``deflect run``'s plots)
     """
 
     name: str
@@ -43,6 +45,7 @@ class StreamRequest:
     parent_frame: str | None = None
     child_frame: str | None = None
     optional: bool = False
+    truth: bool = False
 
 
 @dataclass

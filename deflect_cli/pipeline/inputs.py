@@ -16,7 +16,7 @@ Nothing here prints or writes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -71,11 +71,16 @@ def _summary_name(request: str) -> str:
     return name if name and section in sensors.KINDS else request
 
 
-def read_recording(config: Config, log: str | Path, truth: bool) -> ReadResult:
-    """Step 1: every configured sensor's streams (and, for scoring, the truth joints)."""
+def read_recording(config: Config, log: str | Path, truth: bool,
+                   truth_optional: bool = False) -> ReadResult:
+    """Step 1: every configured sensor's streams (and, for scoring, the truth streams: the
+    configured truth markers, required unless ``truth_optional``, and the simulator's truth
+    joints where the recording has them)."""
     requests: list[StreamRequest] = []
     for kind, item in config.sensor_items():
         requests += kind.requests(item, config, truth)
+    if truth_optional:
+        requests = [replace(r, optional=True) if r.truth else r for r in requests]
     if truth:  # the simulator's truth, when the recording has it
         requests.append(StreamRequest("truth:joints", GROUND_TRUTH_JOINTS, "joint_states",
                                       config.time.source, optional=True))
@@ -128,11 +133,13 @@ def _held(reference: np.ndarray) -> np.ndarray:
     return np.asarray(pd.DataFrame(reference).ffill().to_numpy(), dtype=float)
 
 
-def prepare(config: Config, log: str | Path, truth: bool = False) -> Inputs:
+def prepare(config: Config, log: str | Path, truth: bool = False,
+            truth_optional: bool = False) -> Inputs:
     """Read ``log`` for ``config`` and align every sensor on the filter's ticks (the steps in
-    the module docstring). ``truth``: also read and align the truth streams, for scoring."""
+    the module docstring). ``truth``: also read and align the truth streams, for scoring
+    (``truth_optional``: where the recording has them)."""
     robot = load_robot(config)
-    read = read_recording(config, log, truth)
+    read = read_recording(config, log, truth, truth_optional)
     ctx = observe(config, robot, read, truth)
     ticks, before = tick_clock(config, ctx, read.info)
     table = align(ticks, robot.joints, ctx.observations)

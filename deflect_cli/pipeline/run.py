@@ -250,7 +250,7 @@ def run(config: Config, log: str | Path, progress: Progress | None = None) -> Ru
     """The filter on one recording. An interrupt (Ctrl-C) while filtering keeps the ticks done:
     the result covers those and says ``interrupted``; one before the first tick propagates."""
     t0 = time.perf_counter()
-    inputs = prepare(config, log)
+    inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
     result = run_filter(config, inputs, progress, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt

@@ -117,10 +117,12 @@ class MarkerKind(SensorKind):
         if item.role == "truth" and not truth:
             return []
         src = item.time_source or config.time.source
+        is_truth = item.role == "truth"
         reqs = [StreamRequest(f"marker:{item.name}", item.topic, "pose", src,
-                              item.parent_frame, item.child_frame)]
+                              item.parent_frame, item.child_frame, truth=is_truth)]
         if item.relative_to is not None:
-            reqs.append(StreamRequest(f"base:{item.name}", item.relative_to, "pose", src))
+            reqs.append(StreamRequest(f"base:{item.name}", item.relative_to, "pose", src,
+                                      truth=is_truth))
         return reqs
 
     def prepare(self, item: MarkerSettings, ctx: PrepareContext) -> None:
@@ -133,6 +135,8 @@ class MarkerKind(SensorKind):
             raise TopicError(f"marker.{item.name}.topic {item.topic}: no usable samples "
                              f"({drops(ctx.counts(request))})")
         if item.relative_to is not None:
+            if f"base:{item.name}" not in ctx.read.series:  # an absent truth marker's base
+                return
             base = ctx.series(f"base:{item.name}")
             assert isinstance(base, PoseSeries)
             pose, lost = relative_pose(pose, base, ctx.age_ns(item.max_age))
