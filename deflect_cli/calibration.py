@@ -134,8 +134,6 @@ DEFAULT_ROTATION_COVARIANCE = ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e
 _ZERO_TORQUE = 1e-9
 # Sokal's window: the autocorrelation sum stops at the first lag M >= _SOKAL_C · τ(M).
 _SOKAL_C = 5.0
-# Refits beyond noise_iterations while the undetermined rule keeps fixing directions.
-_MAX_EXTRA_REFITS = 3
 
 
 # ================================================================================== data in
@@ -241,6 +239,8 @@ class CalibrationSettings:
     jackknife_block_s : block length (s) of the delete-one-block jackknife that raises the
         standard errors to what the data's own scatter shows (None: noise-model errors only;
         fewer than 3 blocks in all: skipped)
+    accel_bias_sigma_g : prior std (in g, per axis) of each IMU's accelerometer bias, fitted
+        as a nuisance (module doc); None: no such term
     max_nfev : evaluations per least-squares fit
     """
 
@@ -256,6 +256,7 @@ class CalibrationSettings:
     max_gap_s: float = 0.1
     edge_margin_s: float = 0.1
     jackknife_block_s: float | None = 8.0
+    accel_bias_sigma_g: float | None = 2e-3
     max_nfev: int = 200
 
     def __post_init__(self) -> None:
@@ -276,6 +277,10 @@ class CalibrationSettings:
                 math.isfinite(self.jackknife_block_s) and self.jackknife_block_s > 0):
             raise ValueError(f"jackknife_block_s: must be a finite number > 0 or None, "
                              f"got {self.jackknife_block_s!r}")
+        if self.accel_bias_sigma_g is not None and not (
+                math.isfinite(self.accel_bias_sigma_g) and self.accel_bias_sigma_g > 0):
+            raise ValueError(f"accel_bias_sigma_g: must be a finite number > 0 or None, "
+                             f"got {self.accel_bias_sigma_g!r}")
         if self.max_nfev < 1:
             raise ValueError(f"max_nfev: must be >= 1, got {self.max_nfev!r}")
 
@@ -619,6 +624,7 @@ class _RecData:
 class _Eval:
     """Residual blocks (raw, physical units) and their Jacobians w.r.t. the full parameters."""
 
+    x: FloatArray  # the parameters evaluated
     imu: list[list[tuple[FloatArray, FloatArray, FloatArray]]]  # per rec, per IMU: (v, J, cos)
     marker: list[list[tuple[FloatArray, FloatArray | None, FloatArray | None,
                             FloatArray | None]]]
@@ -702,9 +708,9 @@ class _Problem:
             if not math.isfinite(float(c)):
                 raise ValueError(f"compliance[{j!r}]: must be finite, got {c!r}")
             self.c0[self.joints.index(j)] = float(c)
-        self.cov0 = [_covariance(mk_info[n].covariance, f"markers[{n!r}].covariance")
+        self.cov0 = [_checked_covariance(mk_info[n].covariance, f"markers[{n!r}].covariance")
                      for n in mk_names]
-        self.covr0 = [_covariance(mk_info[n].rotation_covariance,
+        self.covr0 = [_checked_covariance(mk_info[n].rotation_covariance,
                                   f"markers[{n!r}].rotation_covariance") for n in mk_names]
 
         # Frames, FK, joint axes, downstream masks
@@ -751,7 +757,11 @@ class _Problem:
 
         # Layout of the full parameter vector: mounts (3 per IMU), compliances, time offsets
         ni = len(imu_names)
-        self.n_par = 3 * ni + m + ni
+        # accelerometer-bias nuisance (3 per IMU, in g) when its prior is given
+        self.bias_sigma = settings.accel_bias_sigma_g
+        nb = 3 * ni if self.bias_sigma is not None else 0
+        self.n_par = 3 * ni + m + ni + nb
+        self.ix_bias = 3 * ni + m + ni + np.arange(nb)
         self.sl_mount = [slice(3 * i, 3 * i + 3) for i in range(ni)]
         self.ix_c = 3 * ni + np.arange(m)
         self.ix_tau = 3 * ni + m + np.arange(ni)
@@ -760,6 +770,9 @@ class _Problem:
             names += [f"imu.{n}.mount.{a}" for a in "xyz"]
         names += [f"robot.compliance.{j}" for j in self.joints]
         names += [f"imu.{n}.time_offset" for n in imu_names]
+        if nb:
+            for n in imu_names:
+                names += [f"imu.{n}.accel_bias.{a}" for a in "xyz"]
         self.par_names = tuple(names)
         # blocks for the undetermined rule: (key, indices)
         self.blocks: list[tuple[str, NDArray[np.int64]]] = []
@@ -787,8 +800,10 @@ class _Problem:
         self.c_scale = settings.bend_scale_deg * _DEG / g_all if g_all > _ZERO_TORQUE else 1.0
         self.scale = np.concatenate([np.full(3 * ni, settings.mount_scale_deg * _DEG),
                                      np.full(m, self.c_scale),
-                                     np.full(ni, settings.time_offset_scale_s)])
-        self.x0 = np.concatenate([np.zeros(3 * ni), self.c0, self.tau0])
+                                     np.full(ni, settings.time_offset_scale_s),
+                                     np.full(len(self.ix_bias), self.bias_sigma or 1.0)])
+        self.x0 = np.concatenate([np.zeros(3 * ni), self.c0, self.tau0,
+                                  np.zeros(len(self.ix_bias))])
         self.set_valid(self.x0)
 
     # ----------------------------------------------------------------------- preparation
@@ -876,7 +891,7 @@ class _Problem:
     # ------------------------------------------------------------------------ evaluation
     def evaluate(self, x: FloatArray, jacobian: bool = True) -> _Eval:
         """Raw residual blocks at x, and (if asked) their Jacobians (rows, n_par)."""
-        m, P = self.m, self.n_par
+        P = self.n_par
         c = x[self.ix_c]
         deltas = [x[sl] for sl in self.sl_mount]
         R_m = [quat.to_matrix(quat.mul(self.mount0[i], _exp_quat(d)))
@@ -900,23 +915,35 @@ class _Problem:
                 RF = R[ok, self.imu_fk[i]]  # (n, 3, 3) base ← frame
                 w = up @ RF  # R_Fᵀ up (row form)
                 gp = w @ R_m[i]  # R_mᵀ w (row form)
+                if len(self.ix_bias):
+                    # the stage's up is the accelerometer's direction: biased by β = b/g
+                    raw = gp + x[self.ix_bias[3 * i : 3 * i + 3]]
+                    nrm = np.linalg.norm(raw, axis=1, keepdims=True)
+                    gpb = raw / nrm
+                    # ∂gpb/∂gp = (I − gpb gpbᵀ)/|gp + β|
+                    Pj = (np.eye(3) - gpb[:, :, None] * gpb[:, None, :]) / nrm[:, :, None]
+                else:
+                    gpb = gp
                 sq = rd.t[ok] - x[self.ix_tau[i]]
                 kk = np.clip(np.searchsorted(io.t, sq, side="right") - 1, 0, len(io.t) - 2)
                 frac = ((sq - io.t[kk]) / (io.t[kk + 1] - io.t[kk]))[:, None]
                 Robs = _exp_matrix(io.rv[kk] * frac) @ io.R[kk]
-                v = (Robs @ gp[:, :, None])[..., 0]
+                v = (Robs @ gpb[:, :, None])[..., 0]
+                RP = Robs[:, :2] @ Pj if len(self.ix_bias) else Robs[:, :2]
                 Jb = np.zeros((len(v), 2, P))
                 if jacobian:
                     # mount: P_xy R_obs [gp]_× J_r
-                    Jb[:, :, self.sl_mount[i]] = (Robs[:, :2] @ _skew(gp)) @ Jr[i]
+                    Jb[:, :, self.sl_mount[i]] = (RP @ _skew(gp)) @ Jr[i]
                     # compliance: −P_xy R_obs R_mᵀ R_Fᵀ (a_j × up) g_j
                     axu = np.cross(a[ok], up)  # (n, m, 3)
                     dgp = -(axu @ RF) @ R_m[i]  # (n, m, 3): rows R_mᵀ R_Fᵀ (a_j × up)
-                    dv = Robs[:, :2] @ dgp.transpose(0, 2, 1)  # (n, 2, m)
+                    dv = RP @ dgp.transpose(0, 2, 1)  # (n, 2, m)
                     dv *= (rd.g[ok] * self.imu_down[i])[:, None, :]
                     Jb[:, :, self.ix_c] = dv
                     # time offset: ∂v/∂τ = −ω × v
                     Jb[:, :, self.ix_tau[i]] = -np.cross(io.rate[kk], v)[:, :2]
+                    if len(self.ix_bias):
+                        Jb[:, :, self.ix_bias[3 * i : 3 * i + 3]] = RP
                 rec_imu.append((v, Jb, v[:, 2]))
             out_imu.append(rec_imu)
             rec_mk = []
@@ -942,7 +969,7 @@ class _Problem:
                         Jer[:, :, self.ix_c] = np.transpose(da, (0, 2, 1))
                 rec_mk.append((e, Je, er, Jer))
             out_mk.append(rec_mk)
-        return _Eval(out_imu, out_mk)
+        return _Eval(x.copy(), out_imu, out_mk)
 
     # ------------------------------------------------------------------- whitened system
     def stack(self, ev: _Eval, noise: _NoiseSet, jacobian: bool = True
@@ -979,6 +1006,16 @@ class _Problem:
                         Js.append(s * Jw.reshape(3, len(er), self.n_par).transpose(1, 0, 2)
                                   .reshape(-1, self.n_par))
                     Cs.append(np.full(3 * len(er), knee / nz.kappa))
+        if len(self.ix_bias):
+            # the accelerometer-bias prior N(0, σ_b²): pseudo-residuals β/σ_b, never robust
+            assert self.bias_sigma is not None
+            nb = len(self.ix_bias)
+            rs.append(ev.x[self.ix_bias] / self.bias_sigma)
+            if jacobian:
+                Jp = np.zeros((nb, self.n_par))
+                Jp[np.arange(nb), self.ix_bias] = 1.0 / self.bias_sigma
+                Js.append(Jp)
+            Cs.append(np.full(nb, 1e12))
         r = np.concatenate(rs) if rs else np.zeros(0)
         J = (np.concatenate(Js) if Js else np.zeros((0, self.n_par))) if jacobian else None
         return r, J, np.concatenate(Cs) if Cs else np.zeros(0)
@@ -1008,6 +1045,8 @@ class _Problem:
                 ids.append(blk(r, rd.t[mo.valid], 3))
                 if mo.quat is not None:
                     ids.append(blk(r, rd.t[mo.valid_rot], 3))
+        # the bias prior's rows belong to no block (never deleted)
+        ids.append(np.full(len(self.ix_bias), -1, dtype=np.int64))
         return (np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64)), total
 
     # ------------------------------------------------------------------------ noise
@@ -1117,7 +1156,7 @@ def _unit_quat(q: ArrayLike, key: str) -> FloatArray:
     return np.asarray(quat.canonical(a / np.linalg.norm(a)))
 
 
-def _covariance(c: ArrayLike, key: str) -> FloatArray:
+def _checked_covariance(c: ArrayLike, key: str) -> FloatArray:
     a = np.asarray(c, dtype=float)
     if a.shape == (3,):
         a = np.diag(a)
@@ -1208,12 +1247,23 @@ def _solve(prob: _Problem, noise: _NoiseSet, B: FloatArray, x_start: FloatArray)
                 int(res.status), str(res.message))
 
 
-def _information(prob: _Problem, noise: _NoiseSet, x: FloatArray) -> FloatArray:
-    """H = JᵀJ of the whitened, κ-scaled residuals in scale units (n_par, n_par)."""
-    _, J, _ = prob.stack(prob.evaluate(x), noise)
+@dataclass
+class _System:
+    """The whitened, κ-scaled residuals r (n,) and Jacobian Js (n, n_par) in scale units at
+    some x, with each row's jackknife block (-1: the bias prior's rows, never deleted)."""
+
+    r: FloatArray
+    Js: FloatArray
+    block: NDArray[np.int64]
+    n_blocks: int
+
+
+def _system(prob: _Problem, noise: _NoiseSet, x: FloatArray) -> _System:
+    r, J, _ = prob.stack(prob.evaluate(x), noise)
     assert J is not None
-    Js = J * prob.scale
-    return np.asarray(Js.T @ Js)
+    block_s = prob.settings.jackknife_block_s
+    ids, nb = prob.row_blocks(block_s) if block_s is not None else (np.zeros(0, np.int64), 0)
+    return _System(r, J * prob.scale, ids, nb)
 
 
 def _basis(P: int, fixed: Sequence[FloatArray]) -> FloatArray:
@@ -1226,78 +1276,77 @@ def _basis(P: int, fixed: Sequence[FloatArray]) -> FloatArray:
     return np.asarray(U[:, rank:])
 
 
-def _covariance_units(prob: _Problem, noise: _NoiseSet, x: FloatArray, B: FloatArray
-                      ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Information and covariance at x in scale units, with the jackknife's inflation.
+def _inverse(H: FloatArray) -> FloatArray:
+    """Inverse of a symmetric positive semi-definite matrix whose null directions come out
+    with a huge (not zero, as with a pseudo-inverse) variance."""
+    w, V = np.linalg.eigh(H)
+    w = np.maximum(w, 1e-12 * max(float(w.max()), 1e-300))
+    return np.asarray((V / w) @ V.T)
 
-    Returns H = JᵀJ (n_par, n_par) of the whitened, κ-scaled residuals; the covariance
-    (n_par, n_par) of the parameters free in B, ``B (BᵀHB)⁻¹ Bᵀ`` with each parameter's
-    standard error raised to the delete-one-block jackknife's where that is larger; and the
-    factors f (n_par,) >= 1 that raised them (module doc, "Standard errors").
+
+def _covariance(sys_: _System, B: FloatArray) -> FloatArray:
+    """Covariance (n_par, n_par) in scale units of the parameters free in B.
+
+    ``B (BᵀHB)⁻¹ Bᵀ`` (H = JᵀJ), each parameter's standard error then raised to the
+    delete-one-block jackknife's where that is larger (module doc, "Standard errors").
     """
-    r, J, _ = prob.stack(prob.evaluate(x), noise)
-    assert J is not None
-    Js = J * prob.scale
-    H = np.asarray(Js.T @ Js)
-    P = prob.n_par
-    f = np.ones(P)
+    P = sys_.Js.shape[1]
     if B.shape[1] == 0:
-        return H, np.zeros((P, P)), f
-    Jb = Js @ B
+        return np.zeros((P, P))
+    Jb = sys_.Js @ B
     Hb = Jb.T @ Jb
-    cov = B @ np.linalg.pinv(Hb) @ B.T
-    block_s = prob.settings.jackknife_block_s
-    if block_s is None:
-        return H, cov, f
-    ids, nb = prob.row_blocks(block_s)
+    cov = B @ _inverse(Hb) @ B.T
+    nb = sys_.n_blocks
     if nb < 3:
-        return H, cov, f
-    g_tot = Jb.T @ r
+        return cov
+    g_tot = Jb.T @ sys_.r
     reps = np.empty((nb, B.shape[1]))
     for b in range(nb):
-        sel = ids == b
+        sel = sys_.block == b
         Jk = Jb[sel]
-        Hk = Hb - Jk.T @ Jk
         # One Gauss–Newton step of the fit without block b. A direction only that block
         # determines has a (near-)zero eigenvalue left: its step, and so its SE, is huge.
-        w, V = np.linalg.eigh(Hk)
-        w = np.maximum(w, 1e-12 * max(float(w.max()), 1e-300))
-        reps[b] = -(V @ ((V.T @ (g_tot - Jk.T @ r[sel])) / w))
+        reps[b] = -(_inverse(Hb - Jk.T @ Jk) @ (g_tot - Jk.T @ sys_.r[sel]))
     dev = reps - reps.mean(axis=0)
     cov_jack = B @ ((nb - 1) / nb * dev.T @ dev) @ B.T
     se_m = np.sqrt(np.maximum(np.diag(cov), 0.0))
     se_j = np.sqrt(np.maximum(np.diag(cov_jack), 0.0))
     f = np.where(se_m > 0, np.maximum(1.0, se_j / np.where(se_m > 0, se_m, 1.0)), 1.0)
-    return H, cov * np.outer(f, f), f
+    return np.asarray(cov * np.outer(f, f))
 
 
-def _determine(prob: _Problem, H: FloatArray, off: Sequence[FloatArray],
+def _determine(prob: _Problem, sys_: _System, off: Sequence[FloatArray],
                fixed: Sequence[tuple[int, FloatArray, float, str]]
                ) -> list[tuple[int, FloatArray, float, str]]:
     """The undetermined rule (module doc): (block, direction, SE in scale units, reason).
 
     ``off`` are directions fixed by the caller (switched-off groups), never reported;
-    ``fixed`` those already undetermined (the structural ones first, with their reason), which
-    stay so; then, greedily, the weakest eigen-direction of H on the free parameters while its
-    eigenvalue is below 1 (SE above one scale unit).
+    ``fixed`` those already undetermined (the structural ones, with their reason). Then,
+    greedily: the direction of largest variance among the free parameters (the accelerometer
+    biases, a nuisance bounded by their prior, marginalised) while its standard error exceeds
+    one scale unit; its part in the parameter block that carries most of it is fixed, and the
+    covariance (with its jackknife) recomputed without it.
     """
     fixed = list(fixed)
+    nuis = [np.eye(prob.n_par)[k] for k in prob.ix_bias]
     while True:
-        B = _basis(prob.n_par, [*off, *(f[1] for f in fixed)])
+        B = _basis(prob.n_par, [*off, *(e[1] for e in fixed)])
         if B.shape[1] == 0:
             return fixed
-        evals, evecs = np.linalg.eigh(B.T @ H @ B)
-        if evals[0] >= 1.0:
+        cov = _covariance(sys_, B)
+        BE = _basis(prob.n_par, [*off, *nuis, *(e[1] for e in fixed)])
+        if BE.shape[1] == 0:
             return fixed
-        v = B @ evecs[:, 0]
+        w, V = np.linalg.eigh(BE.T @ cov @ BE)
+        if w[-1] <= 1.0:
+            return fixed
+        v = BE @ V[:, -1]
         loads = [float(np.linalg.norm(v[idx])) for _, idx in prob.blocks]
         b = int(np.argmax(loads))
         d = np.zeros(prob.n_par)
         d[prob.blocks[b][1]] = v[prob.blocks[b][1]]
         d /= np.linalg.norm(d)
-        # the SE this direction has when everything else stays free
-        se_units = 1.0 / math.sqrt(max(float(evals[0]), 1e-300))
-        fixed.append((b, d, se_units, ""))
+        fixed.append((b, d, math.sqrt(float(w[-1])), ""))
 
 
 def _reason(prob: _Problem, b: int, d: FloatArray, se_units: float) -> tuple[str, Any, float]:
@@ -1378,46 +1427,45 @@ def calibrate(robot: RobotModel, recordings: Sequence[Recording] | Recording,
     ev0 = prob.evaluate(prob.x0, jacobian=False)
     before = _tilt_and_marker(prob, ev0)
 
-    x = prob.x0.copy()
     nfev = njev = 0
     success = True
-    fit: _Fit | None = None
-    fixed: list[tuple[int, FloatArray, float, str]] = [(b, d, math.inf, w)
-                                                        for b, d, w in structural]
+    messages: list[str] = []
 
-    def run_fit() -> None:
-        nonlocal x, nfev, njev, success, fit
-        fit = _solve(prob, noise, _basis(P, off + [f[1] for f in fixed]), x)
-        x = fit.x
+    def run_fit(B: FloatArray, start: FloatArray) -> FloatArray:
+        nonlocal nfev, njev, success
+        fit = _solve(prob, noise, B, start)
         nfev, njev = nfev + fit.nfev, njev + fit.njev
         success = success and fit.status > 0
-        prob.set_valid(x)
+        messages.append(fit.message)
+        prob.set_valid(fit.x)
+        return fit.x
 
-    # Fit with the priors' noise and only the structural rule (the priors' noise says nothing
-    # of what the data determine); then, noise_iterations times: the noise from the residuals,
-    # the undetermined rule with it, a refit. More refits while the rule still fixes something.
-    run_fit()
-    it = 0
-    while True:
-        noise, info = prob.estimate_noise(prob.evaluate(x, jacobian=False))
-        H, _, f = _covariance_units(prob, noise, x, _basis(P, off + [e[1] for e in fixed]))
-        new_fixed = _determine(prob, H / np.outer(f, f), off, fixed)
-        if (it >= settings.noise_iterations and len(new_fixed) == len(fixed)) or \
-                it >= settings.noise_iterations + _MAX_EXTRA_REFITS:
-            break
-        fixed = new_fixed
-        run_fit()
-        it += 1
-    assert fit is not None
-    # Final noise (above: from the final residuals) and standard errors with it.
+    # 1. The full model (only the structural rule): a fit weighted by the priors' noise, then
+    #    noise_iterations times the noise from its residuals and a refit. Its residuals give
+    #    the noise that weights the data and scales the standard errors; fixing a parameter
+    #    later does not feed its misfit back into the noise (which would fix more, and more).
+    B_full = _basis(P, off + [e[1] for e in structural])
+    x_full = run_fit(B_full, prob.x0)
+    for _ in range(settings.noise_iterations):
+        noise, _ = prob.estimate_noise(prob.evaluate(x_full, jacobian=False))
+        x_full = run_fit(B_full, x_full)
+    noise, _ = prob.estimate_noise(prob.evaluate(x_full, jacobian=False))
+    # 2. The undetermined rule on the full model's information (jackknife-inflated), and the
+    #    fit of what remains, from the full model's solution with the fixed directions at
+    #    their priors.
+    fixed = _determine(prob, _system(prob, noise, x_full), off,
+                       [(b, d, math.inf, w) for b, d, w in structural])
+    B = _basis(P, off + [e[1] for e in fixed])
+    x = run_fit(B, x_full) if len(fixed) > len(structural) else x_full
+    cov = _covariance(_system(prob, noise, x), B) * np.outer(prob.scale, prob.scale)
+    # 3. The noise to configure: from the residuals at the final parameters.
     ev = prob.evaluate(x, jacobian=False)
-    _, cov_units, _ = _covariance_units(prob, noise, x, _basis(P, off + [e[1] for e in fixed]))
-    cov = cov_units * np.outer(prob.scale, prob.scale)
+    _, info = prob.estimate_noise(ev)
     after = _tilt_and_marker(prob, ev)
     r, _, C = prob.stack(ev, noise, jacobian=False)
     cost = float(0.5 * np.sum(_ScaledLoss(settings.loss, C)(r * r)[0]))
     return _result(prob, x, cov, fixed, noise, info, before, after, njev, nfev, cost, success,
-                   fit.message)
+                   messages[-1])
 
 
 def _tilt_and_marker(prob: _Problem, ev: _Eval) -> dict[str, Any]:
@@ -1568,11 +1616,11 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
     dx = step(prob.prior_noise())
     noise, _ = prob.estimate_noise(_linear_step(prob, ev, dx))
     for _ in range(2):
-        H, _, f = _covariance_units(prob, noise, x0, _basis(P, off + [e[1] for e in fixed]))
-        fixed = _determine(prob, H / np.outer(f, f), off, fixed)
+        fixed = _determine(prob, _system(prob, noise, x0), off, fixed)
         dx = step(noise)
         noise, _ = prob.estimate_noise(_linear_step(prob, ev, dx))
-    _, cov_units, _ = _covariance_units(prob, noise, x0, _basis(P, off + [e[1] for e in fixed]))
+    B = _basis(P, off + [e[1] for e in fixed])
+    cov_units = _covariance(_system(prob, noise, x0), B)
     stats_ev = _tilt_and_marker(prob, ev)
     cov = cov_units * np.outer(prob.scale, prob.scale)
     out: dict[str, ImuResidualStatistics] = {}
@@ -1625,4 +1673,4 @@ def _linear_step(prob: _Problem, ev: _Eval, dx: FloatArray) -> _Eval:
             er2 = er + Jer @ dx if (er is not None and Jer is not None) else er
             recm.append((e2, Je, er2, Jer))
         mk.append(recm)
-    return _Eval(imu, mk)
+    return _Eval(ev.x + dx, imu, mk)
