@@ -134,6 +134,8 @@ DEFAULT_ROTATION_COVARIANCE = ((1e-4, 0.0, 0.0), (0.0, 1e-4, 0.0), (0.0, 0.0, 1e
 _ZERO_TORQUE = 1e-9
 # Sokal's window: the autocorrelation sum stops at the first lag M >= _SOKAL_C · τ(M).
 _SOKAL_C = 5.0
+# Window of the observed rate in the time offset's Jacobian (s).
+_RATE_WINDOW_S = 0.1
 
 
 # ================================================================================== data in
@@ -296,12 +298,16 @@ class Undetermined:
     direction : for a mount, the unit rotation axis (IMU axes) that is undetermined; else None
     standard_error : the standard error it would have had (mount: deg, time offset: s,
         compliance: rad/(N·m)); inf when no residual depends on it at all
+    confounded_with : the other parameters in the data's weak direction (a share of at least
+        10 % of its variance): the data determine a combination, and with this one at its
+        prior, those take its part (their values are conditional on it)
     """
 
     parameter: str
     reason: str
     direction: tuple[float, float, float] | None = None
     standard_error: float = math.inf
+    confounded_with: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -354,6 +360,8 @@ class CalibrationResult:
     marker_rotation_covariance : marker → (3, 3) rad², where orientations were given
     autocorrelation_ticks : sensor (``imu.NAME``/``marker.NAME``) → κ, integrated
         autocorrelation time of its residuals (ticks)
+    accel_bias_g, accel_bias_se_g : IMU → (3,) the accelerometer-bias nuisance (IMU axes, g)
+        and its standard errors; absent when ``accel_bias_sigma_g`` is None
     undetermined : the undetermined parameters and mount axes, with reasons
     statistics : sensor key → residual statistics before/after
     tilt_series : IMU → its tilt residual series, one per recording it appears in
@@ -379,6 +387,8 @@ class CalibrationResult:
     marker_covariance: dict[str, FloatArray]
     marker_rotation_covariance: dict[str, FloatArray]
     autocorrelation_ticks: dict[str, float]
+    accel_bias_g: dict[str, FloatArray]
+    accel_bias_se_g: dict[str, FloatArray]
     undetermined: tuple[Undetermined, ...]
     statistics: dict[str, SensorStatistics]
     tilt_series: dict[str, tuple[TiltSeries, ...]]
@@ -487,6 +497,24 @@ def _log_quat(q: FloatArray) -> FloatArray:
     return np.asarray(k * q[..., :3])
 
 
+def _smoothed_rate(t: FloatArray, q: FloatArray, window_s: float) -> FloatArray:
+    """World angular rate (n-1, 3) on each sample interval, over ~``window_s`` around it.
+
+    The rate from the interval's own two samples is as noisy as their difference (0.01° of
+    noise at 100 Hz is 2.5e-3 rad/s); it enters only the time offset's Jacobian, where such
+    noise would pass for motion. Over the window (the quasi-static arm turns smoothly there)
+    it is the motion's rate.
+    """
+    n = len(t)
+    dt = float(np.median(np.diff(t)))
+    h = max(0, round(0.5 * window_s / dt) - 1) if dt > 0 else 0
+    k = np.arange(n - 1)
+    a = np.clip(k - h, 0, n - 1)
+    b = np.clip(k + 1 + h, 0, n - 1)
+    rv = _log_quat(quat.mul(q[b], quat.conj(q[a])))
+    return np.asarray(rv / (t[b] - t[a])[:, None])
+
+
 def _exp_matrix(r: FloatArray) -> FloatArray:
     return quat.to_matrix(_exp_quat(r))
 
@@ -553,7 +581,7 @@ def _autocorrelation_time(series: Sequence[FloatArray]) -> float:
     cnt = np.zeros(nlag)
     for s in valid:
         x = s.reshape(len(s), -1) - mean
-        ok = np.isfinite(x).all(axis=1)
+        ok = np.asarray(np.isfinite(x).all(axis=1), dtype=bool)
         x = np.where(ok[:, None], x, 0.0)
         T = len(x)
         n = 1 << int(math.ceil(math.log2(2 * T)))
@@ -670,11 +698,11 @@ class _Problem:
                 else:
                     mk_names.append(mk.name)
                     mk_info[mk.name] = mk
-            names = [i.name for i in rec.imus]
-            if len(set(names)) != len(names):
+            given = [i.name for i in rec.imus]
+            if len(set(given)) != len(given):
                 raise ValueError(f"{rname}.imus: an IMU name is given twice")
-            names = [k.name for k in rec.markers]
-            if len(set(names)) != len(names):
+            given = [k.name for k in rec.markers]
+            if len(set(given)) != len(given):
                 raise ValueError(f"{rname}.markers: a marker name is given twice")
         if not imu_names and not mk_names:
             raise ValueError("recordings: no IMU and no marker: nothing to calibrate against")
@@ -701,13 +729,13 @@ class _Problem:
                                  f"got {info.bingham!r}")
             self.lam0[i] = lam
         self.c0 = np.zeros(m)
-        for j, c in ov.compliance.items():
-            if j not in self.joints:
-                raise ValueError(f"compliance: {j!r} is not a state joint "
+        for jname, c in ov.compliance.items():
+            if jname not in self.joints:
+                raise ValueError(f"compliance: {jname!r} is not a state joint "
                                  f"({', '.join(self.joints)})")
             if not math.isfinite(float(c)):
-                raise ValueError(f"compliance[{j!r}]: must be finite, got {c!r}")
-            self.c0[self.joints.index(j)] = float(c)
+                raise ValueError(f"compliance[{jname!r}]: must be finite, got {c!r}")
+            self.c0[self.joints.index(jname)] = float(c)
         self.cov0 = [_checked_covariance(mk_info[n].covariance, f"markers[{n!r}].covariance")
                      for n in mk_names]
         self.covr0 = [_checked_covariance(mk_info[n].rotation_covariance,
@@ -853,7 +881,7 @@ class _Problem:
             qo = qo * flips[:, None]
             ti = (ist - np.int64(t0)).astype(np.float64) / _NS
             rv = _log_quat(quat.mul(qo[1:], quat.conj(qo[:-1])))
-            rate = rv / np.diff(ti)[:, None]
+            rate = _smoothed_rate(ti, qo, _RATE_WINDOW_S)
             imus.append(_ImuObs(self.imu_names.index(imu.name), ti, quat.to_matrix(qo), rate,
                                 qo, rv))
         markers: list[_MarkerObs] = []
@@ -976,9 +1004,9 @@ class _Problem:
               ) -> tuple[FloatArray, FloatArray | None, FloatArray]:
         """Whitened, κ-scaled residuals (n,), Jacobian (n, n_par) w.r.t. x, and each row's
         robust-loss knee C (n,) in those units."""
-        rs: list[FloatArray] = []
-        Js: list[FloatArray] = []
-        Cs: list[FloatArray] = []
+        rs: list[NDArray[Any]] = []
+        Js: list[NDArray[Any]] = []
+        Cs: list[NDArray[Any]] = []
         knee = self.settings.robust_scale ** 2
         for rd, blocks in zip(self.recs, ev.imu, strict=True):
             for io, (v, Jb, _) in zip(rd.imus, blocks, strict=True):
@@ -988,8 +1016,8 @@ class _Problem:
                 if jacobian:
                     Js.append(w * Jb.reshape(-1, self.n_par))
                 Cs.append(np.full(2 * len(v), knee / nz.kappa))
-        for rd, blocks in zip(self.recs, ev.marker, strict=True):
-            for mo, (e, Je, er, Jer) in zip(rd.markers, blocks, strict=True):
+        for rd, mblocks in zip(self.recs, ev.marker, strict=True):
+            for mo, (e, Je, er, Jer) in zip(rd.markers, mblocks, strict=True):
                 nz = noise.marker[mo.index]
                 s = 1.0 / math.sqrt(nz.kappa)
                 rs.append(s * np.linalg.solve(nz.chol, e.T).T.reshape(-1))
@@ -1056,7 +1084,7 @@ class _Problem:
             mom = bingham_moments(self.lam0[i])
             # per component of (v_x, v_y): E[sin² tilt]/2 ≈ 2·E[sin²(tilt/2)]
             imu.append(_Noise(sigma=math.sqrt(max(2.0 * float(mom[0] + mom[1]), 1e-30))))
-        mk = [_Noise(chol=np.linalg.cholesky(c), chol_rot=np.linalg.cholesky(cr))
+        mk = [_Noise(chol=_chol(c), chol_rot=_chol(cr))
               for c, cr in zip(self.cov0, self.covr0, strict=True)]
         return _NoiseSet(imu, mk)
 
@@ -1074,8 +1102,8 @@ class _Problem:
                 full = np.full((len(rd.t), 2), np.nan)
                 full[io.valid] = v[:, :2]
                 imu_series[io.index].append(full)
-        for rd, blocks in zip(self.recs, ev.marker, strict=True):
-            for mo, (e, _, er, _) in zip(rd.markers, blocks, strict=True):
+        for rd, mblocks in zip(self.recs, ev.marker, strict=True):
+            for mo, (e, _, er, _) in zip(rd.markers, mblocks, strict=True):
                 mk_e[mo.index].append(e)
                 if er is not None:
                     mk_r[mo.index].append(er)
@@ -1116,30 +1144,32 @@ class _Problem:
                 cr = er.T @ er / len(er)
                 cr = 0.5 * (cr + cr.T) + 1e-18 * np.eye(3)
                 info["cov_rot"][n] = cr
-                chol_rot = np.linalg.cholesky(cr)
-            chol = np.linalg.cholesky(cov)
-            white = [np.linalg.solve(chol, s.T).T for s in mk_series[k]]
+                chol_rot = _chol(cr)
+            chol = _chol(cov)
+            white = [np.asarray(np.linalg.solve(chol, s.T).T, dtype=np.float64)
+                     for s in mk_series[k]]
             kappa = _autocorrelation_time(white)
             info["kappa"][f"marker.{n}"] = kappa
             mk_noise.append(_Noise(chol=chol, chol_rot=chol_rot, kappa=kappa))
         return _NoiseSet(imu_noise, mk_noise), info
 
     # ----------------------------------------------------------------- undetermined rule
-    def structural(self) -> list[tuple[int, NDArray[np.float64], str]]:
-        """Parameters no residual can depend on: (block index, direction (n_par,), reason)."""
+    def structural(self) -> list[_Fixed]:
+        """Compliances no residual can depend on: a joint no sensor is downstream of, a joint
+        whose gravity torque is zero over the data."""
         out = []
-        seen_by = self.imu_down.any(axis=0) | self.mk_down.any(axis=0)
+        seen_by = np.asarray(self.imu_down.any(axis=0) | self.mk_down.any(axis=0))
         for j, name in enumerate(self.joints):
             b = len(self.imu_names) + j
             d = np.zeros(self.n_par)
             d[self.ix_c[j]] = 1.0
             if not seen_by[j]:
-                out.append((b, d, f"no IMU or marker is downstream of {name}: no sensor sees "
-                                  "its bend"))
+                out.append(_Fixed(b, d, reason=f"no IMU or marker is downstream of {name}: no "
+                                               "sensor sees its bend"))
             elif self.gmax[j] <= _ZERO_TORQUE:
-                out.append((b, d, f"the gravity torque of {name} is zero over the data "
-                                  f"(max |g| = {self.gmax[j]:.1e} N·m: a vertical axis), so "
-                                  "it never bends"))
+                out.append(_Fixed(b, d, reason=(
+                    f"the gravity torque of {name} is zero over the data (max |g| = "
+                    f"{self.gmax[j]:.1e} N·m: a vertical axis), so it never bends")))
         return out
 
 
@@ -1147,6 +1177,10 @@ class _Problem:
 class _NoiseSet:
     imu: list[_Noise]
     marker: list[_Noise]
+
+
+def _chol(c: FloatArray) -> FloatArray:
+    return np.asarray(np.linalg.cholesky(c), dtype=np.float64)
 
 
 def _unit_quat(q: ArrayLike, key: str) -> FloatArray:
@@ -1227,24 +1261,36 @@ def _solve(prob: _Problem, noise: _NoiseSet, B: FloatArray, x_start: FloatArray)
     beta0 = B.T @ ((x_start - prob.x0) / scale)
     _, _, C = prob.stack(prob.evaluate(prob.x0, jacobian=False), noise, jacobian=False)
     loss = _ScaledLoss(prob.settings.loss, C)
-    cache: dict[str, Any] = {}
-
     def x_of(beta: FloatArray) -> FloatArray:
         return np.asarray(prob.x0 + scale * (B @ beta))
 
-    def both(beta: FloatArray) -> tuple[FloatArray, FloatArray]:
-        key = beta.tobytes()
-        if cache.get("key") != key:
-            r, J, _ = prob.stack(prob.evaluate(x_of(beta)), noise)
-            assert J is not None
-            cache.update(key=key, r=r, J=(J * scale) @ B)
-        return cache["r"], cache["J"]
+    def fun(beta: FloatArray) -> FloatArray:
+        # residuals only: trial points the trust region rejects need no Jacobian
+        return prob.stack(prob.evaluate(x_of(beta), jacobian=False), noise, jacobian=False)[0]
 
-    res = least_squares(lambda b: both(b)[0], beta0, jac=lambda b: both(b)[1], loss=loss,
-                        f_scale=1.0, method="trf", x_scale=1.0, max_nfev=prob.settings.max_nfev,
-                        xtol=1e-10, ftol=1e-10, gtol=1e-10)
+    def jac(beta: FloatArray) -> FloatArray:
+        _, J, _ = prob.stack(prob.evaluate(x_of(beta)), noise)
+        assert J is not None
+        return np.asarray((J * scale) @ B)
+
+    res = least_squares(fun, beta0, jac=jac, loss=loss, f_scale=1.0, method="trf",
+                        x_scale=1.0, max_nfev=prob.settings.max_nfev, xtol=1e-8, ftol=1e-8,
+                        gtol=1e-8)
     return _Fit(x_of(res.x), int(res.nfev), int(res.njev or 0), float(res.cost),
                 int(res.status), str(res.message))
+
+
+@dataclass(frozen=True)
+class _Fixed:
+    """A direction the rule fixed: its block, the direction (n_par,) in scale units, the
+    standard error it had (scale units; inf when structural), the structural reason (empty
+    for the rule's), the data's weak direction it came from (n_par,) or None."""
+
+    block: int
+    direction: FloatArray
+    se_units: float = math.inf
+    reason: str = ""
+    weak: FloatArray | None = None
 
 
 @dataclass
@@ -1316,9 +1362,8 @@ def _covariance(sys_: _System, B: FloatArray) -> FloatArray:
 
 
 def _determine(prob: _Problem, sys_: _System, off: Sequence[FloatArray],
-               fixed: Sequence[tuple[int, FloatArray, float, str]]
-               ) -> list[tuple[int, FloatArray, float, str]]:
-    """The undetermined rule (module doc): (block, direction, SE in scale units, reason).
+               fixed: Sequence[_Fixed]) -> list[_Fixed]:
+    """The undetermined rule (module doc).
 
     ``off`` are directions fixed by the caller (switched-off groups), never reported;
     ``fixed`` those already undetermined (the structural ones, with their reason). Then,
@@ -1327,31 +1372,36 @@ def _determine(prob: _Problem, sys_: _System, off: Sequence[FloatArray],
     one scale unit; its part in the parameter block that carries most of it is fixed, and the
     covariance (with its jackknife) recomputed without it.
     """
-    fixed = list(fixed)
+    out = list(fixed)
     nuis = [np.eye(prob.n_par)[k] for k in prob.ix_bias]
     while True:
-        B = _basis(prob.n_par, [*off, *(e[1] for e in fixed)])
-        if B.shape[1] == 0:
-            return fixed
+        B = _basis(prob.n_par, [*off, *(e.direction for e in out)])
+        BE = _basis(prob.n_par, [*off, *nuis, *(e.direction for e in out)])
+        if B.shape[1] == 0 or BE.shape[1] == 0:
+            return out
         cov = _covariance(sys_, B)
-        BE = _basis(prob.n_par, [*off, *nuis, *(e[1] for e in fixed)])
-        if BE.shape[1] == 0:
-            return fixed
         w, V = np.linalg.eigh(BE.T @ cov @ BE)
         if w[-1] <= 1.0:
-            return fixed
+            return out
         v = BE @ V[:, -1]
         loads = [float(np.linalg.norm(v[idx])) for _, idx in prob.blocks]
         b = int(np.argmax(loads))
         d = np.zeros(prob.n_par)
         d[prob.blocks[b][1]] = v[prob.blocks[b][1]]
         d /= np.linalg.norm(d)
-        fixed.append((b, d, math.sqrt(float(w[-1])), ""))
+        out.append(_Fixed(b, d, math.sqrt(float(w[-1])), "", v))
 
 
-def _reason(prob: _Problem, b: int, d: FloatArray, se_units: float) -> tuple[str, Any, float]:
-    """Words, mount direction (or None) and the physical SE for a fixed direction."""
+def _reason(prob: _Problem, fx: _Fixed) -> Undetermined:
+    """The report of a direction the rule fixed: words, mount axis, physical SE."""
+    b, d, se_units = fx.block, fx.direction, fx.se_units
     key, idx = prob.blocks[b]
+    others: tuple[str, ...] = ()
+    if fx.weak is not None:
+        others = tuple(k for bb, (k, ix) in enumerate(prob.blocks)
+                       if bb != b and float(np.sum(fx.weak[ix] ** 2)) >= 0.1)
+    also = (f"; the data determine it only together with {', '.join(others)}, which take "
+            "its part" if others else "")
     ni = len(prob.imu_names)
     if b < ni:  # a mount axis
         axis = d[idx] / np.linalg.norm(d[idx])
@@ -1360,8 +1410,9 @@ def _reason(prob: _Problem, b: int, d: FloatArray, se_units: float) -> tuple[str
                f"{axis[2]:+.2f}) would have a standard error of {se:.2g}° > "
                f"{prob.settings.mount_scale_deg:g}°: that axis hardly changes its angle to the "
                "vertical over the data, and a tilt sensor cannot see a rotation about the "
-               "vertical")
-        return txt, tuple(float(a) for a in axis), se
+               "vertical" + also)
+        return Undetermined(key, txt, (float(axis[0]), float(axis[1]), float(axis[2])), se,
+                            others)
     if b < ni + prob.m:
         j = b - ni
         se = se_units * prob.c_scale
@@ -1370,8 +1421,8 @@ def _reason(prob: _Problem, b: int, d: FloatArray, se_units: float) -> tuple[str
                f"{prob.settings.bend_scale_deg:g}°); its bend, at most "
                f"{se * prob.gmax[j] / _DEG:.2g}° per standard error at its largest torque "
                f"{prob.gmax[j]:.3g} N·m, is too small or varies too little over the data to "
-               "tell from a mount or another joint's bend")
-        return txt, None, se
+               "tell from a mount or another joint's bend" + also)
+        return Undetermined(key, txt, None, se, others)
     i = b - ni - prob.m
     se = se_units * prob.settings.time_offset_scale_s
     rates = [np.linalg.norm(io.rate, axis=1) for rd in prob.recs for io in rd.imus
@@ -1379,8 +1430,8 @@ def _reason(prob: _Problem, b: int, d: FloatArray, se_units: float) -> tuple[str
     rms = math.degrees(float(np.sqrt(np.mean(np.concatenate(rates) ** 2)))) if rates else 0.0
     txt = (f"the time offset would have a standard error of {se * 1e3:.3g} ms > "
            f"{prob.settings.time_offset_scale_s * 1e3:g} ms: the IMU hardly moves "
-           f"(RMS rate {rms:.2g}°/s)")
-    return txt, None, se
+           f"(RMS rate {rms:.2g}°/s)" + also)
+    return Undetermined(key, txt, None, se, others)
 
 
 # ====================================================================== public functions
@@ -1419,9 +1470,8 @@ def calibrate(robot: RobotModel, recordings: Sequence[Recording] | Recording,
                 e = np.zeros(P)
                 e[k] = 1.0
                 off.append(e)
-    structural = prob.structural()
     off_set = {int(np.argmax(e)) for e in off}
-    structural = [s for s in structural if int(np.argmax(s[1])) not in off_set]
+    structural = [s for s in prob.structural() if int(np.argmax(s.direction)) not in off_set]
 
     noise = prob.prior_noise()
     ev0 = prob.evaluate(prob.x0, jacobian=False)
@@ -1444,7 +1494,7 @@ def calibrate(robot: RobotModel, recordings: Sequence[Recording] | Recording,
     #    noise_iterations times the noise from its residuals and a refit. Its residuals give
     #    the noise that weights the data and scales the standard errors; fixing a parameter
     #    later does not feed its misfit back into the noise (which would fix more, and more).
-    B_full = _basis(P, off + [e[1] for e in structural])
+    B_full = _basis(P, off + [e.direction for e in structural])
     x_full = run_fit(B_full, prob.x0)
     for _ in range(settings.noise_iterations):
         noise, _ = prob.estimate_noise(prob.evaluate(x_full, jacobian=False))
@@ -1453,9 +1503,8 @@ def calibrate(robot: RobotModel, recordings: Sequence[Recording] | Recording,
     # 2. The undetermined rule on the full model's information (jackknife-inflated), and the
     #    fit of what remains, from the full model's solution with the fixed directions at
     #    their priors.
-    fixed = _determine(prob, _system(prob, noise, x_full), off,
-                       [(b, d, math.inf, w) for b, d, w in structural])
-    B = _basis(P, off + [e[1] for e in fixed])
+    fixed = _determine(prob, _system(prob, noise, x_full), off, structural)
+    B = _basis(P, off + [e.direction for e in fixed])
     x = run_fit(B, x_full) if len(fixed) > len(structural) else x_full
     cov = _covariance(_system(prob, noise, x), B) * np.outer(prob.scale, prob.scale)
     # 3. The noise to configure: from the residuals at the final parameters.
@@ -1478,8 +1527,8 @@ def _tilt_and_marker(prob: _Problem, ev: _Eval) -> dict[str, Any]:
             full = np.full(len(rd.t), np.nan)
             full[io.valid] = np.degrees(np.arctan2(np.linalg.norm(v[:, :2], axis=1), v[:, 2]))
             tilt[prob.imu_names[io.index]].append((r, full))
-    for rd, blocks in zip(prob.recs, ev.marker, strict=True):
-        for mo, (e, _, _, _) in zip(rd.markers, blocks, strict=True):
+    for rd, mblocks in zip(prob.recs, ev.marker, strict=True):
+        for mo, (e, _, _, _) in zip(rd.markers, mblocks, strict=True):
             mk[prob.marker_names[mo.index]].append(1e3 * np.linalg.norm(e, axis=1))
     return {"tilt": tilt, "marker": mk}
 
@@ -1492,22 +1541,17 @@ def _rms_p95(x: FloatArray) -> tuple[float, float]:
 
 
 def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
-            fixed: list[tuple[int, FloatArray, float, str]], noise: _NoiseSet,
+            fixed: list[_Fixed], noise: _NoiseSet,
             info: dict[str, Any], before: dict[str, Any], after: dict[str, Any], njev: int,
             nfev: int, cost: float, success: bool, message: str) -> CalibrationResult:
-    ni = len(prob.imu_names)
     und: list[Undetermined] = []
     whole: set[str] = set()
-    for b, d, se_units, why in fixed:
-        key = prob.blocks[b][0]
-        if why:  # structural
-            und.append(Undetermined(key, why))
-            whole.add(key)
-            continue
-        txt, direction, se = _reason(prob, b, d, se_units)
-        und.append(Undetermined(key, txt, direction, se))
-        if direction is None:
-            whole.add(key)
+    for fx in fixed:
+        u = Undetermined(prob.blocks[fx.block][0], fx.reason) if fx.reason else \
+            _reason(prob, fx)
+        und.append(u)
+        if u.direction is None:
+            whole.add(u.parameter)
     se_all = np.sqrt(np.maximum(np.diag(cov), 0.0))
     mount: dict[str, FloatArray] = {}
     mount_se: dict[str, FloatArray] = {}
@@ -1553,12 +1597,19 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
     mcov = {n: np.asarray(info["cov"].get(n, prob.cov0[k])) for k, n in
             enumerate(prob.marker_names)}
     mrot = {n: np.asarray(c) for n, c in info["cov_rot"].items()}
-    del ni
+    bias: dict[str, FloatArray] = {}
+    bias_se: dict[str, FloatArray] = {}
+    if len(prob.ix_bias):
+        for i, n in enumerate(prob.imu_names):
+            ix = prob.ix_bias[3 * i : 3 * i + 3]
+            bias[n] = np.asarray(x[ix], dtype=float)
+            bias_se[n] = np.asarray(se_all[ix], dtype=float)
     return CalibrationResult(
         joints=prob.joints, mount=mount, mount_se_deg=mount_se, time_offset_s=tau,
         time_offset_se_s=tau_se, compliance=comp, compliance_se=comp_se, bingham=bingham,
         tilt_sigma_deg=sig, marker_covariance=mcov, marker_rotation_covariance=mrot,
-        autocorrelation_ticks=dict(info["kappa"]), undetermined=tuple(und), statistics=stats,
+        autocorrelation_ticks=dict(info["kappa"]), accel_bias_g=bias, accel_bias_se_g=bias_se,
+        undetermined=tuple(und), statistics=stats,
         tilt_series=series, parameter_names=prob.par_names, covariance=cov, iterations=njev,
         evaluations=nfev, cost=cost, success=success, message=message)
 
@@ -1599,14 +1650,13 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
         e[k] = 1.0
         off.append(e)
     ev = prob.evaluate(x0)
-    fixed: list[tuple[int, FloatArray, float, str]] = [(b, d, math.inf, w)
-                                                        for b, d, w in prob.structural()]
+    fixed = prob.structural()
 
     def step(noise: _NoiseSet) -> FloatArray:
         """The Gauss–Newton step from x0 on the free directions (physical units)."""
         r, J, _ = prob.stack(ev, noise)
         assert J is not None
-        B = _basis(P, off + [e[1] for e in fixed])
+        B = _basis(P, off + [e.direction for e in fixed])
         Jb = (J * prob.scale) @ B
         beta = -np.linalg.pinv(Jb.T @ Jb) @ (Jb.T @ r)
         return np.asarray(prob.scale * (B @ beta))
@@ -1619,7 +1669,7 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
         fixed = _determine(prob, _system(prob, noise, x0), off, fixed)
         dx = step(noise)
         noise, _ = prob.estimate_noise(_linear_step(prob, ev, dx))
-    B = _basis(P, off + [e[1] for e in fixed])
+    B = _basis(P, off + [e.direction for e in fixed])
     cov_units = _covariance(_system(prob, noise, x0), B)
     stats_ev = _tilt_and_marker(prob, ev)
     cov = cov_units * np.outer(prob.scale, prob.scale)
@@ -1631,12 +1681,12 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
         w, V = np.linalg.eigh(C)
         keep = w > 1e-12 * max(float(w.max()), 1e-300)
         # the determined axes: the covariance's non-zero eigen-directions
-        k = int(keep.sum())
-        if k:
+        dof = int(keep.sum())
+        if dof:
             proj = V[:, keep].T @ d
             T2 = float(np.sum(proj**2 / w[keep]))
-            thr = float(chi2.ppf(1.0 - alpha, k))
-            pv = float(chi2.sf(T2, k))
+            thr = float(chi2.ppf(1.0 - alpha, dof))
+            pv = float(chi2.sf(T2, dof))
         else:
             T2, thr, pv = 0.0, math.inf, 1.0
         se = np.sqrt(np.maximum(np.diag(C), 0.0))
@@ -1649,7 +1699,7 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
             count=int(np.isfinite(tilt).sum()), tilt_rms_deg=rms, tilt_p95_deg=p95,
             tilt_sigma_deg=math.degrees(noise.imu[i].sigma),
             autocorrelation_ticks=noise.imu[i].kappa, correction_deg=np.degrees(d),
-            correction_angle_deg=angle, correction_se_deg=se, statistic=T2, dof=k,
+            correction_angle_deg=angle, correction_se_deg=se, statistic=T2, dof=dof,
             threshold=thr, p_value=pv, mis_mounted=bool(T2 > thr and angle > min_angle_deg))
     return out
 
@@ -1665,10 +1715,10 @@ def _linear_step(prob: _Problem, ev: _Eval, dx: FloatArray) -> _Eval:
             rec.append((v2, Jb, cz))
         imu.append(rec)
     mk = []
-    for blocks in ev.marker:
+    for mblocks in ev.marker:
         recm: list[tuple[FloatArray, FloatArray | None, FloatArray | None,
                          FloatArray | None]] = []
-        for e, Je, er, Jer in blocks:
+        for e, Je, er, Jer in mblocks:
             e2 = e + Je @ dx if Je is not None else e
             er2 = er + Jer @ dx if (er is not None and Jer is not None) else er
             recm.append((e2, Je, er2, Jer))
