@@ -1,90 +1,132 @@
 """Calibration of a robot's sensors from its recordings: IMU mounts and clock offsets, joint
 compliances, sensor noise — the numerical core of ``deflect calibrate`` (no I/O, no printing).
 
-Role. deflect trusts that an IMU's axes are the URDF frame its config names, that its stamps are
-on the encoders' clock, and (through the filter's prior) that θeff stays near θref. On a real
-arm the IMU sits a few degrees off, its clock lags, and the links bend with the gravity torque.
-A recording holds what separates these: the bend follows the gravity torque, which changes with
-the posture; a mounting error is a constant rotation in the link; a clock offset shows where
-the arm moves. :func:`calibrate` fits all three (and then the noise) by least squares;
-:func:`imu_residual_statistics` evaluates a given parameter set and flags IMUs whose residuals
-say they are mis-mounted (the warning of ``deflect run``).
+Role. deflect trusts that an IMU's axes are the URDF frame its config names and that its stamps
+are on the encoders' clock. On a real arm the IMU sits a few degrees off, its clock lags, and
+the links bend with the gravity torque. A recording separates these: the bend follows the
+gravity torque, which changes with the posture; a mounting error is a constant rotation of the
+link's IMU; a clock offset shows where the arm moves. :func:`calibrate` fits the three (then the
+noise) by least squares; :func:`imu_residual_statistics` evaluates a given parameter set and
+tells which IMUs look mis-mounted (the warning of ``deflect run``).
 
 Conventions
 -----------
-* Quaternions xyzw. Time int64 ns (stamps) until the last moment: differences from the first
-  tick of each recording, then seconds as float64 (exact to the ns for 100 days).
-* θ in radians, state order ``robot.joints``; g(θ) = ``robot.gravity(θ)`` in N·m.
-* World: the model's root frame, gravity-aligned and z up (the simulator's world). IMU
-  orientations are compared there; marker positions and orientations are in
-  ``robot.base_frame`` (FK with the base frame), the frame the filter uses.
-* A mount ``q_m`` (xyzw) is the IMU's axes relative to its frame F: a vector v in IMU axes is
-  ``R(q_m)·v`` in F's axes, so the IMU's world orientation is ``q_WF(θeff) ⊙ q_m``. It is
-  fitted as ``q_m = q_prior ⊙ Exp(δ)``, δ a rotation vector in the IMU's axes; its standard
-  errors are those of δ (degrees, about the IMU's x, y, z).
-* A time offset τ (s) is added to the IMU's stamps to put them on the reference clock: the
-  IMU's orientation at tick t is its series slerped at IMU stamp ``t − τ``.
+* Quaternions xyzw. Time int64 ns until the last moment: stamps minus the recording's first
+  tick (int64), then float64 seconds (exact to the ns over 100 days).
+* θ in radians, state order ``robot.joints``; g(θ) = ``robot.gravity(θ)`` (N·m), computed once
+  per tick (it depends on θref only).
+* World: the model's root frame, gravity-aligned, z up (the simulator's world); IMU
+  orientations are compared there. Marker positions and orientations are in
+  ``robot.base_frame`` (FK with the base frame), as the filter takes them.
+* Mount ``q_m``: the IMU's axes relative to its frame F (a vector v in IMU axes is R(q_m)·v in
+  F's axes), so the IMU's world orientation is ``q_WF(θeff) ⊙ q_m``. Fitted as
+  ``q_m = q_prior ⊙ Exp(δ)``, δ a rotation vector in IMU axes; standard errors are δ's (deg,
+  about the IMU's x, y, z).
+* Time offset τ (s), added to the IMU's stamps to put them on the reference clock: the IMU's
+  orientation at tick t is its series slerped at IMU stamp ``t − τ``.
 
 The model
 ---------
-Per tick t (stamps of the reference, θref(t) the encoders)::
+Per tick t (the reference stamps; θref(t) the encoders)::
 
-    θeff(t) = θref(t) + c ⊙ g(θref(t))                       c: compliance (rad/(N·m))
-    IMU i on frame F:  up_pred = R(q_m)ᵀ R_WF(θeff)ᵀ e_z      (the world's up in IMU axes)
-                       v = R_obs(t − τ_i) · up_pred             (= R(r) e_z, r = q_obs ⊙ q_pred⁻¹)
-                       residual = (v_x, v_y)                    (tilt only; |·| = sin(tilt))
-    marker k on F:     residual = p_obs − Pos(F; θeff)          (base frame, m)
-                       [and Log(q_obs ⊙ Rot(F; θeff)⁻¹) when orientations are given]
+    θeff(t) = θref(t) + c ⊙ g(θref(t))                    c: compliance, rad/(N·m)
+    IMU i on frame F:  u = R(q_m)ᵀ R_WF(θeff)ᵀ e_z         the world's up in IMU axes
+                       ũ = (u + β_i)/|u + β_i|              β_i = b_i/g: accelerometer bias
+                       v = R_obs,i(t − τ_i) · ũ              = R(r) e_z, r = q_obs ⊙ q_pred⁻¹
+                       residual = (v_x, v_y)                 tilt only: |·| = sin(tilt)
+    marker k on F:     residual = p_obs − Pos(F; θeff)       base frame, m
+                       [Log(q_obs ⊙ Rot(F; θeff)⁻¹) as well when orientations are given]
 
-The IMU residual is tilt only: the attitude stage's yaw is arbitrary and drifts; a yaw Y
-multiplies r from the left and only turns (v_x, v_y) about z, so its norm (what the fit
-minimises) does not see it, exactly as the axis-symmetric Bingham λ = (l, l, 0, 0) does not.
-g is computed once per tick (it depends on θref only). The Jacobian is analytic: with a_j the
-world axis of joint j and p_j its origin, ∂θeff_j/∂c_j = g_j; for F downstream of j,
-∂up_pred/∂θ_j = −R_mᵀ R_WFᵀ (a_j × e_z), ∂Pos/∂θ_j = a_j × (Pos − p_j), ∂Log/∂θ_j ≈ −a_j;
-∂up_pred/∂δ = [up_pred]_× J_r(δ); ∂v/∂τ = −ω × v, ω the world rate of the slerped observation.
+Tilt only: the attitude stage's yaw is arbitrary and drifts; a yaw multiplies r from the left
+and only turns (v_x, v_y) about z, so the norm the fit minimises does not see it, exactly as
+the axis-symmetric Bingham λ = (l, l, 0, 0) does not. The accelerometer biases β_i (3 per IMU,
+IMU axes) are a *nuisance* with a prior N(0, σ_b²) (``accel_bias_sigma_g``, 2 mg): an
+attitude stage's tilt is the accelerometer's direction, and a bias tilts it by up to |b|/g —
+for a link pitching by φ, partly as a constant (like a mount) and partly ∝ sin φ, like the bend
+of the joint below (g ∝ sin φ). Without the term the fit puts 1.5 mg (0.09°) into the mounts
+and the compliances, leaving them up to 14 standard errors off the truth (measured on 6 simulated
+arm4 recordings); with it, what the data cannot separate shows up in the standard errors.
+The Jacobian is analytic: with a_j joint j's axis and p_j its origin, for F downstream of j,
+∂u/∂θ_j = −R_mᵀ R_WFᵀ (a_j × e_z), ∂Pos/∂θ_j = a_j × (Pos − p_j), ∂Log/∂θ_j ≈ −a_j and
+∂θeff_j/∂c_j = g_j; ∂u/∂δ = [u]_× J_r(δ); ∂ũ/∂β = (I − ũũᵀ)/|u + β|; ∂v/∂τ = −ω × v, ω the
+observed world rate over 0.1 s (the rate between two samples is mostly their noise).
 
-Fit. ``scipy.optimize.least_squares`` (trust-region reflective) on the parameters in *scale
-units* (below), with a robust loss (soft-L1 by default) whose knee sits at ``robust_scale``
-noise standard deviations of each sensor. Each residual is whitened by its sensor's noise: an
-IMU by its tilt std σ, a marker by the Cholesky factor of its covariance Σ; and divided by
-√κ, κ the integrated autocorrelation time of the sensor's residuals (in ticks, Sokal's
-window). An attitude stage's tilt error is slow (seconds: VQF low-passes the accelerometer),
-so 2000 ticks of one IMU carry only ~2000/κ independent errors; without κ the standard errors
-would be too small by √κ (~10) and IMUs would outweigh white-noise markers by as much. The
-noise starts at the priors (λ, Σ; κ = 1) and is re-estimated from the residuals after each fit
-(``noise_iterations`` refits). The standard errors are ``sqrt(diag((JᵀJ)⁻¹))`` of the whitened,
-κ-scaled Jacobian at the solution (Gauss–Newton; valid while the residuals' correlation is
-stationary and short against the recording).
+Fit
+---
+``scipy.optimize.least_squares`` (trust-region reflective, analytic Jacobian) on the
+parameters in *scale units* (below), with a robust loss (soft-L1) whose knee sits at
+``robust_scale`` (3) noise standard deviations of each sensor. Residuals are whitened by their
+sensor's noise — an IMU's tilt std σ, a marker's Cholesky factor of Σ — and divided by √κ, κ
+the integrated autocorrelation time of the sensor's residuals (ticks, Sokal's window): an
+attitude stage's tilt error is slow (VQF low-passes the accelerometer over seconds; κ ≈ 40–120
+ticks measured), so 2000 ticks of one IMU hold only ~2000/κ independent errors, and without κ
+the IMUs would outweigh a white-noise marker by as much. Steps:
 
-Noise estimates. Per IMU the Bingham λ = (l, l, 0, 0) whose tilt moment E[r_x² + r_y²]
-(:func:`~deflect_cli.distributions.bingham_moments`; r_x² + r_y² = sin²(tilt/2)) equals the
-mean of sin²(tilt/2) over the residuals after the fit; per marker Σ = mean(e eᵀ) of its position
-residuals (full 3×3, about zero: the filter's Gaussian is centred there).
+1. The full model (only structurally undetermined parameters fixed): a fit weighted by the
+   priors (λ, Σ; κ = 1), then ``noise_iterations`` (2) times: the noise from its residuals,
+   a refit. This noise weights the data and scales the standard errors; it is taken from the
+   full model so that fixing a parameter later does not feed its misfit back into the noise.
+2. The undetermined rule (below), then a fit of the rest from the full model's solution.
+3. The noise to configure, from the residuals at the final parameters: per IMU the Bingham
+   λ = (l, l, 0, 0) whose tilt moment E[r_x² + r_y²]
+   (:func:`~deflect_cli.distributions.bingham_moments`; r_x² + r_y² = sin²(tilt/2)) is the mean
+   sin²(tilt/2) of the residuals (:func:`bingham_from_tilt`); per marker Σ = mean(e eᵀ) of its
+   position residuals, full 3×3, about zero (the filter's Gaussian is centred there).
 
-Undetermined parameters. Each parameter has a physical scale s: 1° for a mount (per axis),
-the compliance that bends the joint by 1° at its largest |g_j| over the data
-(``1°/max|g_j|``), 10 ms for a time offset (``*_scale`` settings). In these units the
-information matrix is H = JᵀJ (whitened, κ-scaled), and a direction whose standard error
-exceeds one scale unit (an eigenvalue of H below 1) is *undetermined*: the data move it by
-less than its noise. The rule, applied after every noise estimate: (1) structurally
-undetermined — a joint no IMU or marker is downstream of, a joint whose gravity torque is zero
-over the data (a vertical axis) — are fixed first; (2) then, while the smallest eigenvalue of H
-on the free parameters is below 1, its eigenvector is attributed to the parameter block (one
-mount, one compliance, one offset) that carries most of it, and that block's part of it is
-fixed (a whole scalar; for a mount one rotation axis, e.g. the axis that stays vertical). Fixed
-directions stay at the prior (identity mount along that axis, c = 0, τ = prior) and are
-reported with a reason and the standard error they would have had. Everything else is refitted
-without them.
+Standard errors: the Gauss–Newton covariance ``(JᵀJ)⁻¹`` of the whitened, κ-scaled residuals at
+the solution, each parameter's standard error raised to the delete-one-block jackknife's where
+that is larger (``jackknife_block_s`` = 8 s blocks; one linearised step per deleted block).
+They cover the noise the residuals show and what the biases' prior allows; an error of the
+attitude stage that repeats with the posture and looks exactly like a parameter leaves no
+residual and is not in them (measured: mounts off by 1–5 standard errors, 0.04–0.2°).
 
-Mis-mount statistic (:func:`imu_residual_statistics`). At the given parameters, one
-Gauss–Newton step of all IMU mounts jointly with the compliances (a nuisance: an unmodelled bend
-must not be mistaken for a mount) gives each IMU's mount correction δ̂ and its covariance C
-(whitened, κ-scaled, as in the fit). The statistic is T² = δ̂ᵀ C⁻¹ δ̂ over the IMU's determined
-axes (k of them), χ²(k) if the mount is right. The IMU is flagged when T² exceeds the χ²(k)
-quantile at ``1 − alpha`` (alpha = 1e-3) *and* the correction |δ̂| exceeds ``min_angle_deg``
-(1°): significant and large enough to matter (a 0.3° mount is real but below what the filter's
-tilt noise resolves).
+Undetermined parameters
+-----------------------
+Each parameter has a physical scale: 1° for a mount (per axis), 10 ms for a time offset, and
+for compliances one robot-wide scale, the compliance that bends the most loaded joint by 1° at
+its largest torque over the data (``bend_scale_deg / max_j,t |g_j|``; a joint-wise scale would
+call a wrist's compliance "determined" at ±300 % merely because its bend is tiny either way).
+A parameter the data do not determine to better than its scale is undetermined:
+
+1. structurally — a joint no IMU or marker is downstream of, a joint whose gravity torque is
+   zero over the data (|g| ≤ 1e-9 N·m: a vertical axis);
+2. then, greedily: the direction of largest variance of the free parameters (the covariance
+   above, in scale units, the accelerometer biases marginalised: they are never fixed, their
+   prior bounds them) while its standard error exceeds one scale unit. Its part in the
+   parameter block that carries most of it — a compliance, a time offset, or one rotation axis
+   of a mount (e.g. the axis that stays vertical: tilt cannot see a rotation about it) — is
+   fixed, and the covariance, with its jackknife, recomputed without it.
+
+Fixed directions stay at the prior (c = 0, τ = prior, no rotation about that mount axis) and are
+reported (:class:`Undetermined`) with the reason, the standard error they would have had, and
+the parameters sharing their weak direction (``confounded_with``): those determine only a
+combination and take the fixed one's part (leaving a bending joint at 0 puts its bend into its
+neighbour: arm4's link4, 0.13°, moves link3's compliance by +9 % with a marker).
+
+Mis-mount statistic (:func:`imu_residual_statistics`)
+-----------------------------------------------------
+From the given parameters, a fit of all IMU mounts jointly with the compliances and the
+accelerometer biases (nuisances: an unmodelled bend must not pass for a mount — the tilt
+residuals of correctly mounted IMUs are degrees when the deflection is left out), time offsets
+as given, with the fit's noise estimate and undetermined rule, gives each IMU's mount correction
+δ̂ and its covariance C (as above, with the jackknife). T² = δ̂ᵀ C⁻¹ δ̂ over the IMU's
+determined axes (k of them) is χ²(k) if the mount is right; the IMU is flagged when T² exceeds
+the χ²(k) quantile at ``1 − alpha`` (alpha = 1e-3) *and* |δ̂| > ``min_angle_deg`` (1°):
+significant and large enough to matter. Measured (arm4, UR5, Panda; 40 s): 5° mounts give
+T² = 370–7900 against a threshold of 16.3 and |δ̂| = 4.9–5.1°; the true mounts T² ≤ 13 and
+|δ̂| ≤ 0.26°, whether the compliances and time offsets are given or left at 0. It costs a
+calibration without the time offsets (1–5 s on these recordings).
+
+Limits (simulated arm4, UR5, Panda; 40–60 s; vqf_offline)
+----------------------------------------------------------
+* The attitude stage's own tilt error (0.05–0.1° RMS, 0.09° at rest even on noise-free IMU
+  data: its accelerometer low-pass leaks the arm's accelerations) bounds what tilt residuals
+  can give: mounts 0.04–0.2°; the compliance of the most loaded joint 1–5 %; joints bending
+  1.3–1.75° (UR5 elbow, Panda joint4) come out 11–16 % low.
+* The fitted time offset exceeds the clock offset by 1–3 ms: the stage's tilt error during
+  motion grows with the rate, and the offset takes it (the value that aligns the stage's output
+  with the ticks, which is what the filter needs).
+* The model's root must be level (z up): the IMUs' world is gravity's.
 """
 
 from __future__ import annotations
@@ -1416,12 +1458,12 @@ def _reason(prob: _Problem, fx: _Fixed) -> Undetermined:
     if b < ni + prob.m:
         j = b - ni
         se = se_units * prob.c_scale
-        txt = (f"its compliance would have a standard error of {se:.3g} rad/(N·m) > "
+        txt = (f"its compliance would have a standard error of {se:.3g} rad/(N·m), more than "
                f"{prob.c_scale:.3g} (the compliance that bends the most loaded joint by "
-               f"{prob.settings.bend_scale_deg:g}°); its bend, at most "
-               f"{se * prob.gmax[j] / _DEG:.2g}° per standard error at its largest torque "
-               f"{prob.gmax[j]:.3g} N·m, is too small or varies too little over the data to "
-               "tell from a mount or another joint's bend" + also)
+               f"{prob.settings.bend_scale_deg:g}°): at its own largest torque "
+               f"({prob.gmax[j]:.3g} N·m) its bend would be known to ±"
+               f"{se * prob.gmax[j] / _DEG:.2g}° only; its torque is too small or varies too "
+               "little over the data to tell its bend from a mount or another joint's" + also)
         return Undetermined(key, txt, None, se, others)
     i = b - ni - prob.m
     se = se_units * prob.settings.time_offset_scale_s
@@ -1649,28 +1691,27 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
         e = np.zeros(P)
         e[k] = 1.0
         off.append(e)
-    ev = prob.evaluate(x0)
+    ev = prob.evaluate(x0, jacobian=False)
     fixed = prob.structural()
-
-    def step(noise: _NoiseSet) -> FloatArray:
-        """The Gauss–Newton step from x0 on the free directions (physical units)."""
-        r, J, _ = prob.stack(ev, noise)
-        assert J is not None
-        B = _basis(P, off + [e.direction for e in fixed])
-        Jb = (J * prob.scale) @ B
-        beta = -np.linalg.pinv(Jb.T @ Jb) @ (Jb.T @ r)
-        return np.asarray(prob.scale * (B @ beta))
-
-    # A step with the priors' noise (structural rule only), the noise after it; then twice:
-    # the undetermined rule with that noise, a step, the noise after it.
-    dx = step(prob.prior_noise())
-    noise, _ = prob.estimate_noise(_linear_step(prob, ev, dx))
-    for _ in range(2):
-        fixed = _determine(prob, _system(prob, noise, x0), off, fixed)
-        dx = step(noise)
-        noise, _ = prob.estimate_noise(_linear_step(prob, ev, dx))
+    # The fit of the mounts with the nuisances, from the given parameters: weighted by the
+    # priors' noise, then by the noise of its residuals; the undetermined rule; a last fit.
+    # (A single linearised step from a set without the deflection, 5° bends away, leaves
+    # half-degree corrections on correctly mounted IMUs: measured on the Panda.)
+    x = _solve(prob, prob.prior_noise(), _basis(P, off + [e.direction for e in fixed]), x0).x
+    prob.set_valid(x)
+    noise, _ = prob.estimate_noise(prob.evaluate(x, jacobian=False))
+    x = _solve(prob, noise, _basis(P, off + [e.direction for e in fixed]), x).x
+    prob.set_valid(x)
+    noise, _ = prob.estimate_noise(prob.evaluate(x, jacobian=False))
+    n_struct = len(fixed)
+    fixed = _determine(prob, _system(prob, noise, x), off, fixed)
     B = _basis(P, off + [e.direction for e in fixed])
-    cov_units = _covariance(_system(prob, noise, x0), B)
+    if len(fixed) > n_struct:
+        x = _solve(prob, noise, B, x).x
+        prob.set_valid(x)
+    cov_units = _covariance(_system(prob, noise, x), B)
+    dx = x - x0
+    prob.set_valid(x0)
     stats_ev = _tilt_and_marker(prob, ev)
     cov = cov_units * np.outer(prob.scale, prob.scale)
     out: dict[str, ImuResidualStatistics] = {}
@@ -1702,25 +1743,3 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
             correction_angle_deg=angle, correction_se_deg=se, statistic=T2, dof=dof,
             threshold=thr, p_value=pv, mis_mounted=bool(T2 > thr and angle > min_angle_deg))
     return out
-
-
-def _linear_step(prob: _Problem, ev: _Eval, dx: FloatArray) -> _Eval:
-    """The residual blocks after the linearised step dx (r + J dx), Jacobians dropped."""
-    imu = []
-    for blocks in ev.imu:
-        rec = []
-        for v, Jb, cz in blocks:
-            v2 = v.copy()
-            v2[:, :2] = v[:, :2] + Jb @ dx
-            rec.append((v2, Jb, cz))
-        imu.append(rec)
-    mk = []
-    for mblocks in ev.marker:
-        recm: list[tuple[FloatArray, FloatArray | None, FloatArray | None,
-                         FloatArray | None]] = []
-        for e, Je, er, Jer in mblocks:
-            e2 = e + Je @ dx if Je is not None else e
-            er2 = er + Jer @ dx if (er is not None and Jer is not None) else er
-            recm.append((e2, Je, er2, Jer))
-        mk.append(recm)
-    return _Eval(ev.x + dx, imu, mk)
