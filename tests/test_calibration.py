@@ -494,3 +494,29 @@ def test_bad_input_names_the_parameter(
         imu_residual_statistics(robot, rec, Parameters(compliance={"nope": 1.0}))
     with pytest.raises(ValueError, match="alpha"):
         imu_residual_statistics(robot, rec, alpha=2.0)
+
+
+def test_a_pose_marker_alone_gives_the_compliances_and_both_covariances() -> None:
+    # exact poses of arm4's grasp point at θeff, 2 mm and 0.005 rad (per axis) of white noise,
+    # every fifth tick missing; no IMU
+    robot = RobotModel("arm4", ARM4_JOINTS)
+    rng = np.random.default_rng(3)
+    traj = reference_trajectory(robot, SimulateSettings(duration_s=30.0))
+    ticks = 1_700_000_000 * NS + np.arange(0, 1500) * (NS // 50)
+    th, _, _ = traj.evaluate((ticks - ticks[0]) / NS)
+    k = 0.03
+    poses = [robot.frame_pose(x + k * robot.gravity(x), "grasp_point") for x in th]
+    pos = np.array([p for p, _ in poses]) + rng.normal(0.0, 0.002, (len(th), 3))
+    q = quat.mul(np.array([q for _, q in poses]),
+                 Rotation.from_rotvec(rng.normal(0.0, 0.005, (len(th), 3))).as_quat())
+    pos[::5] = np.nan
+    q[::5] = np.nan
+    rec = Recording(ticks, th + rng.normal(0.0, 0.0005, th.shape), (),
+                    [MarkerRecording("ee", "grasp_point", pos, q)])
+    res = calibrate(robot, rec)
+    np.testing.assert_allclose(np.diag(res.marker_covariance["ee"]), 0.002**2, rtol=0.1)
+    np.testing.assert_allclose(np.diag(res.marker_rotation_covariance["ee"]), 0.005**2,
+                               rtol=0.1)
+    assert res.compliance["link2_pitch_joint"] / k == pytest.approx(1.0, abs=0.03)
+    assert res.statistics["marker.ee"].count == len(ticks) - len(ticks[::5])
+    assert res.mount == {} and res.config_fragment()["marker.ee.covariance"][0][0] > 0
