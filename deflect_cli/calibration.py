@@ -140,7 +140,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, least_squares
-from scipy.stats import chi2
+from scipy.special import chdtrc, chdtri  # χ² quantile and tail (scipy.stats costs 4 s)
 
 from deflect_cli import quat
 from deflect_cli.distributions import bingham_moments
@@ -1726,8 +1726,8 @@ def imu_residual_statistics(robot: RobotModel, recordings: Sequence[Recording] |
         if dof:
             proj = V[:, keep].T @ d
             T2 = float(np.sum(proj**2 / w[keep]))
-            thr = float(chi2.ppf(1.0 - alpha, dof))
-            pv = float(chi2.sf(T2, dof))
+            thr = float(chdtri(dof, alpha))
+            pv = float(chdtrc(dof, T2))
         else:
             T2, thr, pv = 0.0, math.inf, 1.0
         se = np.sqrt(np.maximum(np.diag(C), 0.0))

@@ -11,6 +11,7 @@ import os
 import click
 
 from deflect_cli import __version__
+from deflect_cli.commands.calibrate import calibrate
 from deflect_cli.commands.compare import compare
 from deflect_cli.commands.inspect import inspect
 from deflect_cli.commands.report import report
@@ -26,7 +27,7 @@ def main() -> None:
     os.environ.setdefault("MPLBACKEND", "Agg")
 
 
-for _command in (run, compare, sweep, simulate, inspect, report):
+for _command in (run, compare, sweep, simulate, inspect, calibrate, report):
     main.add_command(_command)
 
 

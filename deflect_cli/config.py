@@ -18,6 +18,7 @@ does not set itself.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -182,12 +183,14 @@ class Config:
     #: per sensor kind: its settings (a single table) or a tuple of them (named tables)
     sensors: Mapping[str, Any] = field(default_factory=dict)
     source: Path | None = None  # the config file, for relative paths and messages
+    calibrations: tuple[str, ...] = ()  # calibration fragments overlaid (in order)
     raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
     tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
 
     def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
         """This config with more dotted-key overrides, validated again."""
-        return build_config(self.tree, self.source, overrides)
+        return dataclasses.replace(build_config(self.tree, self.source, overrides),
+                                   calibrations=self.calibrations)
 
     def to_toml(self) -> str:
         return tomli_w.dumps(_plain(self.raw))
@@ -463,12 +466,66 @@ def build_config(
     )
 
 
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> Config:
-    """Read, override (``KEY=VALUE`` strings) and validate a config file."""
+def overlay(tree: dict[str, Any], fragment: Mapping[str, Any], where: str) -> None:
+    """Merge a config fragment (``deflect calibrate``'s calibration.toml) into a raw tree, in
+    place: tables key by key (``robot.compliance`` too), arrays of tables by ``name`` (the
+    fragment's ``[[imu]] name = "link2"`` sets keys of the config's IMU link2)."""
+    known = schema()
+    for section, value in fragment.items():
+        if section not in known:
+            raise ConfigError(f"{where}: unknown section [{section}]"
+                              f"{did_you_mean(section, known)}")
+        if section in arrays():
+            if not isinstance(value, list):
+                raise ConfigError(f"{where}: '{section}' must be an array of tables")
+            items = tree.setdefault(section, [])
+            for t in value:
+                name = t.get("name") if isinstance(t, dict) else None
+                match = [x for x in items if isinstance(x, dict) and x.get("name") == name]
+                if not match:
+                    have = ", ".join(str(x.get("name")) for x in items if isinstance(x, dict))
+                    raise ConfigError(f"{where}: {section}.{name} is not in the config (have: "
+                                      f"{have or 'none'})")
+                match[0].update({k: copy.deepcopy(v) for k, v in t.items() if k != "name"})
+        elif isinstance(value, dict):
+            target = tree.setdefault(section, {})
+            for k, v in value.items():
+                if isinstance(v, dict) and isinstance(target.get(k), dict):
+                    target[k].update(copy.deepcopy(v))
+                else:
+                    target[k] = copy.deepcopy(v)
+        else:
+            raise ConfigError(f"{where}: '{section}' must be a table")
+
+
+def _calibration_tree(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"calibration {path}: file not found (a calibration.toml written by "
+                          "deflect calibrate)")
+    return read_toml(path)
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = (),
+                calibration: str | Path | None = None) -> Config:
+    """Read a config file, overlay its calibration (the top-level ``calibration = "path"``
+    key, relative to the config file, then ``calibration`` — ``--calibration FILE`` — on top),
+    apply the overrides (``KEY=VALUE`` strings; they win) and validate."""
     p = Path(path)
     tree = read_toml(p)
+    sources = []
+    own = tree.pop("calibration", None)
+    if own is not None:
+        if not isinstance(own, str):
+            raise ConfigError(f"{p.name}: calibration: expected a path to a calibration.toml")
+        own_path = Path(own).expanduser()
+        sources.append(own_path if own_path.is_absolute() else p.resolve().parent / own_path)
+    if calibration is not None:
+        sources.append(Path(calibration))
+    for cal in sources:
+        overlay(tree, _calibration_tree(cal), f"calibration {cal}")
     pairs = [split_assignment(o, "--set") for o in overrides]
-    return build_config(tree, source=p.resolve(), overrides=pairs)
+    cfg = build_config(tree, source=p.resolve(), overrides=pairs)
+    return dataclasses.replace(cfg, calibrations=tuple(str(s) for s in sources))
 
 
 def split_assignment(text: str, option: str) -> tuple[str, Any]:

@@ -76,10 +76,19 @@ existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 log_path = click.Path(path_type=Path)
 
 
+def calibration_option(fn: F) -> F:
+    return click.option(
+        "--calibration", type=existing_file, metavar="FILE",
+        help="Overlay a calibration fragment (deflect calibrate's calibration.toml) on the "
+             "config; --set still wins.",
+    )(fn)
+
+
 def config_log_out(fn: F) -> F:
-    """CONFIG LOG -o OUT, --set, --seed, --force: what run and compare share."""
+    """CONFIG LOG -o OUT, --set, --seed, --force, --calibration: what run and compare share."""
     fn = click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")(fn)
     fn = click.option("--seed", type=int, help="Filter seed (filter.seed).")(fn)
+    fn = calibration_option(fn)
     fn = set_option(fn)
     fn = click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
                       help="Output directory.")(fn)

@@ -15,13 +15,14 @@ from deflect_cli.commands.common import common, config_log_out, guarded, progres
 @config_log_out
 @common
 @guarded
-def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: int | None,
+def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...],
+        calibration: Path | None, seed: int | None,
             force: bool, quiet: bool, debug: bool) -> None:
     """Naive FK, direct fusion and filter variants against the truth: metrics.csv, plots/."""
     from deflect_cli import pipeline, report
     from deflect_cli.config import load_config
 
-    cfg = load_config(config, with_seed(overrides, seed))
+    cfg = load_config(config, with_seed(overrides, seed), calibration=calibration)
     with report.output_dir(out, force) as out_dir:
         try:
             with progress_bar("filtering", quiet) as bar:

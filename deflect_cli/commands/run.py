@@ -22,13 +22,14 @@ from deflect_cli.commands.common import (
 @config_log_out
 @common
 @guarded
-def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: int | None,
+def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...],
+        calibration: Path | None, seed: int | None,
         force: bool, quiet: bool, debug: bool) -> None:
     """The filter on one recording: estimate.csv, summary.json, config.toml, plots/."""
     from deflect_cli import pipeline, report
     from deflect_cli.config import load_config
 
-    cfg = load_config(config, with_seed(overrides, seed))
+    cfg = load_config(config, with_seed(overrides, seed), calibration=calibration)
     with report.output_dir(out, force) as out_dir:
         try:
             with progress_bar("filtering", quiet) as bar:

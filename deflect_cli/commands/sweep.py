@@ -9,7 +9,14 @@ from typing import Any
 
 import click
 
-from deflect_cli.commands.common import common, existing_file, guarded, log_path, set_option
+from deflect_cli.commands.common import (
+    calibration_option,
+    common,
+    existing_file,
+    guarded,
+    log_path,
+    set_option,
+)
 from deflect_cli.errors import DeflectError, UsageError
 
 
@@ -50,12 +57,14 @@ def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:
 @click.option("--scheduler", metavar="ADDRESS", help="Run on a Dask cluster (tcp://host:port).")
 @click.option("--force", is_flag=True, help="Discard OUT's earlier sweep (sweep.csv, "
               "sweep_cells.csv, its plots) and start anew, even over other keys.")
+@calibration_option
 @set_option
 @common
 @guarded
 def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...],
           random_n: int | None, seed: int, workers: int | None, scheduler: str | None,
-          force: bool, overrides: tuple[str, ...], quiet: bool, debug: bool) -> None:
+          force: bool, calibration: Path | None, overrides: tuple[str, ...], quiet: bool,
+          debug: bool) -> None:
     """A hyperparameter grid (or --random N) over recordings: sweep.csv (a row per cell and
     recording), sweep_cells.csv (a row per cell: its mean over the recordings), plots/.
 
@@ -72,7 +81,7 @@ def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...
                            random_n=random_n, seed=seed, workers=workers, scheduler=scheduler,
                            on_row=None if quiet else _sweep_row,
                            on_start=None if quiet else _sweep_start(out / "sweep.csv"),
-                           force=force, finish=report.write_sweep)
+                           force=force, finish=report.write_sweep, calibration=calibration)
     except KeyboardInterrupt as err:
         done = "; ".join(getattr(err, "__notes__", [])) or "finished cells are kept"
         click.echo(f"deflect: interrupted ({done}); the rows are in {out / 'sweep.csv'}: "

@@ -49,6 +49,8 @@ class Inputs:
     truth_position: dict[str, np.ndarray] = field(default_factory=dict)  # frame -> (T, 3)
     truth_orientation: dict[str, np.ndarray] = field(default_factory=dict)  # frame -> (T, 4)
     ticks_before_reference: int = 0
+    # each sensor's observation series before alignment (its own stamps)
+    observations: dict[str, ObservationSeries] = field(default_factory=dict)
 
 
 def load_robot(config: Config) -> RobotModel:
@@ -146,7 +148,7 @@ def prepare(config: Config, log: str | Path, truth: bool = False,
     for name, n in table.missing.items():
         ctx.stream(name)["missing_at_tick"] = int(n)
     inputs = Inputs(robot, table, _held(table.reference), read.info, ctx.streams, ctx.warnings,
-                    ticks_before_reference=before)
+                    ticks_before_reference=before, observations=dict(ctx.observations))
     if truth:
         attach_truth(config, inputs, read, ctx)
     return inputs

@@ -256,5 +256,10 @@ def run(config: Config, log: str | Path, progress: Progress | None = None) -> Ru
         raise KeyboardInterrupt
     est = estimate_frame(config, inputs, result)
     check_finite(est, "estimate.csv")
+    from deflect_cli.pipeline.calibrate import mis_mount_warnings
+
+    mounts = mis_mount_warnings(config, inputs) if not result.interrupted else []
     summary = summary_dict(config, inputs, result, time.perf_counter() - t0)
+    summary["warnings"] += mounts
+    summary["imus_mis_mounted"] = [w.split(":", 1)[0].removeprefix("imu.") for w in mounts]
     return RunResult(config, inputs, result, est, summary)

@@ -23,14 +23,15 @@ from deflect_cli.pipeline.run import run_filter
 
 
 def evaluate_cell(config_path: str, base_overrides: Sequence[str],
-                  params: Sequence[tuple[str, Any]], log: str) -> dict[str, Any]:
+                  params: Sequence[tuple[str, Any]], log: str,
+                  calibration: str | None = None) -> dict[str, Any]:
     """One sweep cell: the filter with ``params`` on ``log``; the objective is the mean
     position error (mm) over the truth frames when the recording has truth, else −log evidence.
     A module-level function so that worker processes and Dask can run it."""
     from deflect_cli.config import load_config
 
     t0 = time.perf_counter()
-    cfg = load_config(config_path, base_overrides)
+    cfg = load_config(config_path, base_overrides, calibration=calibration)
     cfg = cfg.with_overrides(list(params))
     inputs = prepare(cfg, log, truth=True)
     res = run_filter(cfg, inputs)
@@ -53,9 +54,11 @@ def evaluate_cell(config_path: str, base_overrides: Sequence[str],
     return row
 
 
-def sweep_evaluate(config_path: str, base_overrides: Sequence[str], cell: Any) -> dict[str, Any]:
+def sweep_evaluate(config_path: str, base_overrides: Sequence[str], cell: Any,
+                   calibration: str | None = None) -> dict[str, Any]:
     """The sweep engine's ``evaluate(cell)``: picklable through functools.partial."""
-    return evaluate_cell(config_path, base_overrides, list(cell.params), cell.log)
+    return evaluate_cell(config_path, base_overrides, list(cell.params), cell.log,
+                         calibration)
 
 
 #: sweep's own files in OUT, removed by ``--force`` (with plots/sweep_*.{png,pdf,svg})
@@ -123,12 +126,41 @@ def _clear(out_dir: Path) -> None:
                 p.unlink()
 
 
+def _check_evidence_objective(cfg: Any, grid: Sequence[tuple[str, list[Any]]],
+                              logs: Sequence[str]) -> None:
+    """Ranking by log evidence (recordings without truth) cannot compare values of the
+    encoders' κw in the absolute state, where the encoders' term is an observation: its own
+    normaliser rewards a narrow κw for its own sake. (In the offset state κw is the deflection
+    prior and the evidence is the sensors' alone: fine.)"""
+    keys = {k for k, _ in grid}
+    if "reference.kappa" not in keys:
+        return
+    states = {cfg.with_overrides([(k, v)]).filter.state for k, vals in grid if k == "filter.state"
+              for v in vals} or {cfg.filter.state}
+    if "absolute" not in states:
+        return
+    from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS
+
+    has_truth = any(m.role == "truth" for m in cfg.marker)
+    if not has_truth:
+        from deflect_cli.io.topics import list_topics
+
+        has_truth = all(any(t.topic == GROUND_TRUTH_JOINTS for t in list_topics(log)[1])
+                        for log in logs)
+    if not has_truth:
+        raise UsageError(
+            "--grid reference.kappa: in the absolute state the log evidence includes the "
+            "encoders' own term and rewards a narrower κw whatever the error; rank κw on a "
+            "recording with truth, or sweep the offset state (filter.state=offset)")
+
+
 def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: Sequence[str],
           base_overrides: Sequence[str], *, random_n: int | None = None, seed: int = 0,
           workers: int | None = None, scheduler: str | None = None,
           on_row: Callable[[dict[str, Any], int, int], None] | None = None,
           on_start: Callable[[int, int], None] | None = None, force: bool = False,
-          finish: Callable[[SweepResult], Any] | None = None) -> SweepResult:
+          finish: Callable[[SweepResult], Any] | None = None,
+          calibration: str | Path | None = None) -> SweepResult:
     """Every cell validated first, then evaluated in parallel, resumably, into OUT/sweep.csv,
     under OUT's sweep lock (a second sweep on OUT is refused). ``on_start(skipped, todo)``
     before the work; ``on_row(row, done, todo)`` per finished cell; ``finish(result)`` (the
@@ -145,7 +177,8 @@ def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: 
         run_sweep,
     )
 
-    cfg = load_config(config_path, base_overrides)
+    cal = None if calibration is None else str(Path(calibration).resolve())
+    cfg = load_config(config_path, base_overrides, calibration=cal)
     grid = parse_grid(grids)
     for log in logs:
         detect_format(log)
@@ -174,8 +207,9 @@ def sweep(config_path: str | Path, logs: Sequence[str], out: str | Path, grids: 
         if on_row is not None:
             on_row(row, counter["done"], counter["todo"])
 
+    _check_evidence_objective(cfg, grid, logs)
     evaluate = functools.partial(sweep_evaluate, str(Path(config_path).resolve()),
-                                 list(base_overrides))
+                                 list(base_overrides), calibration=cal)
     with lock_dir(out_dir):
         if force:
             _clear(out_dir)

@@ -36,13 +36,16 @@ __all__ = ["OUTPUTS", "atomic_open", "begin", "clear_outputs", "file_mode", "out
 _PLOT_EXTS = ("png", "pdf", "svg")
 _RUN_PLOTS = ("joints", "frames", "ess")
 _COMPARE_PLOTS = ("position_error", "joints_compare")
+_CALIBRATE_PLOTS = ("residuals",)
 
-#: Every file ``deflect run`` and ``deflect compare`` write, as globs relative to OUT (the
+#: Every file ``deflect run``, ``compare`` and ``calibrate`` write, as globs relative to OUT (the
 #: temporary ``.NAME.*`` files of an interrupted write are matched too).
 OUTPUTS: tuple[str, ...] = (
     "estimate.csv", "summary.json", "config.toml", "estimate.mcap", "tum/*.tum",  # run
     "metrics.csv", "errors.csv", "estimates/*.csv",  # compare (and summary.json)
-    *(f"plots/{stem}.{ext}" for stem in (*_RUN_PLOTS, *_COMPARE_PLOTS) for ext in _PLOT_EXTS),
+    "calibration.toml", "calibration.json",  # calibrate
+    *(f"plots/{stem}.{ext}" for stem in (*_RUN_PLOTS, *_COMPARE_PLOTS, *_CALIBRATE_PLOTS)
+      for ext in _PLOT_EXTS),
 )
 
 #: Subdirectories of OUT that only deflect writes into: removed when emptied.

@@ -717,3 +717,31 @@ def plot_sweep(
         used.add(name)
         paths.append(_save(_sweep_figure(table, key, objective), out_dir / name))
     return paths
+
+
+def plot_tilt_residuals(panels: Mapping[str, Sequence[tuple[ArrayLike, ArrayLike, ArrayLike]]],
+                        rms: Mapping[str, tuple[float, float]], path: Path) -> Path:
+    """``deflect calibrate``'s residuals figure: per IMU (a panel each) its tilt residual over
+    time before (red) and after (blue) the calibration; ``panels[name]`` lists (t s, before
+    deg, after deg) per recording, ``rms[name]`` the (before, after) RMS for the title."""
+    names = list(panels)
+    fig = _new_figure(_stack_height(len(names)))
+    axes = fig.subplots(len(names), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, name in zip(axes, names, strict=True):
+        runs = panels[name]
+        for k, (t, before, after) in enumerate(runs):
+            tag = f" (recording {k + 1})" if len(runs) > 1 else ""
+            ax.plot(_as_float(t), _as_float(before), color="tab:red", lw=0.8,
+                    label=f"before{tag}")
+            ax.plot(_as_float(t), _as_float(after), color="tab:blue", lw=0.8,
+                    label=f"after{tag}")
+        title = f"imu.{name}: tilt residual"
+        if name in rms:
+            title += f" (RMS {rms[name][0]:.2f}° before, {rms[name][1]:.2f}° after)"
+        ax.set_title(title, loc="left", fontsize=9)
+        ax.set_ylabel("deg")
+        ax.grid(alpha=0.3)
+        _finish_legend(ax, loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time (s)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return _save(fig, path)

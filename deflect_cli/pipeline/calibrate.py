@@ -1,0 +1,178 @@
+"""``deflect calibrate`` as library functions: recordings turned into the calibration's data
+(:mod:`deflect_cli.calibration`, the numerical core), the fit, and the mis-mount check that
+``deflect run`` makes. Nothing here prints or writes files.
+
+The data of one recording: the ticks and θref as the filter sees them; each IMU's attitude
+stage output on its own clock (its stamps and orientations before alignment on the ticks); each
+observed marker on the ticks (its orientation too where ``orientation_bingham`` fuses it). For
+the fit, the IMUs are read with neither their configured mount nor their time offset applied
+(those are the fit's priors); the check in ``deflect run`` takes the run's own inputs, which
+have them applied.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deflect_cli.calibration import (
+    CalibrationResult,
+    CalibrationSettings,
+    ImuRecording,
+    ImuResidualStatistics,
+    MarkerRecording,
+    Parameters,
+    Recording,
+    calibrate,
+    imu_residual_statistics,
+)
+from deflect_cli.config import Config
+from deflect_cli.errors import ConfigError, UsageError
+from deflect_cli.pipeline.inputs import Inputs, prepare
+
+
+def raw_imu_config(config: Config) -> Config:
+    """The config with each IMU's stage output left as the stage gives it: no mount, no time
+    offset (the calibration's priors), no yaw alignment (tilt residuals do not see yaw)."""
+    sets: list[tuple[str, Any]] = []
+    for i in config.imu:
+        sets += [(f"imu.{i.name}.time_offset", 0.0), (f"imu.{i.name}.mount", [0, 0, 0, 1]),
+                 (f"imu.{i.name}.align_yaw", False)]
+    return config.with_overrides(sets) if sets else config
+
+
+def _covariance(cov: Any) -> np.ndarray:
+    c = np.asarray(cov, dtype=float)
+    return np.diag(c) if c.shape == (3,) else c
+
+
+def recording_from(config: Config, inputs: Inputs, name: str, priors: bool = True,
+                   decimate: int = 1) -> Recording:
+    """The calibration's data from prepared inputs. ``priors``: the IMUs' configured mounts and
+    time offsets are the fit's priors (inputs prepared with :func:`raw_imu_config`); else the
+    inputs have them applied already. Every ``decimate``-th tick only."""
+    table = inputs.table
+    ticks = slice(None, None, max(1, decimate))
+    imus = []
+    for i in config.imu:
+        obs = inputs.observations[i.name]
+        imus.append(ImuRecording(
+            i.name, i.frame, obs.stamp_ns, obs.values,
+            mount=i.mount if priors else (0.0, 0.0, 0.0, 1.0),
+            time_offset_s=i.time_offset if priors else 0.0, bingham=i.bingham))
+    markers = []
+    for m in config.marker:
+        if m.role != "observe" or m.name not in table.obs:
+            continue
+        v = table.obs[m.name][ticks]
+        markers.append(MarkerRecording(
+            m.name, m.frame, v[:, :3], v[:, 3:7] if m.orientation_bingham is not None else None,
+            covariance=_covariance(m.covariance)))
+    return Recording(table.stamp_ns[ticks], inputs.reference_held[ticks], imus, markers, name)
+
+
+@dataclass
+class CalibrateResult:
+    """What ``deflect calibrate`` computed."""
+
+    config: Config
+    logs: list[str]
+    result: CalibrationResult
+    # per IMU the mis-mount test at the config's own parameters (before the calibration)
+    before: dict[str, ImuResidualStatistics]
+    # per marker: ticks per marker sample (a marker slower than the ticks is seen again on
+    # the ticks in between: its samples are the independent ones)
+    reuse: dict[str, float] = field(default_factory=dict)
+
+    def fragment(self) -> dict[str, Any]:
+        """The config fragment: dotted keys → values; wholly undetermined parameters are left
+        out, so an overlay keeps the config's own.
+
+        The noise levels are scaled for the filter, which takes each tick's observation as
+        independent. An attitude stage's tilt error is slow (its residuals stay correlated for
+        κ ticks, κ ≈ 10–120): an IMU carries 1/κ of the information per tick that its scatter
+        suggests, so its Bingham λ is divided by κ. A marker's noise is white, but a marker
+        slower than the ticks is seen again on the ticks between its samples: its covariance is
+        multiplied by the ticks per sample (its residuals' slow part — what the gravity model
+        misses — is the filter's to estimate, not noise). Then the filter's intervals cover
+        what the residuals show."""
+        frag = self.result.config_fragment(include_undetermined=False)
+        kappa = self.result.autocorrelation_ticks
+        for key, value in list(frag.items()):
+            parts = key.split(".")
+            if len(parts) != 3:
+                continue
+            section, name, fld = parts
+            if section == "imu" and fld == "bingham":
+                k = max(1.0, float(kappa.get(f"imu.{name}", 1.0)))
+                frag[key] = [float(v) / k for v in value]
+            elif section == "marker" and fld == "covariance":
+                k = max(1.0, self.reuse.get(name, 1.0))
+                frag[key] = [[float(v) * k for v in row] for row in value]
+        return frag
+
+
+def _parameters(config: Config, applied: bool) -> Parameters:
+    """The config's mounts, offsets and compliances (identity where ``applied`` already)."""
+    if applied:
+        return Parameters(compliance=dict(config.robot.compliance))
+    return Parameters(mounts={i.name: i.mount for i in config.imu},
+                      time_offsets_s={i.name: i.time_offset for i in config.imu},
+                      compliance=dict(config.robot.compliance))
+
+
+def calibrate_logs(config: Config, logs: Sequence[str | Path],
+                   settings: CalibrationSettings | None = None) -> CalibrateResult:
+    """IMU mounts, compliances, time offsets and noise levels fitted over ``logs``."""
+    if not config.imu and not any(m.role == "observe" for m in config.marker):
+        raise ConfigError("calibrate: the config fuses no IMU and no marker: nothing to fit "
+                          "against the encoders")
+    raw = raw_imu_config(config)
+    prepared = [prepare(raw, log) for log in logs]
+    recs = [recording_from(config, inp, str(log)) for inp, log in zip(prepared, logs,
+                                                                       strict=True)]
+    robot = prepared[0].robot
+    try:
+        result = calibrate(robot, recs, settings)
+        before = imu_residual_statistics(robot, recs, _parameters(config, applied=False)) \
+            if config.imu else {}
+    except ValueError as err:
+        raise UsageError(f"calibrate: {err}") from err
+    reuse = {}
+    for m in config.marker:
+        if m.role == "observe" and all(m.name in p.observations for p in prepared):
+            ticks = sum(len(p.table.stamp_ns) for p in prepared)
+            samples = sum(len(p.observations[m.name]) for p in prepared)
+            reuse[m.name] = ticks / max(samples, 1)
+    return CalibrateResult(config, [str(x) for x in logs], result, before, reuse)
+
+
+def mis_mount_warnings(config: Config, inputs: Inputs, max_ticks: int = 400) -> list[str]:
+    """One line per IMU whose tilt residuals, at the config's mounts, time offsets and
+    compliances, show a systematic offset larger than its noise explains — the calibration
+    core's mis-mount test on the run's own inputs, thinned to ``max_ticks`` — naming
+    ``deflect calibrate``."""
+    if not config.imu:
+        return []
+    T = len(inputs.table.stamp_ns)
+    rec = recording_from(config, inputs, "run", priors=False,
+                         decimate=max(1, -(-T // max_ticks)))
+    try:  # a check, not a fit: no jackknife (its power at 5° is T² ~ 10³ against 16)
+        stats = imu_residual_statistics(inputs.robot, [rec], _parameters(config, applied=True),
+                                        settings=CalibrationSettings(jackknife_block_s=None))
+    except ValueError:  # too little data to test: nothing to say
+        return []
+    out = []
+    for name, s in stats.items():
+        if s.mis_mounted:
+            out.append(
+                f"imu.{name}: its tilt residuals show a systematic {s.correction_angle_deg:.1f}° "
+                f"mount offset (T² = {s.statistic:.0f} > {s.threshold:.0f}), more than its noise "
+                f"explains: imu.{name}.mount is likely off; `deflect calibrate` fits it from a "
+                "recording whose postures change the gravity torque"
+            )
+    return out
