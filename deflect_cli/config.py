@@ -11,8 +11,8 @@ Overrides use dotted keys, the same that ``deflect sweep --grid`` takes:
 ``imu.link2.bingham=[-800,-800,-800,0]``, ``marker.ee.role=truth``.
 
 Presets: ``filter.preset = "deflect"`` (default) or ``"paper"`` (the paper's Table I: absolute
-state, κ0 = 0.1, κv = 5, resampling every step). A preset fills the filter keys that the config
-does not set itself.
+state, κ0 = 0.1, κv = 5, resampling every step, κw = 15, IMU λ = (-800, -800, 0, 0), marker
+Σ = 0.01 m² per axis). A preset fills the keys that the config does not set itself.
 """
 
 from __future__ import annotations
@@ -112,7 +112,13 @@ class VariantConfig:
 
 PAPER_PRESET = {"kappa_initial": 0.1, "kappa_system": 5.0, "state": "absolute",
                 "particles": 2048, "resample_below": 1.0}
-PAPER_KAPPA_W = 15.0  # the paper's κw for the reference angles (Table I)
+#: the sensors' keys of the paper's Table I, per section (its κw, λ and Σ), which the paper
+#: preset fills where a config leaves them unset
+PAPER_SENSORS: dict[str, dict[str, Any]] = {
+    "reference": {"kappa": 15.0},
+    "imu": {"bingham": (-800.0, -800.0, 0.0, 0.0)},
+    "marker": {"covariance": (0.01, 0.01, 0.01)},
+}
 
 
 #: simulate.* keys whose values are not numbers >= 0 (the rest are rates, noise levels, times)
@@ -424,9 +430,20 @@ def build_config(
         for k, v in PAPER_PRESET.items():
             if k not in given:
                 sec["filter"][k] = v
-        ref_given = raw.get("reference", {}) if isinstance(raw.get("reference"), dict) else {}
-        if "kappa" not in ref_given and "reference" in sec:
-            sec["reference"]["kappa"] = PAPER_KAPPA_W
+        for section, values in PAPER_SENSORS.items():
+            if section not in sec:
+                continue
+            got = raw.get(section, {})
+            if section in array_sections:
+                pairs = [(t, g if isinstance(g, dict) else {})
+                         for t, g in zip(sec[section], got if isinstance(got, list) else [],
+                                         strict=False)]
+            else:
+                pairs = [(sec[section], got if isinstance(got, dict) else {})]
+            for table, given_keys in pairs:
+                for k, v in values.items():
+                    if k not in given_keys:
+                        table[k] = v
     t = sec["time"]
     if t["rate_hz"] is not None:  # a fixed rate replaces the tick stream (even via --set)
         t["tick"] = None

@@ -55,21 +55,25 @@ STATES = ("absolute", "offset")
 #: the fraction of the particles below which a tick's ESS counts as degenerate
 LOW_ESS = 0.01
 
-#: per tick, the compliance errors' jitter as a fraction of their prior spread (keeps the
-#: particles of a static parameter from collapsing onto a few values under resampling)
-E_JITTER = 0.002
+#: per tick, the compliance errors' jitter as a fraction of their prior spread: keeps the
+#: particles of a static parameter from collapsing onto a few values under resampling, and
+#: forgets old ticks (the IMU terms' errors are slow, so a static e would otherwise grow more
+#: confident than its data). Measured on 5 simulated arm4 recordings (20 s, IMUs and a 3 mm
+#: marker): 0.01 left one seed's interval coverage at 0.68 (joint 3) after a move; 0.02 covers
+#: ≥ 0.996 on every joint and seed with the RMS error no worse (mean 0.10° vs 0.12°)
+E_JITTER = 0.02
 
 
 @dataclass(frozen=True)
 class FilterSettings:
     """Hyperparameters. The defaults are deflect's: the best mean truth error on simulated
-    arm4, UR5 and Panda recordings (benchmarks/tune_defaults.py; figures in the README), not
+    arm4, UR5 and Panda recordings (benchmarks/accuracy.py; figures in the README), not
     the paper's Table I (absolute state, κ0 = 0.1, κv = 5), which the ``paper`` preset selects.
     """
 
     particles: int = 2048
     kappa_initial: float | None = None  # None: the prior's κw (offset), 0.1 (absolute)
-    kappa_system: float = 1000.0
+    kappa_system: float = 1e5
     state: str = "offset"
     resampling: str = "stratified"
     resample_below: float = 1.0

@@ -26,6 +26,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.spatial.transform import Rotation
 
 from deflect_cli import quat
+from deflect_cli.attitude.rest import rest_corrected
 from deflect_cli.attitude.vqf import vqf_offline
 from deflect_cli.calibration import (
     CalibrationResult,
@@ -98,7 +99,7 @@ def _recording(sim: Simulation, robot: RobotModel, ticks: str = "joints",
     imus = []
     for s in sim.streams:
         if with_imus and isinstance(s.series, ImuSeries):
-            pose, _ = vqf_offline(s.series)
+            pose, _ = rest_corrected(s.series, vqf_offline(s.series)[0])  # as imu.rest_tilt
             name = f"imu_{s.topic.removeprefix('/imu/')}"
             imus.append(ImuRecording(name, s.frame_id, pose.stamp_ns, pose.quat_xyzw))
     markers = []
@@ -131,7 +132,6 @@ def _check_recovery(robot: RobotModel, sim: Simulation, result: CalibrationResul
     """Mounts within 0.5°, time offsets within 5 ms, the compliance of every IMU-observed
     joint that bends (module doc of the test for the tolerances)."""
     tp = sim.truth_parameters
-    k = tp["gain"]
     und = _undetermined(result)
     for name in tp["imus"]:
         assert _mount_error_deg(result, sim, name) < 0.5, name
@@ -153,6 +153,7 @@ def _check_recovery(robot: RobotModel, sim: Simulation, result: CalibrationResul
             assert bend < 0.5, (j, bend)
             assert result.compliance[j] == 0.0 and math.isnan(result.compliance_se[j])
             continue
+        k = tp["compliance"][j]  # each joint its own (the simulator's spread)
         err = abs(result.compliance[j] / k - 1.0)
         if bend >= 3.0:
             assert err < 0.10, (j, result.compliance[j] / k)
@@ -248,12 +249,12 @@ def test_marker_covariance_and_the_compliances_upstream_of_it(
     assert np.max(np.abs(corr - np.eye(3))) < 0.2
     st = res.statistics["marker.mk_grasp_point"]
     assert st.before_rms > 30.0 and st.after_rms < 6.0  # mm: the bend, then √3·3 mm of noise
-    k = sim.truth_parameters["gain"]
+    true_c = sim.truth_parameters["compliance"]
     # upstream of the grasp point: link2 (5° bend) and link3 (1.6°) within 10 %; link4 bends
     # 0.13° at most: the marker sees it (~0.2 mm) but cannot tell it from link3's bend, so it
     # is undetermined and stays 0, and link3 takes that bend (+9 %, measured).
     for j in ("link2_pitch_joint", "link3_pitch_joint"):
-        assert res.compliance[j] / k == pytest.approx(1.0, abs=0.10), j
+        assert res.compliance[j] / true_c[j] == pytest.approx(1.0, abs=0.10), j
     und = _undetermined(res)
     assert res.compliance["link4_pitch_joint"] == 0.0
     assert "standard error" in und["robot.compliance.link4_pitch_joint"][0].reason

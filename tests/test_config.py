@@ -61,7 +61,7 @@ def test_required_and_unknown():
 
 def test_defaults_presets_and_values():
     cfg = build()
-    assert cfg.filter.state == "offset" and cfg.filter.kappa_system == 1000.0
+    assert cfg.filter.state == "offset" and cfg.filter.kappa_system == 1e5
     assert cfg.time.tick == "/joint_states"  # the reference clocks the filter by default
     paper = build_config(BASE, overrides=[("filter.preset", "paper")])
     assert (paper.filter.state, paper.filter.kappa_system, paper.filter.kappa_initial) == (
@@ -91,5 +91,5 @@ def test_with_overrides_keeps_the_written_tree():
     cfg = build_config(BASE, overrides=[("filter.particles", 64)])
     v = cfg.with_overrides([("imu.a.bingham", [-1.0, -1.0, -1.0, 0.0])])
     assert v.filter.particles == 64 and v.imu[0].bingham == (-1.0, -1.0, -1.0, 0.0)
-    assert cfg.imu[0].bingham == (-800.0, -800.0, 0.0, 0.0)  # the original is unchanged
+    assert cfg.imu[0].bingham == (-3000.0, -3000.0, 0.0, 0.0)  # the original is unchanged
     assert "particles = 64" in cfg.to_toml()

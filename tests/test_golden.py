@@ -12,6 +12,10 @@ the same commit and says why, here:
   interpolated at the ticks, the offset state's deflection model (compliance errors in the
   particles, the encoders as its prior, tempered first tick, unresolved joints held at μ), and
   the von Mises sampler with exact tails.
+* a596a463…: the defaults measured again (κw = κv = 1e5, λ = −3000, 5 mm markers), the
+  sample configs on those defaults (offline VQF, a 2 mm marker), the rest-tilt correction, the
+  compliance errors' jitter at 2 % per tick, and the sample logs regenerated with the
+  simulator's realistic defaults (BMI088 noise, 5° bends, per-joint compliance, joint play).
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "f5de16945e5b786ab20e815623e9cd04d0274d3bf6249cabce740d39bc24d703"
+PINNED_SHA256 = "a596a4632b53e6ed6e6de1f990cc843545958cbcc4bcf13c489ef82301acbda9"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

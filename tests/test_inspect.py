@@ -24,12 +24,12 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     assert cfg["robot"] == {"urdf": "robot.urdf", "joints": ["joint_a"]}
     assert cfg["time"] == {"source": "header", "tick": "/joint_states", "max_age": 0.1}
     assert cfg["filter"]["particles"] == 2048
-    assert cfg["reference"] == {"topic": "/joint_states", "kappa": 15.0}
+    assert cfg["reference"] == {"topic": "/joint_states", "kappa": 1e5}
     imus = {i["topic"]: i for i in cfg["imu"]}
     assert set(imus) == {"/imu/link2", "/imu/link3"}
     assert imus["/imu/link2"]["orientation"] == "madgwick"
     assert imus["/imu/link3"]["frame"].startswith("TODO")
-    assert imus["/imu/link2"]["bingham"] == [-800.0, -800.0, 0.0, 0.0]
+    assert imus["/imu/link2"]["bingham"] == [-3000.0, -3000.0, 0.0, 0.0]
     assert len({i["name"] for i in cfg["imu"]}) == 2
     markers = {m["topic"]: m for m in cfg["marker"]}
     assert set(markers) == {"/marker/ee", "/tf"}

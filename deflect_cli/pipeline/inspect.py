@@ -14,6 +14,7 @@ from deflect_cli.io.sources import RecordingInfo
 from deflect_cli.io.topics import TopicInfo
 from deflect_cli.sensors.imu import ImuSettings
 from deflect_cli.sensors.marker import MarkerSettings
+from deflect_cli.sensors.reference import ReferenceSettings
 
 __all__ = ["format_topics", "config_skeleton"]
 
@@ -113,7 +114,7 @@ def config_skeleton(
         "",
         "[reference]",
         f"topic = {_q(ref_topic)}",
-        "kappa = 15.0",
+        f"kappa = {default_of(ReferenceSettings, 'kappa')!r}",
     ]
     used: set[str] = set()
 

@@ -78,6 +78,29 @@ def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> 
     return np.asarray(sd)
 
 
+def temper_reused(terms: list[Term], inputs: Inputs) -> dict[str, float]:
+    """A sensor slower than the ticks is seen again on the ticks between its samples (the
+    latest sample, or the interpolation of two): its likelihood is raised to the power
+    samples / ticks over the ticks' span, so that each sample counts once. Returns the powers
+    applied (the summary reports them)."""
+    ticks = inputs.table.stamp_ns
+    out: dict[str, float] = {}
+    if len(ticks) < 2:
+        return out
+    for t in terms:
+        obs = inputs.observations.get(t.name)
+        if obs is None or t.encodes_reference:
+            continue
+        inside = int(np.count_nonzero((obs.stamp_ns >= ticks[0]) & (obs.stamp_ns <= ticks[-1])))
+        seen = len(ticks) - inputs.table.missing.get(t.name, 0)
+        if seen <= 0 or inside >= seen:
+            continue
+        w = max(inside, 1) / seen
+        if t.temper(w):
+            out[t.name] = round(w, 4)
+    return out
+
+
 def _first_rows(arrays: list[np.ndarray]) -> list[np.ndarray | None]:
     out: list[np.ndarray | None] = []
     for a in arrays:
@@ -96,6 +119,7 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
     robot = inputs.robot
     terms = build_terms(config, robot)
     table = inputs.table
+    temper_reused(terms, inputs)
     settings = filter_settings(config)
     offset = settings.state == "offset"
     g = _gravity(inputs) if offset or config.robot.compliance else None

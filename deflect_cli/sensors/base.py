@@ -83,6 +83,13 @@ class Term(ABC):
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         """Write the log-likelihood of observation ``obs (obs_size,)`` into ``out (N,)``."""
 
+    def temper(self, weight: float) -> bool:
+        """Raise the likelihood to the power ``weight`` in (0, 1] (a sensor whose samples the
+        ticks see more than once: its information counted once). Returns whether the term can;
+        the built-in terms scale their parameters, a term that does not override this stays
+        as it is."""
+        return False
+
 
 def frames_needed(terms: Sequence[Term]) -> tuple[str, ...]:
     """The union of the terms' frames, in first-seen order."""

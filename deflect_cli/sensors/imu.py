@@ -4,8 +4,9 @@ orientation.
 Config: ``[[imu]]`` tables. The attitude stage (``orientation``) turns raw gyro + accelerometer
 into the IMU's orientation in a gravity-aligned world with arbitrary yaw (``"madgwick"``, the
 paper's; ``"vqf"`` and ``"vqf_offline"``, :mod:`deflect_cli.attitude.vqf`), or takes the
-message's own orientation (``"message"``). Each stage's output is rotated
-about the world z axis to agree with the model at the first complete reference
+message's own orientation (``"message"``). Where a raw IMU rests, the tilt is the
+accelerometer mean's (``rest_tilt``, :mod:`deflect_cli.attitude.rest`). Each stage's output is
+rotated about the world z axis to agree with the model at the first complete reference
 (``align_yaw``): a 6-axis IMU has no absolute heading, so what remains later is drift.
 
 Term: Bingham(M, λ) on ``q_obs ⊙ Rot(F; x)⁻¹`` (paper, Sec. III-C), both in the gravity-aligned
@@ -27,6 +28,7 @@ from numpy.typing import ArrayLike
 
 from deflect_cli import quat
 from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
+from deflect_cli.attitude.rest import rest_corrected
 from deflect_cli.attitude.vqf import vqf, vqf_offline
 from deflect_cli.configkeys import (
     boolean,
@@ -72,14 +74,18 @@ class ImuSettings:
     frame: str = key(string())  # URDF frame whose axes are the IMU's
     orientation: str = key(string(ORIENTATION_STAGES), "vqf_offline")
     madgwick_gain: float = key(number(0.0), MadgwickSettings().gain)
-    # λ in xyzw order with M = I: the paper's axis-symmetric form (Table I)
-    bingham: tuple[float, ...] = key(numbers(4, hi=0.0), (-800.0, -800.0, 0.0, 0.0))
+    # λ in xyzw order with M = I: the paper's axis-symmetric form, tighter than its Table I's
+    # -800 (about 1.5° of tilt, 1σ: what offline VQF's tilt error measures on a moving arm)
+    bingham: tuple[float, ...] = key(numbers(4, hi=0.0), (-3000.0, -3000.0, 0.0, 0.0))
     bingham_M: tuple[tuple[float, ...], ...] | None = key(optional(matrix(4, 4)), None)
     max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
     # slerp between the samples around a tick (offline: the next sample is known), or latest
     interpolation: str = key(string(("slerp", "latest")), "slerp")
     time_source: TimeSource | None = key(optional(string(("header", "log"))), None)
     align_yaw: bool = key(boolean, True)
+    # where the IMU rests, the tilt of the accelerometer's mean instead of the stage's (whose
+    # low-pass still carries the last move's accelerations): raw stages only
+    rest_tilt: bool = key(boolean, True)
     # xyzw: the IMU's axes relative to `frame` (v in IMU axes is R(mount)·v in the frame's)
     mount: tuple[float, ...] = key(unit_quaternion, (0.0, 0.0, 0.0, 1.0))
     time_offset: float = key(number(-10.0, 10.0), 0.0)  # s, added to the IMU's stamps
@@ -119,6 +125,11 @@ class FrameOrientation(Term):
             R = _right_product_matrix(quat.conj(np.asarray(world_from_base, dtype=float)))
             self._A = R.T @ self._A @ R
         self._log_norm = float(bingham_log_normalizer(self.lam))
+
+    def temper(self, weight: float) -> bool:
+        self._A = self._A * weight  # w·(rᵀ A r − log C)
+        self._log_norm *= weight
+        return True
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         q = obs / np.sqrt(obs @ obs)
@@ -179,6 +190,9 @@ class ImuKind(SensorKind):
         events = {k: v for k, v in counts.dropped.items() if k.startswith("reinit")}
         if events:
             ctx.stream(item.name)["attitude_reinitialised"] = events
+        if item.rest_tilt:
+            pose, windows = rest_corrected(s, pose)
+            ctx.stream(item.name)["rest_windows"] = windows
         return pose
 
     def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:

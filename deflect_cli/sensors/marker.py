@@ -47,7 +47,8 @@ class MarkerSettings:
     name: str = key(string())
     topic: str = key(string())
     frame: str = key(string())  # URDF frame the marker pose belongs to
-    covariance: tuple[Any, ...] = key(covariance, (0.01, 0.01, 0.01))  # m²: diag(Σ) or 3×3
+    # m²: diag(Σ) or 3×3; the default 5 mm per axis (1σ), a camera's — give a tracker's own
+    covariance: tuple[Any, ...] = key(covariance, (2.5e-5, 2.5e-5, 2.5e-5))
     role: str = key(string(("observe", "truth")), "observe")
     relative_to: str | None = key(optional(string()), None)
     parent_frame: str | None = key(optional(string()), None)
@@ -93,6 +94,15 @@ class FramePose(Term):
             self._q_log_norm = float(bingham_log_normalizer(self.lam))
             self.orientation_frames = (frame,)
             self._tmp = np.empty(0)
+
+    def temper(self, weight: float) -> bool:
+        # w·(−½|L⁻¹d|² − log_norm): L⁻¹ scaled by √w; the Bingham part as FrameOrientation's
+        self._Linv = self._Linv * np.sqrt(weight)
+        self._log_norm *= weight
+        if self.lam is not None:
+            self._A = self._A * weight
+            self._q_log_norm *= weight
+        return True
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         gauss3_kernel(ctx.pos, self._fidx[0], obs[:3], self._Linv, self._log_norm, out)

@@ -36,7 +36,7 @@ class ReferenceSettings:
     """``[reference]``: the encoder topic and κw (one value, or one per state joint)."""
 
     topic: str = key(string())
-    kappa: float | tuple[float, ...] = key(number_or_numbers, 15.0)
+    kappa: float | tuple[float, ...] = key(number_or_numbers, 1e5)
     max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
 
 
@@ -61,6 +61,12 @@ class ReferenceAngles(Term):
 
     def is_missing(self, obs: FloatArray) -> bool:
         return bool(np.isnan(obs).all())
+
+    def temper(self, weight: float) -> bool:
+        # w·(κ cos d − κ − log 2π i0e κ): the kernel's κ and normaliser scaled by w
+        self.kappa = self.kappa * weight
+        self._log_norm = self._log_norm * weight
+        return True
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         vm_kernel(ctx.theta, obs, self.kappa, self._log_norm, out)

@@ -3,20 +3,20 @@ rosbag2_bagfile_information:
   compression_mode: ''
   custom_data: null
   duration:
-    nanoseconds: 39997402299
+    nanoseconds: 39997152819
   files:
   - duration:
-      nanoseconds: 39997402299
+      nanoseconds: 39997152819
     message_count: 14325
     path: arm4_ros2.mcap
     starting_time:
-      nanoseconds_since_epoch: 1700000000007668588
+      nanoseconds_since_epoch: 1700000000007918068
   message_count: 14325
   relative_file_paths:
   - arm4_ros2.mcap
   ros_distro: rosbags
   starting_time:
-    nanoseconds_since_epoch: 1700000000007668588
+    nanoseconds_since_epoch: 1700000000007918068
   storage_identifier: mcap
   topics_with_message_count:
   - message_count: 2000

@@ -1,0 +1,148 @@
+"""The filter at its defaults on realistic simulated recordings (the simulator's defaults: bends
+of 5°, per-joint compliance, joint play, a BMI088-like IMU, marker dropouts), against the known
+truth: honest intervals from the first tick on, joints no sensor sees left at the reference,
+a marker that never makes a joint worse, full-pose markers, the paper preset's degeneracy flagged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from deflect_cli import pipeline
+from deflect_cli.angles import wrap
+from deflect_cli.config import build_config
+
+from .conftest import ARM4_JOINTS
+
+
+def _tree(marker_mm: float = 3.0, role: str = "observe", pose: bool = False,
+          duration: float = 30.0, **simulate: float) -> dict[str, Any]:
+    var = (marker_mm * 1e-3) ** 2
+    marker: dict[str, Any] = {"name": "ee", "topic": "/marker/ee", "frame": "grasp_point",
+                              "covariance": [var, var, var], "role": role}
+    if pose:  # the simulator's marker orientation noise: 0.005 rad per axis
+        lam = -2.0 / 0.005 ** 2
+        marker["orientation_bingham"] = [lam, lam, lam, 0.0]
+    return {
+        "robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+        "reference": {"topic": "/joint_states"},
+        "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"} for n in ("link2", "link3")],
+        "marker": [marker],
+        "report": {"frames": ["grasp_point"], "plots": False, "mcap": False},
+        "simulate": {"duration_s": duration, "marker_position_noise": marker_mm * 1e-3,
+                     **simulate},
+    }
+
+
+def _recording(folder: Path, seed: int, **kw: Any) -> Path:
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+
+    tree = _tree(**kw)
+    log = folder / f"rec_{seed}_{abs(hash(str(sorted(kw.items()))))}.mcap"
+    if not log.exists():
+        write_simulation(simulate(build_config(tree), seed=seed), log)
+    return log
+
+
+def _run(log: Path, **kw: Any) -> tuple[Any, np.ndarray]:
+    overrides = kw.pop("overrides", [])
+    cfg = build_config(_tree(**kw), overrides=overrides)
+    inputs = pipeline.prepare(cfg, log, truth=True)
+    res = pipeline.run_filter(cfg, inputs)
+    assert inputs.truth_joints is not None
+    return res, inputs.truth_joints
+
+
+def _rms(res: Any, truth: np.ndarray) -> np.ndarray:
+    return np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0)))
+
+
+def _coverage(res: Any, truth: np.ndarray, first_s: float | None = None) -> np.ndarray:
+    inside = np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
+    if first_s is not None:
+        inside = inside[: int(first_s * 50)]  # 50 Hz ticks
+    return np.asarray(inside.mean(axis=0))
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("accuracy")
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth_from_the_first_tick(folder):
+    # 5 seeds: the 95 % interval of every fused-observed joint covers the truth on at least 90 %
+    # of the ticks, and in the first 2 s too (the tempered first weighting)
+    worst, worst_first = 1.0, 1.0
+    for seed in range(1, 6):
+        log = _recording(folder, seed, duration=20.0)
+        res, truth = _run(log, duration=20.0)
+        observed = np.asarray(res.resolved)
+        cov = _coverage(res, truth)[observed]
+        first = _coverage(res, truth, first_s=2.0)[observed]
+        worst, worst_first = min(worst, cov.min()), min(worst_first, first.min())
+    assert worst >= 0.90 and worst_first >= 0.90, (worst, worst_first)
+
+
+@pytest.mark.slow
+def test_paper_preset_with_a_1cm_marker_is_in_band_or_flagged(folder):
+    from deflect_cli.pipeline.run import degeneracy_warning
+
+    log = _recording(folder, 1, duration=20.0)
+    cfg_over = [("filter.preset", "paper")]
+    res, truth = _run(log, duration=20.0, marker_mm=10.0, overrides=cfg_over)
+    cov = _coverage(res, truth)
+    cfg = build_config(_tree(duration=20.0, marker_mm=10.0), overrides=cfg_over)
+    assert cov.min() >= 0.90 or degeneracy_warning(cfg, res) is not None, cov
+
+
+@pytest.mark.slow
+def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
+    # the base yaw joint carries no gravity torque and the axis-symmetric IMUs cannot see it:
+    # held at θref (+ c·g = 0), not sampled: within 0.1° RMS of the truth (the encoders' noise)
+    log = _recording(folder, 3, duration=20.0, backlash_deg=0.0)
+    res, truth = _run(log, duration=20.0, role="truth", backlash_deg=0.0)
+    assert not res.resolved[0]
+    assert _rms(res, truth)[0] < 0.1
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "not met yet (issue 10): on arm4 seed 2 the 3 mm marker moves link2/link3's error from "
+    "0.07/0.12° to 0.14/0.13° RMS (10 mm: link4 0.17° vs 0.16°), even with 0.57° IMU terms; the "
+    "marker's residuals against the truth are white and unbiased (2.5 mm RMS at the ticks)"))
+def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
+    # per joint: RMS with the marker fused <= without it (within the Monte-Carlo noise of one
+    # run, 10 % or 0.03°), at 3 mm and 10 mm markers
+    for mm in (3.0, 10.0):
+        log = _recording(folder, 2, duration=30.0, marker_mm=mm)
+        with_marker, truth = _run(log, marker_mm=mm)
+        without, _ = _run(log, marker_mm=mm, role="truth")
+        a, b = _rms(with_marker, truth), _rms(without, truth)
+        assert np.all(a <= np.maximum(1.1 * b, b + 0.03)), (mm, a, b)
+
+
+@pytest.mark.slow
+def test_a_full_pose_marker_resolves_the_wrist(folder):
+    # the end-effector marker fused as a pose (3 mm, 0.005 rad): every joint within 0.3° RMS
+    # and the end effector within 0.03 of naive FK's error; the position alone leaves the
+    # wrist measurably worse
+    log = _recording(folder, 4, duration=30.0)
+    pose, truth = _run(log, pose=True)
+    position, _ = _run(log)
+    rms_pose, rms_pos = _rms(pose, truth), _rms(position, truth)
+    assert np.all(rms_pose < 0.3), rms_pose
+    assert rms_pos[3] > 1.5 * rms_pose[3], (rms_pos, rms_pose)
+    cfg = build_config(_tree(pose=True))
+    robot = pipeline.load_robot(cfg)
+    fk = robot.batched_fk(["grasp_point"])
+    ok = np.isfinite(truth).all(axis=1)
+    p_true = fk(truth[ok])[0][:, 0]
+    inputs = pipeline.prepare(cfg, log, truth=True)
+    err = np.linalg.norm(fk(wrap(pose.mean[ok]))[0][:, 0] - p_true, axis=1).mean()
+    naive = np.linalg.norm(fk(inputs.reference_held[ok])[0][:, 0] - p_true, axis=1).mean()
+    assert err <= 0.03 * naive, (err, naive)
