@@ -11,7 +11,16 @@ angles (m,), ``x`` particles (N, m). Frame poses are in the model's root frame, 
 
 Why a hand-written kernel: Pinocchio evaluates one configuration per call, so FK for N
 particles costs N Python round trips (about 10 µs each). The kernel below composes the same
-joint placements and axis rotations for all particles in one compiled loop.
+joint placements and axis rotations for all particles in one compiled loop, and it is the
+largest part of a filter step. Its loops are written so that LLVM vectorises them: blocks of
+:data:`FK_BLOCK` particles whose poses sit at compile-time distances in a flat work area (one
+overlap check per loop instead of one per pair of rows), and one branch-free loop per joint kind
+and placement. On the sample arm (4 joints, 3 frames; 2-core VM under load 5) that took a call
+at N = 2048 from 237 µs to 102 µs, and at N = 16384 from 2.0 ms to 0.7 ms (minimum of repeats),
+with the same bits on arm4; on UR5 and Panda a few values per thousand change by one ulp (the
+vectorised loop contracts a product differently). A non-identity joint placement, as on UR5 and
+Panda, still compiles to scalar code: with these fast-math flags LLVM does not vectorise the
+general quaternion product.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numba
 import numpy as np
@@ -306,7 +316,7 @@ class BatchedFK:
             self._q0 = pin.Quaternion(Tinv.rotation).coeffs().copy()
             self._t0 = Tinv.translation.copy()
         self.m = robot.m
-        self._work: dict[int, tuple[FloatArray, FloatArray]] = {}
+        self._work = np.empty((0, 0))
 
     def __call__(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         x = np.asarray(x, dtype=np.float64)
@@ -327,19 +337,26 @@ class BatchedFK:
 
     def evaluate_soa(self, xT: FloatArray, pos: FloatArray, quat: FloatArray) -> None:
         """FK for particles ``xT (m, N)`` into ``pos (F, 3, N)`` and ``quat (F, 4, N)``."""
-        N = xT.shape[1]
-        work = self._work.get(N)
-        if work is None:
-            J = self._parent.shape[0]
-            Q = np.empty((J + 1, 4, N))
-            T = np.empty((J + 1, 3, N))
-            Q[J] = self._q0[:, None]
-            T[J] = self._t0[:, None]
-            work = (Q, T)
-            self._work = {N: work}
-        _fk_kernel(xT, self._parent, self._col, self._kind, self._axis, self._q, self._t,
-                   self._ident, self._fparent, self._fq, self._ft, self._fident,
-                   self.need_position, self.need_orientation, work[0], work[1], pos, quat)
+        if self._work.size == 0:
+            self._work = self.work(1)
+        _fk_kernel(*(xT, 0, xT.shape[1], *self.kernel_args(), self._work[0], pos, quat))
+
+    def kernel_args(self) -> tuple[NDArray[Any], ...]:
+        """The model's arrays as :func:`fk_kernel` takes them (between ``n1`` and ``work``)."""
+        return (self._parent, self._col, self._kind, self._axis, self._q, self._t, self._ident,
+                self._fparent, self._fq, self._ft, self._fident, self.need_position,
+                self.need_orientation)
+
+    def work(self, count: int) -> FloatArray:
+        """``count`` work areas for :func:`fk_kernel` (one per concurrent call), ``(count,
+        (J + 2) · 7 · FK_BLOCK)``: a pose per chain joint, the root's, a frame's scratch."""
+        J = self._parent.shape[0]
+        w = np.zeros((count, (J + 2) * _POSE))
+        for c in range(4):  # row J: the root transform, the same for every particle
+            w[:, J * _POSE + c * FK_BLOCK:J * _POSE + (c + 1) * FK_BLOCK] = self._q0[c]
+        for c in range(3):
+            w[:, J * _POSE + (4 + c) * FK_BLOCK:J * _POSE + (5 + c) * FK_BLOCK] = self._t0[c]
+        return w
 
 
 @numba.njit(inline="always", fastmath=FLAGS)
@@ -367,74 +384,144 @@ def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-unty
             aw * cz + a0 * cy - a1 * cx + a2 * cw, aw * cw - a0 * cx - a1 * cy - a2 * cz)
 
 
-@numba.njit(cache=True, fastmath=FLAGS)
-def _fk_kernel(xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
-               need_pos, need_quat, Q, T, pos, quat):
-    # Pose of joint k in the root: oMi[k] = oMi[parent] * placement[k] * exp(axis_k * theta),
-    # kept as a quaternion Q[k] and translation T[k]; row J of Q and T holds the root transform
-    # (the parent of top-level joints). Then each frame oMf = oMi[parent] * fM.
-    N = xT.shape[1]
-    B = 256  # particles per block: a block's joint poses stay in cache between joints
-    for b0 in range(0, N, B):
-        b1 = min(b0 + B, N)
-        _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,
-                  need_pos, need_quat, Q, T, pos, quat)
+#: particles per FK block: a block's joint poses (7 · FK_BLOCK values each) stay in cache from
+#: joint to joint. A compile-time constant, so that the components of a pose are at constant
+#: distances in the work area: LLVM then checks one overlap per loop and vectorises it (with
+#: the poses in (J, 7, N) arrays, whose row stride is a run-time value, it needs a check per
+#: pair of rows and gives up).
+FK_BLOCK = 256
+_POSE = 7 * FK_BLOCK
+
+
+@numba.njit(inline="always", fastmath=FLAGS)
+def _joint_loop(KD, IDN, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az):  # type: ignore[no-untyped-def]
+    # oMi[k] = oMi[parent] * placement * exp(axis θ) for cnt particles, poses in the work
+    # layout (qx qy qz qw tx ty tz, FK_BLOCK apart). KD and IDN are literals at every call, so
+    # each copy is one branch-free loop.
+    for j in range(cnt):
+        px, py, pz, pw = Pp[j], Pp[FK_BLOCK + j], Pp[2 * FK_BLOCK + j], Pp[3 * FK_BLOCK + j]
+        t0, t1, t2 = _translate(px, py, pz, pw, Pp[4 * FK_BLOCK + j], Pp[5 * FK_BLOCK + j],
+                                Pp[6 * FK_BLOCK + j], tx, ty, tz)
+        if IDN:
+            a0, a1, a2, aw = px, py, pz, pw
+        else:  # parent ⊙ placement
+            aw = pw * bw - px * bx - py * by - pz * bz
+            a0 = pw * bx + px * bw + py * bz - pz * by
+            a1 = pw * by - px * bz + py * bw + pz * bx
+            a2 = pw * bz + px * by - py * bx + pz * bw
+        if KD == 0:
+            r0, r1, r2, r3 = a0, a1, a2, aw
+        else:
+            s, cw = sincos_half(xs[j])
+            r0, r1, r2, r3 = _joint_rot(KD, a0, a1, a2, aw, ax, ay, az, s, cw)
+        Pk[j] = r0
+        Pk[FK_BLOCK + j] = r1
+        Pk[2 * FK_BLOCK + j] = r2
+        Pk[3 * FK_BLOCK + j] = r3
+        Pk[4 * FK_BLOCK + j] = t0
+        Pk[5 * FK_BLOCK + j] = t1
+        Pk[6 * FK_BLOCK + j] = t2
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
-def _fk_block(b0, b1, xT, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
-              need_pos, need_quat, Q, T, pos, quat):
+def _joint(kd, idn, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az):  # type: ignore[no-untyped-def]
+    """One joint's poses for a block: the loop specialised for its kind (0 held, 1/2/3 axis
+    x/y/z, 4 general) and an identity placement."""
+    if idn:
+        if kd == 0:
+            _joint_loop(0, True, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+        elif kd == 1:
+            _joint_loop(1, True, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+        elif kd == 2:
+            _joint_loop(2, True, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+        elif kd == 3:
+            _joint_loop(3, True, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+        else:
+            _joint_loop(4, True, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+    elif kd == 0:
+        _joint_loop(0, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+    elif kd == 1:
+        _joint_loop(1, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+    elif kd == 2:
+        _joint_loop(2, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+    elif kd == 3:
+        _joint_loop(3, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+    else:
+        _joint_loop(4, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _frame_position(cnt, Pp, tx, ty, tz, ox, oy, oz):  # type: ignore[no-untyped-def]
+    for j in range(cnt):
+        ox[j], oy[j], oz[j] = _translate(
+            Pp[j], Pp[FK_BLOCK + j], Pp[2 * FK_BLOCK + j], Pp[3 * FK_BLOCK + j],
+            Pp[4 * FK_BLOCK + j], Pp[5 * FK_BLOCK + j], Pp[6 * FK_BLOCK + j], tx, ty, tz)
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _frame_orientation(cnt, idn, Pp, bx, by, bz, bw, Fw):  # type: ignore[no-untyped-def]
+    # the paper's Rot: the representative with w >= 0 (products of unit quaternions stay unit
+    # to rounding, ~1e-15: no renormalisation needed); into the scratch row, FK_BLOCK apart
+    if idn:
+        for j in range(cnt):
+            sg = 1.0 if Pp[3 * FK_BLOCK + j] >= 0.0 else -1.0
+            Fw[j] = sg * Pp[j]
+            Fw[FK_BLOCK + j] = sg * Pp[FK_BLOCK + j]
+            Fw[2 * FK_BLOCK + j] = sg * Pp[2 * FK_BLOCK + j]
+            Fw[3 * FK_BLOCK + j] = sg * Pp[3 * FK_BLOCK + j]
+    else:
+        for j in range(cnt):
+            px, py, pz, pw = Pp[j], Pp[FK_BLOCK + j], Pp[2 * FK_BLOCK + j], Pp[3 * FK_BLOCK + j]
+            aw = pw * bw - px * bx - py * by - pz * bz
+            a0 = pw * bx + px * bw + py * bz - pz * by
+            a1 = pw * by - px * bz + py * bw + pz * bx
+            a2 = pw * bz + px * by - py * bx + pz * bw
+            sg = 1.0 if aw >= 0.0 else -1.0
+            Fw[j] = sg * a0
+            Fw[FK_BLOCK + j] = sg * a1
+            Fw[2 * FK_BLOCK + j] = sg * a2
+            Fw[3 * FK_BLOCK + j] = sg * aw
+
+
+@numba.njit(cache=True)
+def _copy(src, dst):  # type: ignore[no-untyped-def]
+    for j in range(dst.shape[0]):
+        dst[j] = src[j]
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _fk_kernel(xT, n0, n1, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident,  # type: ignore[no-untyped-def]
+               need_pos, need_quat, work, pos, quat):
+    """FK of particles ``n0 .. n1 − 1`` of ``xT (m, N)`` into ``pos (F, 3, N)`` and ``quat (F, 4,
+    N)``; ``work`` one row of :meth:`BatchedFK.work` (a call at a time per row).
+
+    Pose of joint k in the root: oMi[k] = oMi[parent] * placement[k] * exp(axis_k θ), as a
+    quaternion and a translation in the work area (pose J is the root transform, the parent
+    of top-level joints); then each frame oMf = oMi[parent] * fM. Blocks of FK_BLOCK
+    particles, joint by joint."""
     J = parent.shape[0]
-    F = fparent.shape[0]
-    for k in range(J):
-        p = parent[k]
-        c = col[k]
-        kd = kind[k]
-        ax, ay, az = axis[k, 0], axis[k, 1], axis[k, 2]
-        bx, by, bz, bw = qj[k, 0], qj[k, 1], qj[k, 2], qj[k, 3]
-        tx, ty, tz = tj[k, 0], tj[k, 1], tj[k, 2]
-        idn = ident[k]
-        for n in range(b0, b1):
-            px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-            T[k, 0, n], T[k, 1, n], T[k, 2, n] = _translate(
-                px, py, pz, pw, T[p, 0, n], T[p, 1, n], T[p, 2, n], tx, ty, tz)
-            if idn:
-                a0, a1, a2, aw = px, py, pz, pw
-            else:  # parent ⊙ placement
-                aw = pw * bw - px * bx - py * by - pz * bz
-                a0 = pw * bx + px * bw + py * bz - pz * by
-                a1 = pw * by - px * bz + py * bw + pz * bx
-                a2 = pw * bz + px * by - py * bx + pz * bw
-            if kd == 0:
-                Q[k, 0, n], Q[k, 1, n], Q[k, 2, n], Q[k, 3, n] = a0, a1, a2, aw
-            else:
-                s, cw = sincos_half(xT[c, n])
-                r0, r1, r2, r3 = _joint_rot(kd, a0, a1, a2, aw, ax, ay, az, s, cw)
-                Q[k, 0, n], Q[k, 1, n], Q[k, 2, n], Q[k, 3, n] = r0, r1, r2, r3
-    for f in range(F):
-        p = fparent[f]
-        bx, by, bz, bw = fq[f, 0], fq[f, 1], fq[f, 2], fq[f, 3]
-        tx, ty, tz = ft[f, 0], ft[f, 1], ft[f, 2]
-        idn = fident[f]
-        if need_pos[f]:
-            for n in range(b0, b1):
-                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-                pos[f, 0, n], pos[f, 1, n], pos[f, 2, n] = _translate(
-                    px, py, pz, pw, T[p, 0, n], T[p, 1, n], T[p, 2, n], tx, ty, tz)
-        if need_quat[f]:
-            for n in range(b0, b1):
-                px, py, pz, pw = Q[p, 0, n], Q[p, 1, n], Q[p, 2, n], Q[p, 3, n]
-                if idn:
-                    a0, a1, a2, aw = px, py, pz, pw
-                else:
-                    aw = pw * bw - px * bx - py * by - pz * bz
-                    a0 = pw * bx + px * bw + py * bz - pz * by
-                    a1 = pw * by - px * bz + py * bw + pz * bx
-                    a2 = pw * bz + px * by - py * bx + pz * bw
-                # the paper's Rot: the representative with w >= 0 (products of unit
-                # quaternions stay unit to rounding, ~1e-15: no renormalisation needed)
-                sg = 1.0 if aw >= 0.0 else -1.0
-                quat[f, 0, n] = sg * a0
-                quat[f, 1, n] = sg * a1
-                quat[f, 2, n] = sg * a2
-                quat[f, 3, n] = sg * aw
+    Fn = fparent.shape[0]
+    Fw = work[(J + 1) * _POSE:(J + 2) * _POSE]
+    for b0 in range(n0, n1, FK_BLOCK):
+        cnt = min(FK_BLOCK, n1 - b0)
+        b1 = b0 + cnt
+        for k in range(J):
+            p = parent[k]
+            _joint(kind[k], ident[k], cnt, work[p * _POSE:(p + 1) * _POSE],
+                   work[k * _POSE:(k + 1) * _POSE], xT[max(col[k], 0), b0:b1],
+                   qj[k, 0], qj[k, 1], qj[k, 2], qj[k, 3], tj[k, 0], tj[k, 1], tj[k, 2],
+                   axis[k, 0], axis[k, 1], axis[k, 2])
+        for f in range(Fn):
+            p = fparent[f]
+            Pp = work[p * _POSE:(p + 1) * _POSE]
+            if need_pos[f]:
+                _frame_position(cnt, Pp, ft[f, 0], ft[f, 1], ft[f, 2], pos[f, 0, b0:b1],
+                                pos[f, 1, b0:b1], pos[f, 2, b0:b1])
+            if need_quat[f]:
+                _frame_orientation(cnt, fident[f], Pp, fq[f, 0], fq[f, 1], fq[f, 2], fq[f, 3], Fw)
+                for c in range(4):
+                    _copy(Fw[c * FK_BLOCK:(c + 1) * FK_BLOCK], quat[f, c, b0:b1])
+
+
+#: the compiled FK for callers that hold the arguments themselves (the filter's compiled loop)
+fk_kernel = _fk_kernel
