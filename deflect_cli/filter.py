@@ -30,30 +30,56 @@ Collapse rule: a term whose log-likelihood is NaN or −inf for every particle i
 step (counted per term in ``dropped_terms``); if the remaining total is still non-finite for
 every particle, the step makes no weight update (log-evidence increment 0) and is counted in
 ``collapsed_steps``. NaN in a single particle's term is treated as −inf for that particle.
+
+Running a recording (:meth:`ParticleFilter.run`): the first tick is a Python :meth:`step`
+(its tempered weighting runs once); the others run in compiled chunks of ticks
+(:mod:`deflect_cli.filterloop`: the design, how a term plugs in, the blocks, the threads), or
+step by step when a term has no compiled kernel or ``FilterSettings.compiled`` is off. Both
+paths compute with the same compiled pieces and draw the same random numbers in the same
+order, so they give the same bits (tests/test_filter_compiled.py). Ctrl-C while ``run`` works
+(in the main thread) only sets a flag: the run stops at the next chunk or step boundary,
+never inside compiled code (where an interrupt used to surface as a SystemError and lose the
+run), and returns the ticks done with ``interrupted`` set (``keep_on_interrupt``) or raises
+KeyboardInterrupt there.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import signal
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from deflect_cli.fastmath import FLAGS, sincos
-from deflect_cli.fastmath import wrap as fm_wrap
+from deflect_cli import filterloop
+from deflect_cli.filterloop import (
+    gather_block,
+    hold_unresolved,
+    log_block,
+    predict_block,
+    scratch,
+    summarise,
+    term_means,
+    theta_block,
+    weigh,
+)
 from deflect_cli.kinematics import RobotModel
-from deflect_cli.noise import VonMisesNoise, central_half_width
-from deflect_cli.resampling import SCHEMES
-from deflect_cli.sensors.base import StepContext, Term, frames_needed
+from deflect_cli.noise import VonMisesNoise, _random_words, central_half_width
+from deflect_cli.resampling import SCHEME_IDS, SCHEMES
+from deflect_cli.sensors.base import KernelSpec, StepContext, Term, frames_needed
+from deflect_cli.sensors.kernels import KERNELS
 
 FloatArray = NDArray[np.float64]
 
 STATES = ("absolute", "offset")
 
 #: the fraction of the particles below which a tick's ESS counts as degenerate
-LOW_ESS = 0.01
+LOW_ESS = filterloop.LOW_ESS
 
 #: per tick, the compliance errors' jitter as a fraction of their prior spread (keeps the
 #: particles of a static parameter from collapsing onto a few values under resampling)
@@ -75,6 +101,12 @@ class FilterSettings:
     resample_below: float = 1.0
     seed: int = 0
     level: float = 0.95
+    #: threads for the particle loops of the compiled chunks (numba prange over blocks of
+    #: filterloop.BLOCK particles; the results do not depend on it)
+    threads: int = 1
+    #: run the ticks in compiled chunks (when every term has a compiled kernel); False: the
+    #: Python step loop (the reference: the same results, slower)
+    compiled: bool = True
 
     def __post_init__(self) -> None:
         if self.particles < 2:
@@ -92,200 +124,25 @@ class FilterSettings:
             raise ValueError("'resample_below' must be in [0, 1]")
         if not 0.0 < self.level < 1.0:
             raise ValueError("'level' must be in (0, 1)")
+        if not (isinstance(self.threads, int) and self.threads >= 1):
+            raise ValueError("'threads' must be an integer >= 1")
 
 
-@numba.njit(cache=True, fastmath=FLAGS)
-def _shift_wrap(x, ref, out):  # type: ignore[no-untyped-def]
-    m, N = out.shape
-    for j in range(m):
-        r = ref[j]
-        for n in range(N):
-            out[j, n] = fm_wrap(x[j, n] + r)
-
-
-@numba.njit(cache=True, fastmath=FLAGS)
-def _shift_wrap_e(x, e_joint, ref, g, out):  # type: ignore[no-untyped-def]
-    """θ = wrap(Δ + μ + e·g): rows 0..m−1 of x are Δ, row m + i the compliance error e of joint
-    e_joint[i]; g the gravity torque of this tick."""
-    m, N = out.shape
-    for j in range(m):
-        r = ref[j]
-        for n in range(N):
-            out[j, n] = x[j, n] + r
-    for i in range(e_joint.shape[0]):
-        j = e_joint[i]
-        gj = g[j]
-        for n in range(N):
-            out[j, n] += gj * x[m + i, n]
-    for j in range(m):
-        for n in range(N):
-            out[j, n] = fm_wrap(out[j, n])
-
-
-@numba.njit(cache=True, fastmath=FLAGS)
-def _sum_active(terms_ll, use, logw_prev, total):  # type: ignore[no-untyped-def]
-    K, N = terms_ll.shape
-    for n in range(N):
-        total[n] = logw_prev[n]
-    for k in range(K):
-        if use[k]:
-            for n in range(N):
-                total[n] += terms_ll[k, n]
-
-
-@numba.njit(cache=True)
-def _weigh(terms_ll, active, logw_prev, w):  # type: ignore[no-untyped-def]
-    """Combine term log-likelihoods, apply the collapse rule, normalise in place into ``w``.
-
-    Returns (log-evidence increment, ESS, dropped-term flags, collapsed).
-    """
-    K, N = terms_ll.shape
-    dropped = np.zeros(K, dtype=np.bool_)
-    use = active.copy()
-    for k in range(K):
-        if not active[k]:
-            continue
-        anyfinite = False
-        for n in range(N):
-            v = terms_ll[k, n]
-            if v != v:
-                terms_ll[k, n] = -np.inf
-            elif v > -np.inf:
-                anyfinite = True
-        if not anyfinite:
-            dropped[k] = True
-            use[k] = False
-    # total = Σ used terms + log w_prev (the predictive weights)
-    _sum_active(terms_ll, use, logw_prev, w)
-    mx = -np.inf
-    for n in range(N):
-        if w[n] > mx:
-            mx = w[n]
-    collapsed = not (mx > -np.inf)
-    if collapsed:  # keep the predictive weights
-        for n in range(N):
-            w[n] = logw_prev[n]
-        mx = np.max(w)
-    tot = 0.0
-    for n in range(N):
-        w[n] = np.exp(w[n] - mx)
-        tot += w[n]
-    ss = 0.0
-    inv = 1.0 / tot
-    for n in range(N):
-        w[n] *= inv
-        ss += w[n] * w[n]
-    if collapsed:
-        return 0.0, 1.0 / ss, dropped, True
-    # log Σ_i w_prev,i ℓ_i with Σ w_prev = 1 (logw_prev normalised)
-    return mx + np.log(tot), 1.0 / ss, dropped, False
-
-
-@numba.njit(cache=True, fastmath=FLAGS)
-def _term_means(terms_ll, use, w, out):  # type: ignore[no-untyped-def]
-    """Posterior-weighted mean of each used term's log-likelihood, Σ_n w_n ℓ_k,n (0 for a term
-    not used at this step); particles of zero weight do not count (their ℓ may be −inf)."""
-    K, N = terms_ll.shape
-    for k in range(K):
-        acc = 0.0
-        if use[k]:
-            for n in range(N):
-                if w[n] > 0.0:
-                    acc += w[n] * terms_ll[k, n]
-        out[k] = acc
-
-
-@numba.njit(cache=True)
-def _weighted_quantiles(d, w, p_lo, p_hi, bins):  # type: ignore[no-untyped-def]
-    """Inverted-CDF weighted quantiles of ``d (N,)``: the smallest d whose cumulative weight
-    (in ascending d) reaches p. Exact, in O(N): a histogram pass finds the bin that holds each
-    quantile, and only that bin's few values are sorted. ``distributions.circular_interval``
-    (sort-based, the reference in the tests) also averages with the next value when the
-    cumulative weight hits p exactly; with continuous particle weights the two are equal."""
-    N = d.shape[0]
-    lo_v = np.inf
-    hi_v = -np.inf
-    for n in range(N):
-        lo_v = min(lo_v, d[n])
-        hi_v = max(hi_v, d[n])
-    if hi_v <= lo_v:
-        return lo_v, lo_v
-    B = 256
-    scale = B / (hi_v - lo_v)
-    hist = np.zeros(B + 1)
-    for n in range(N):
-        b = int((d[n] - lo_v) * scale)
-        bins[n] = b
-        hist[b] += w[n]
-    res = np.empty(2)
-    for t in range(2):
-        p = p_lo if t == 0 else p_hi
-        acc = 0.0
-        b = 0
-        while b < B and acc + hist[b] < p:
-            acc += hist[b]
-            b += 1
-        cnt = 0
-        for n in range(N):
-            if bins[n] == b:
-                cnt += 1
-        vals = np.empty(cnt)
-        ws = np.empty(cnt)
-        c = 0
-        for n in range(N):
-            if bins[n] == b:
-                vals[c] = d[n]
-                ws[c] = w[n]
-                c += 1
-        order = np.argsort(vals)
-        out = vals[order[cnt - 1]] if cnt > 0 else hi_v
-        for i in range(cnt):
-            acc += ws[order[i]]
-            if acc >= p:
-                out = vals[order[i]]
-                break
-        res[t] = out
-    return res[0], res[1]
-
-
-@numba.njit(cache=True, fastmath=FLAGS)
-def _circular_means(theta, w, mean):  # type: ignore[no-untyped-def]
-    m, N = theta.shape
-    for j in range(m):
-        S = 0.0
-        C = 0.0
-        for n in range(N):
-            sn, cs = sincos(theta[j, n])
-            S += w[n] * sn
-            C += w[n] * cs
-        mean[j] = np.arctan2(S, C)
-
-
-@numba.njit(cache=True)
-def _summarise(theta, w, level, mean, lo, hi):  # type: ignore[no-untyped-def]
+def _summarise(theta: FloatArray, w: FloatArray, level: float, mean: FloatArray,
+               lo: FloatArray, hi: FloatArray) -> None:
     """Weighted circular mean per joint and the weighted quantiles of the angles wrapped
-    around it: the interval is [mean + q_lo, mean + q_hi]."""
-    m, N = theta.shape
-    _circular_means(theta, w, mean)
-    d = np.empty(N)
-    bins = np.empty(N, dtype=np.int64)
-    for j in range(m):
-        mu = mean[j]
-        for n in range(N):
-            d[n] = fm_wrap(theta[j, n] - mu)
-        ql, qh = _weighted_quantiles(d, w, 0.5 * (1.0 - level), 0.5 * (1.0 + level), bins)
-        # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
-        # the tail mass sits on one side of the mean
-        lo[j] = mu + min(ql, 0.0)
-        hi[j] = mu + max(qh, 0.0)
+    around it: the interval is [mean + q_lo, mean + q_hi] (:func:`filterloop.summarise` with
+    its scratch).
 
-
-@numba.njit(cache=True)
-def _gather(x, idx, out):  # type: ignore[no-untyped-def]
-    m, N = x.shape
-    for j in range(m):
-        for n in range(N):
-            out[j, n] = x[j, idx[n]]
+    The quantiles are inverted-CDF weighted quantiles of the wrapped angles d: the smallest d
+    whose cumulative weight (in ascending d) reaches p. Exact, in O(N): a histogram pass finds
+    the bin that holds each quantile, and only that bin's few values are sorted.
+    ``distributions.circular_interval`` (sort-based, the reference in the tests) also averages
+    with the next value when the cumulative weight hits p exactly; with continuous particle
+    weights the two are equal."""
+    scr = scratch(theta.shape[0], 0, theta.shape[1])
+    summarise(theta, w, level, mean, lo, hi, scr["d"], scr["bins"], scr["hist"], scr["dmin"],
+              scr["dmax"], scr["cpart"])
 
 
 @dataclass
@@ -465,6 +322,8 @@ class ParticleFilter:
         self._ref = np.full(self.m, np.nan)  # latest μ per joint, NaN until first seen
         self._ref0 = np.zeros(self.m)  # the same, 0 until first seen: the offset state's shift
         self._ctx = StepContext(self._theta, self._pos, self._quat)
+        self._scratch = scratch(self.m, len(self.terms), N)
+        self._tmp = np.zeros(N)
         self.dropped_terms = {t.name: 0 for t in self.terms}
         self.collapsed_steps = 0
         self.tempering_stages = 0
@@ -539,12 +398,8 @@ class ParticleFilter:
 
     def _evaluate_theta(self) -> None:
         """θeff of every particle (the offset state adds μ), and the FK its terms need."""
-        if self._e_joint.size:
-            _shift_wrap_e(self._x, self._e_joint, self._ref0, self._g, self._theta)
-        elif self.offset:
-            _shift_wrap(self._x, self._ref0, self._theta)
-        else:
-            self._theta[...] = self._x
+        theta_block(self._x, self.offset, self._e_joint, self._ref0, self._g, self._theta, 0,
+                    self.N)
         if self._fk is not None:
             self._fk.evaluate_soa(self._theta, self._pos, self._quat)
 
@@ -553,20 +408,16 @@ class ParticleFilter:
         offset state's ρ < 1 reverts to the prior); the compliance errors e get a small jitter
         (E_JITTER of their prior per tick) so that resampling does not exhaust them; then θeff
         and FK."""
-        m = self.m
-        d = self._x[:m]
-        if self.offset:
-            d *= self._rho[:, None]
-        self._noise.add_to(d, self.rng)
-        if not self.resolved.all():
-            d[~self.resolved] = 0.0
-        if self._e_joint.size:
-            # N(0, 1) from the von Mises table of κ = 1e4 scaled by 100: Gaussian to far beyond
-            # 5σ, and a quarter of numpy's normal sampler's cost here
-            z = self._e_z
-            z.fill(0.0)
-            self._e_noise.add_to(z, self.rng)
-            self._x[m:] += self._e_step[:, None] * z
+        m, N = self.m, self.N
+        words = _random_words(self.rng, m * N).reshape(m, N)
+        E = self._e_joint.shape[0]
+        # N(0, 1) for the jitter from the von Mises table of κ = 1e4 scaled by 100: Gaussian to
+        # far beyond 5σ, and a quarter of numpy's normal sampler's cost here
+        e_words = (_random_words(self.rng, E * N).reshape(E, N) if E
+                   else np.zeros((0, N), dtype=np.uint32))
+        predict_block(self._x, m, self.offset, self._rho, words, self._noise._body,
+                      self._noise._tail, self.resolved, self._e_z, e_words, self._e_noise._body,
+                      self._e_noise._tail, self._e_step, 0, N)
         self._evaluate_theta()
 
     def _term_logliks(self, observations: Sequence[FloatArray | None]) -> None:
@@ -582,9 +433,11 @@ class ParticleFilter:
         (paper, Sec. III-A, the weights β with the maximum subtracted); the collapse rule.
         Returns (log-evidence increment, ESS, collapsed)."""
         self._term_logliks(observations)
-        inc, ess, dropped, collapsed = _weigh(self._ll, self._active & self._weighed,
-                                              self._logw, self._w)
-        _term_means(self._ll, self._active & ~dropped, self._w, self._loglik)
+        sc = self._scratch
+        inc, ess, dropped, collapsed = weigh(self._ll, self._active & self._weighed, self._logw,
+                                             self._w, sc["finite"], sc["bmax"], sc["btot"],
+                                             sc["bss"])
+        term_means(self._ll, self._active & ~dropped, self._w, sc["tpart"], self._loglik)
         if dropped.any():
             for d in np.flatnonzero(dropped):
                 self.dropped_terms[self.terms[int(d)].name] += 1
@@ -657,7 +510,7 @@ class ParticleFilter:
         # the final state's likelihoods and weights, for the summary and the term shares
         self._evaluate_theta()
         self._term_logliks(observations)
-        _term_means(self._ll, self._active, self._w, self._loglik)
+        term_means(self._ll, self._active, self._w, self._scratch["tpart"], self._loglik)
         ess = 1.0 / float(np.sum(self._w * self._w))
         return float(log_z), ess, False
 
@@ -676,26 +529,31 @@ class ParticleFilter:
         mean = np.empty(self.m)
         lo = np.empty(self.m)
         hi = np.empty(self.m)
-        _summarise(self._theta, self._w, self.settings.level, mean, lo, hi)
-        if not self.resolved.all():
-            fixed = ~self.resolved
-            mu = (self._ref0[fixed] + np.pi) % (2 * np.pi) - np.pi
-            mean[fixed] = mu
-            lo[fixed] = mu - self._prior_half[fixed]
-            hi[fixed] = mu + self._prior_half[fixed]
+        sc = self._scratch
+        summarise(self._theta, self._w, self.settings.level, mean, lo, hi, sc["d"], sc["bins"],
+                  sc["hist"], sc["dmin"], sc["dmax"], sc["cpart"])
+        hold_unresolved(mean, lo, hi, self._ref0, self.resolved, self._prior_half)
         return mean, lo, hi
 
     def resample(self, ess: float) -> None:
         """Every step by default, as in the paper; else when ESS < resample_below · N."""
         if self.settings.resample_below >= 1.0 or ess < self.settings.resample_below * self.N:
             idx = self._scheme(self._w, self.rng)
-            _gather(self._x, idx, self._x_spare)
+            gather_block(self._x, idx, self._x_spare, 0, self.N)
             self._x, self._x_spare = self._x_spare, self._x
             self._w.fill(1.0 / self.N)
             self._logw.fill(-np.log(self.N))
-        else:
-            with np.errstate(divide="ignore"):  # a zero weight is log-weight −inf, by design
-                np.log(self._w, out=self._logw)
+        else:  # a zero weight is log-weight −inf, by design
+            log_block(self._w, self._logw, 0, self.N)
+
+    # ----------------------------------------------------------------- whole recordings
+
+    def kernel_specs(self) -> list[KernelSpec] | None:
+        """Every term's compiled kernel, or None when one has none (the Python step loop)."""
+        specs = [t.kernel() for t in self.terms]
+        if any(s is None for s in specs):
+            return None
+        return [s for s in specs if s is not None]
 
     def run(
         self,
@@ -707,13 +565,19 @@ class ParticleFilter:
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
+        The first tick (its tempered weighting) is a Python :meth:`step`; the rest run in
+        compiled chunks (:func:`filterloop.run_chunk`) when every term has a compiled kernel
+        and ``settings.compiled``, else step by step, with the same results. Ctrl-C (SIGINT,
+        when called from the main thread) only sets a flag while this runs: the run stops at
+        the next chunk or step boundary, never inside compiled code.
+
         reference : (T, m) μ per tick (θref, plus c·g(θref) with a compliance model; NaN where
             missing)
         observations : one (T, k) array per term, NaN rows where missing
         gravity : (T, m) g(θref) per tick, for the compliance errors (see :meth:`step`)
         progress : called with the number of steps done, every 100 steps
-        keep_on_interrupt : on KeyboardInterrupt, return the steps done so far (``interrupted``
-            set, arrays cut to ``steps`` rows) instead of raising
+        keep_on_interrupt : on Ctrl-C, return the steps done so far (``interrupted`` set,
+            arrays cut to ``steps`` rows) instead of raising KeyboardInterrupt
         """
         T = reference.shape[0]
         res = FilterResult(
@@ -722,21 +586,22 @@ class ParticleFilter:
             loglik=np.empty((T, len(self.terms))), terms=tuple(t.name for t in self.terms),
             resolved=tuple(bool(r) for r in self.resolved),
         )
-        try:
-            for t in range(T):
-                r = self.step(reference[t], [o[t] for o in observations],
-                              None if gravity is None else gravity[t])
-                res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
-                res.ess[t] = r.ess
-                res.log_evidence_step[t] = r.log_evidence_step
-                res.loglik[t] = r.loglik
-                res.low_ess_steps += r.ess < LOW_ESS * self.N
-                res.steps = t + 1
-                if progress is not None and (t + 1) % 100 == 0:
-                    progress(t + 1)
-        except KeyboardInterrupt:
+        specs = self.kernel_specs() if self.settings.compiled else None
+        interrupted = False
+        with _sigint_flag() as flag:
+            try:
+                if specs is None:
+                    self._run_steps(reference, observations, gravity, res, 0, T, progress,
+                                    flag)
+                else:
+                    self._run_compiled(specs, reference, observations, gravity, res, progress,
+                                       flag)
+            except KeyboardInterrupt:  # without our handler (not the main thread)
+                interrupted = True
+            interrupted = interrupted or flag.is_set()
+        if interrupted:
             if not keep_on_interrupt:
-                raise
+                raise KeyboardInterrupt
             res.interrupted = True
             k = res.steps
             res.mean, res.lo, res.hi = res.mean[:k], res.lo[:k], res.hi[:k]
@@ -748,6 +613,162 @@ class ParticleFilter:
         res.tempering_stages = self.tempering_stages
         res.compliance_error = {self.robot.joints[j]: v for j, v in self.compliance_error.items()}
         return res
+
+    def _run_steps(self, reference: FloatArray, observations: Sequence[FloatArray],
+                   gravity: FloatArray | None, res: FilterResult, t0: int, t1: int,
+                   progress: Callable[[int], None] | None, flag: threading.Event) -> None:
+        """Ticks t0..t1−1 by :meth:`step`, stopping early once ``flag`` is set."""
+        for t in range(t0, t1):
+            r = self.step(reference[t], [o[t] for o in observations],
+                          None if gravity is None else gravity[t])
+            res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
+            res.ess[t] = r.ess
+            res.log_evidence_step[t] = r.log_evidence_step
+            res.loglik[t] = r.loglik
+            res.low_ess_steps += r.ess < LOW_ESS * self.N
+            res.steps = t + 1
+            if progress is not None and (t + 1) % 100 == 0:
+                progress(t + 1)
+            if flag.is_set():
+                return
+
+    def _run_compiled(self, specs: list[KernelSpec], reference: FloatArray,
+                      observations: Sequence[FloatArray], gravity: FloatArray | None,
+                      res: FilterResult, progress: Callable[[int], None] | None,
+                      flag: threading.Event) -> None:
+        T = reference.shape[0]
+        t = 0
+        if not self._started:  # the tempered first tick, in Python
+            self._run_steps(reference, observations, gravity, res, 0, min(1, T), progress,
+                            flag)
+            t = res.steps
+        if t >= T or flag.is_set():
+            return
+        args = self._chunk_args(specs, reference, observations, gravity)
+        parallel = self.settings.threads > 1 and filterloop.blocks(self.N) > 1
+        chunk = chunk_ticks(self.N)
+        counts = np.zeros(2 + len(self.terms), dtype=np.int64)
+        with _numba_threads(self.settings.threads if parallel else 1):
+            while t < T and not flag.is_set():
+                t1 = min(T, (t // chunk + 1) * chunk)
+                swapped = filterloop.run_chunk(*(
+                    parallel, self.rng, t, t1, *args, res.mean[t:t1], res.lo[t:t1],
+                    res.hi[t:t1], res.ess[t:t1], res.log_evidence_step[t:t1],
+                    res.loglik[t:t1], counts))
+                if swapped:
+                    self._x, self._x_spare = self._x_spare, self._x
+                    args[5], args[6] = self._x, self._x_spare
+                t = res.steps = t1
+                if progress is not None and t % 100 == 0:
+                    progress(t)
+        res.low_ess_steps += int(counts[0])
+        self.collapsed_steps += int(counts[1])
+        for k, term in enumerate(self.terms):
+            self.dropped_terms[term.name] += int(counts[2 + k])
+
+    def _chunk_args(self, specs: list[KernelSpec], reference: FloatArray,
+                    observations: Sequence[FloatArray], gravity: FloatArray | None) -> list[Any]:
+        """:func:`filterloop.run_chunk`'s arguments after ``T1`` and before the outputs: the
+        inputs packed for the run (the terms' kernel observations side by side, which terms
+        have data at each tick), the state (in place), the terms' packed parameters and the
+        scratch."""
+        m, N, K = self.m, self.N, len(self.terms)
+        T = reference.shape[0]
+        cols = [np.asarray(t.kernel_observations(np.asarray(o, dtype=float)), dtype=float)
+                for t, o in zip(self.terms, observations, strict=True)]
+        obs_off = np.zeros(K + 1, dtype=np.int64)
+        obs_off[1:] = np.cumsum([c.shape[1] for c in cols])
+        obs = (np.ascontiguousarray(np.concatenate(cols, axis=1)) if K else np.zeros((T, 0)))
+        active = (np.stack([t.missing(np.asarray(o, dtype=float))
+                            for t, o in zip(self.terms, observations, strict=True)], axis=1)
+                  if K else np.zeros((T, 0), dtype=np.bool_))
+        active = np.ascontiguousarray(~active)
+        kid = np.array([KERNELS[s.kernel] for s in specs], dtype=np.int64)
+        frames = np.array([[s.position_frame, s.orientation_frame] for s in specs],
+                          dtype=np.int64).reshape(K, 2)
+        kappa = np.zeros((K, m))
+        vm_norm = np.zeros((K, m))
+        Linv = np.zeros((K, 3, 3))
+        A = np.zeros((K, 4, 4))
+        g_norm = np.zeros(K)
+        b_norm = np.zeros(K)
+        for k, sp in enumerate(specs):
+            if sp.kappa is not None and sp.log_norm is not None:
+                kappa[k], vm_norm[k] = sp.kappa, sp.log_norm
+            if sp.Linv is not None:
+                Linv[k] = sp.Linv
+            if sp.A is not None:
+                A[k] = sp.A
+            g_norm[k], b_norm[k] = sp.gauss_log_norm, sp.bingham_log_norm
+        nb = filterloop.blocks(N)
+        if self._fk is not None:
+            fk_args = self._fk.kernel_args()
+            work = self._fk.work(nb)
+        else:
+            i0, f2, b0 = np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0, np.bool_)
+            fk_args = (i0, i0, i0, f2, np.zeros((0, 4)), f2, b0, i0, np.zeros((0, 4)), f2, b0,
+                       b0, b0)
+            work = np.zeros((nb, 1))
+        has_g = gravity is not None
+        grav = np.ascontiguousarray(gravity, dtype=float) if has_g else np.zeros((1, m))
+        E = self._e_joint.shape[0]
+        sc = self._scratch
+        return [np.ascontiguousarray(reference, dtype=float), grav, has_g, obs, active,
+                self._x, self._x_spare, self._w, self._logw, self._theta, self._pos,
+                self._quat, self._ll, self._tmp, self._ref, self._ref0, self._g,
+                m, self.offset, self._rho, self.resolved, self._prior_half, self._noise._body,
+                self._noise._tail, self._e_joint, self._e_noise._body, self._e_noise._tail,
+                self._e_step, self._e_z, self._fk is not None, fk_args, work, kid, obs_off,
+                frames, kappa, vm_norm, Linv, g_norm, A, b_norm, self._weighed,
+                float(self.settings.level), SCHEME_IDS[self.settings.resampling],
+                float(self.settings.resample_below), 1.0 / N, float(-np.log(N)),
+                np.zeros(m * N + 1, dtype=np.uint32), np.zeros(E * N + 1, dtype=np.uint32),
+                np.zeros(N), sc["d"], sc["bins"], sc["finite"], sc["bmax"], sc["btot"],
+                sc["bss"], sc["tpart"], sc["cpart"], sc["dmin"], sc["dmax"], sc["hist"]]
+
+
+def chunk_ticks(N: int) -> int:
+    """Ticks per compiled call for N particles: a divisor of 100 (progress comes every 100
+    ticks) with at most ~2 M particle-steps per call, so that Ctrl-C is honoured within about
+    a tenth of a second."""
+    for c in (100, 50, 25, 20, 10, 5, 4, 2):
+        if c * N <= 1 << 21:
+            return c
+    return 1
+
+
+@contextmanager
+def _sigint_flag() -> Iterator[threading.Event]:
+    """While the block runs (in the main thread), SIGINT only sets the flag it yields; the
+    previous handler is restored after. Elsewhere the flag is never set (and SIGINT keeps its
+    handler, which cannot be changed there)."""
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        flag.set()
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextmanager
+def _numba_threads(n: int) -> Iterator[None]:
+    """numba's thread count for parallel regions (at most its NUMBA_NUM_THREADS), restored
+    after."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def _total(terms_ll: FloatArray, use: NDArray[np.bool_]) -> FloatArray:

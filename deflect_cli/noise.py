@@ -203,30 +203,43 @@ class VonMisesNoise:
         return x
 
 
+@numba.njit(inline="always", fastmath=FLAGS)
+def _draw(w, body, tail):  # type: ignore[no-untyped-def]
+    """The draw G(q) with its sign that the 32-bit word w gives (module docstring)."""
+    J = tail.shape[0] - 1
+    b = np.int64(w)
+    c = (b >> 19) & 4095  # cell: the top 12 of the 31 magnitude bits
+    # position in the cell, at the midpoints of 2^19 equal parts: never 0, so the
+    # tail's log2 is finite and the largest draw is G(2^-32), not G(0) = π
+    f = ((b & 0x7FFFF) + 0.5) * (1.0 / 524288.0)
+    if c >= 16:
+        lo = body[c]
+        v = lo + f * (body[c + 1] - lo)
+    else:
+        # q = (c + f) / 4096 < 2^-8, s = 16 log2(2^-8 / q) in (0, 384]
+        s = np.log2(16.0 / (c + f)) * 16.0
+        i = min(int(s), J - 1)
+        v = tail[i] + (s - i) * (tail[i + 1] - tail[i])
+    return v * (1.0 - 2.0 * (b >> 31))
+
+
 @numba.njit(cache=True, fastmath=FLAGS)
 def _add_noise_kernel(x, words, body, tail):  # type: ignore[no-untyped-def]
     """x[j, n] ← wrap(x[j, n] ± G(q)) with sign and q from words[j, n] (module docstring).
     Scalar code either way (numba does not vectorise the table gathers here), so the rare
     tail branch costs only its own work. No NaN tests (none needed: the words are integers)."""
-    m, N = x.shape
-    J = tail.shape[0] - 1
-    for j in range(m):
-        for n in range(N):
-            b = np.int64(words[j, n])
-            c = (b >> 19) & 4095  # cell: the top 12 of the 31 magnitude bits
-            # position in the cell, at the midpoints of 2^19 equal parts: never 0, so the
-            # tail's log2 is finite and the largest draw is G(2^-32), not G(0) = π
-            f = ((b & 0x7FFFF) + 0.5) * (1.0 / 524288.0)
-            if c >= 16:
-                lo = body[c]
-                v = lo + f * (body[c + 1] - lo)
-            else:
-                # q = (c + f) / 4096 < 2^-8, s = 16 log2(2^-8 / q) in (0, 384]
-                s = np.log2(16.0 / (c + f)) * 16.0
-                i = min(int(s), J - 1)
-                v = tail[i] + (s - i) * (tail[i + 1] - tail[i])
-            v *= 1.0 - 2.0 * (b >> 31)
-            x[j, n] = fm_wrap(x[j, n] + v)
+    add_noise_range(x, words, body, tail, 0, x.shape[1])
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def add_noise_range(x, words, body, tail, n0, n1):  # type: ignore[no-untyped-def]
+    """:func:`_add_noise_kernel` for the particles ``n0 .. n1 − 1`` of the first
+    ``words.shape[0]`` rows of x (the filter's compiled loop, block by block)."""
+    for j in range(words.shape[0]):
+        xr = x[j, n0:n1]
+        wr = words[j, n0:n1]
+        for i in range(xr.shape[0]):
+            xr[i] = fm_wrap(xr[i] + _draw(wr[i], body, tail))
 
 
 def central_half_width(kappa: float, level: float) -> float:

@@ -3,6 +3,11 @@
 ``weights`` are normalised linear weights ``(N,)``; the result is ``(N,)`` int64 ancestor
 indices. Stratified is the paper's choice (Li, Bolić & Djurić 2015); systematic, multinomial
 and residual are the other classical schemes of that survey.
+
+Their arithmetic is compiled (the filter's compiled loop, :mod:`deflect_cli.filterloop`, runs
+the same functions with the same uniforms, drawn from the same generator): the running sums
+in order, and residual's normalising sum in numpy's pairwise order, so that both give the same
+ancestors to the bit.
 """
 
 from __future__ import annotations
@@ -30,10 +35,122 @@ def _inverse_cdf(cumw, u):  # type: ignore[no-untyped-def]
     return out
 
 
-def _cumsum(weights: NDArray[np.float64]) -> NDArray[np.float64]:
-    c = np.cumsum(weights)
-    c /= c[-1]
+@numba.njit(cache=True)
+def _cumsum(weights):  # type: ignore[no-untyped-def]
+    # the normalised running sum, in order (as np.cumsum, then / the last value)
+    N = weights.shape[0]
+    c = np.empty(N)
+    acc = weights[0]
+    c[0] = acc
+    for i in range(1, N):
+        acc += weights[i]
+        c[i] = acc
+    last = c[N - 1]
+    for i in range(N):
+        c[i] /= last
     return c
+
+
+@numba.njit(cache=True)
+def _pairwise_leaf(a, i0, n):  # type: ignore[no-untyped-def]
+    # numpy's pairwise_sum for n <= 128: 8 accumulators, then the rest in order
+    if n < 8:
+        res = 0.0
+        for i in range(i0, i0 + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[i0], a[i0 + 1], a[i0 + 2], a[i0 + 3]
+    r4, r5, r6, r7 = a[i0 + 4], a[i0 + 5], a[i0 + 6], a[i0 + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[i0 + i]
+        r1 += a[i0 + i + 1]
+        r2 += a[i0 + i + 2]
+        r3 += a[i0 + i + 3]
+        r4 += a[i0 + i + 4]
+        r5 += a[i0 + i + 5]
+        r6 += a[i0 + i + 6]
+        r7 += a[i0 + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i0 + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True)
+def _pairwise_sum(a, i0, n):  # type: ignore[no-untyped-def]
+    """numpy's float64 sum of ``a[i0 : i0 + n]`` in its order: halves (rounded to multiples of
+    8) summed recursively down to blocks of at most 128 (numpy's pairwise_sum), so that
+    residual's scaling is numpy's to the bit in compiled code too. The recursion runs on an
+    explicit stack: numba's on-disk cache cannot hold a self-recursive function."""
+    if n <= 128:
+        return _pairwise_leaf(a, i0, n)
+    depth = 64
+    s_i = np.empty(depth, dtype=np.int64)
+    s_n = np.empty(depth, dtype=np.int64)
+    s_stage = np.empty(depth, dtype=np.int64)
+    s_left = np.empty(depth)
+    top = 0
+    s_i[0], s_n[0], s_stage[0] = i0, n, 0
+    value = 0.0  # the value the last finished frame returned
+    while top >= 0:
+        ii, nn = s_i[top], s_n[top]
+        if nn <= 128:
+            value = _pairwise_leaf(a, ii, nn)
+            top -= 1
+            continue
+        n2 = nn // 2
+        n2 -= n2 % 8
+        st = s_stage[top]
+        if st == 0:  # the left half first
+            s_stage[top] = 1
+            top += 1
+            s_i[top], s_n[top], s_stage[top] = ii, n2, 0
+        elif st == 1:  # then the right half
+            s_left[top] = value
+            s_stage[top] = 2
+            top += 1
+            s_i[top], s_n[top], s_stage[top] = ii + n2, nn - n2, 0
+        else:
+            value = s_left[top] + value
+            top -= 1
+    return value
+
+
+@numba.njit(cache=True)
+def _residual_split(weights):  # type: ignore[no-untyped-def]
+    """Residual resampling's deterministic part: the ancestors ⌊N w_i⌋ times each (in order)
+    and the fractional remainders N w_i − ⌊N w_i⌋ (numpy's arithmetic, to the bit)."""
+    N = weights.shape[0]
+    total = _pairwise_sum(weights, 0, N)
+    frac = np.empty(N)
+    counts = np.empty(N, dtype=np.int64)
+    det = 0
+    for i in range(N):
+        scaled = N * weights[i] / total
+        c = np.int64(np.floor(scaled))
+        counts[i] = c
+        frac[i] = scaled - c
+        det += c
+    idx = np.empty(det, dtype=np.int64)
+    k = 0
+    for i in range(N):
+        for _ in range(counts[i]):
+            idx[k] = i
+            k += 1
+    return idx, frac
+
+
+@numba.njit(cache=True)
+def _residual_finish(det, frac, u):  # type: ignore[no-untyped-def]
+    # the deterministic ancestors, then the rest drawn from the remainders (u sorted)
+    extra = _inverse_cdf(_cumsum(frac), u)
+    out = np.empty(det.shape[0] + extra.shape[0], dtype=np.int64)
+    out[: det.shape[0]] = det
+    out[det.shape[0]:] = extra
+    return out
 
 
 @numba.njit(cache=True)
@@ -73,16 +190,15 @@ def multinomial(weights: NDArray[np.float64], rng: np.random.Generator) -> NDArr
 
 def residual(weights: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.int64]:
     N = weights.shape[0]
-    scaled = N * weights / weights.sum()
-    counts = np.floor(scaled).astype(np.int64)
-    det = np.repeat(np.arange(N), counts)
+    det, frac = _residual_split(weights)
     rest = N - det.shape[0]
     if rest == 0:
-        return det
-    frac = scaled - counts
-    u = np.sort(rng.random(rest))
-    extra = _inverse_cdf(_cumsum(frac), u)
-    return np.concatenate([det, extra])
+        return det  # type: ignore[no-any-return]
+    return _residual_finish(det, frac, np.sort(rng.random(rest)))  # type: ignore[no-any-return]
+
+
+#: scheme ids of the filter's compiled loop (:mod:`deflect_cli.filterloop`), by name
+SCHEME_IDS = {"stratified": 0, "systematic": 1, "multinomial": 2, "residual": 3}
 
 
 SCHEMES: dict[str, Scheme] = {

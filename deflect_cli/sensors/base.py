@@ -20,6 +20,15 @@ contiguous. A term declares the frames it needs and adds its log-likelihood for 
 into an ``(N,)`` buffer, given the tick's observation. A missing observation (any NaN in it) is
 never passed in: the filter skips the term, the paper's rule that an unobserved sensor
 contributes log-likelihood 0.
+
+Compiled terms: the filter runs its ticks in compiled chunks (:mod:`deflect_cli.filterloop`)
+when every term can be evaluated there, which a Python ``loglik`` cannot. A term opts in with
+:meth:`Term.kernel`, a :class:`KernelSpec` naming one of the built-in kernels of
+:mod:`deflect_cli.sensors.kernels` (von Mises per joint, Gaussian position, Bingham
+orientation, pose = Gaussian + Bingham) with its parameters, and
+:meth:`Term.kernel_observations`, the per-tick rows that kernel reads. A term without one (the
+default: a new kind's term written in numpy) keeps working: the filter then runs its Python
+step loop, with the same results.
 """
 
 from __future__ import annotations
@@ -43,8 +52,8 @@ if TYPE_CHECKING:
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-__all__ = ["ObservationSeries", "PrepareContext", "SensorKind", "StepContext", "Term",
-           "frames_needed"]
+__all__ = ["KernelSpec", "ObservationSeries", "PrepareContext", "SensorKind", "StepContext",
+           "Term", "frames_needed"]
 
 
 # --------------------------------------------------------------------------- likelihood terms
@@ -57,6 +66,35 @@ class StepContext:
     theta: FloatArray  # (m, N)
     pos: FloatArray  # (F, 3, N)
     quat: FloatArray  # (F, 4, N)
+
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """A term as one of the compiled loop's likelihood kernels, with its parameters packed.
+
+    ``kernel`` is a name of :data:`deflect_cli.sensors.kernels.KERNELS`; each reads its own
+    fields (the others keep their defaults):
+
+    * ``"von_mises"``: ``kappa``, ``log_norm`` (m,) per joint; reads θref (m,), NaN joints
+      skipped;
+    * ``"gaussian3"``: ``position_frame``, ``Linv`` (3, 3) lower triangular with Σ⁻¹ =
+      Linvᵀ Linv, ``gauss_log_norm``; reads the position (3,);
+    * ``"bingham"``: ``orientation_frame``, ``A`` (4, 4) with density ∝ exp(rᵀ A r),
+      ``bingham_log_norm``; reads the unit quaternion (4,) xyzw;
+    * ``"pose"``: both of the last two; reads the position, then the unit quaternion (7,).
+
+    Frames are indices in the filter's FK, as :meth:`Term.bind` learns them.
+    """
+
+    kernel: str
+    kappa: FloatArray | None = None
+    log_norm: FloatArray | None = None
+    position_frame: int = 0
+    Linv: FloatArray | None = None
+    gauss_log_norm: float = 0.0
+    orientation_frame: int = 0
+    A: FloatArray | None = None
+    bingham_log_norm: float = 0.0
 
 
 class Term(ABC):
@@ -79,9 +117,36 @@ class Term(ABC):
         """Whether this step's observation is missing (any NaN): the term is then skipped."""
         return bool(np.isnan(obs).any())
 
+    def missing(self, obs: FloatArray) -> NDArray[np.bool_]:
+        """:meth:`is_missing` of every row of ``obs (T, obs_size)``: (T,) bool."""
+        if type(self).is_missing is Term.is_missing:
+            return np.asarray(np.isnan(obs).any(axis=1))
+        return np.array([self.is_missing(o) for o in obs], dtype=np.bool_)
+
     @abstractmethod
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         """Write the log-likelihood of observation ``obs (obs_size,)`` into ``out (N,)``."""
+
+    def kernel(self) -> KernelSpec | None:
+        """This term as a compiled kernel (after :meth:`bind`), or None: the filter then runs
+        its Python step loop. A term that returns one must compute in :meth:`loglik` exactly
+        what that kernel computes on :meth:`kernel_observations`."""
+        return None
+
+    def kernel_observations(self, obs: FloatArray) -> FloatArray:
+        """The rows the kernel reads, from ``obs (T, obs_size)`` (rows that are
+        :meth:`missing` are never read); by default the observations themselves."""
+        return obs
+
+
+def unit_rows(obs: FloatArray) -> FloatArray:
+    """Each row with a value divided by its norm, ``o / sqrt(o @ o)`` as the terms' ``loglik``
+    computes it (a vectorised norm may differ in the last bit); NaN rows stay NaN."""
+    out = np.full(obs.shape, np.nan)
+    for t in np.flatnonzero(~np.isnan(obs).any(axis=1)):
+        o = obs[t]
+        out[t] = o / np.sqrt(o @ o)
+    return out
 
 
 def frames_needed(terms: Sequence[Term]) -> tuple[str, ...]:

@@ -44,12 +44,14 @@ from deflect_cli.io.reader import StreamRequest
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors.base import (
     FloatArray,
+    KernelSpec,
     ObservationSeries,
     PrepareContext,
     SensorKind,
     StepContext,
     Term,
     drops,
+    unit_rows,
 )
 from deflect_cli.sensors.kernels import bingham_kernel
 from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, StreamCounts, TimeSource
@@ -122,7 +124,16 @@ class FrameOrientation(Term):
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         q = obs / np.sqrt(obs @ obs)
-        bingham_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, out)
+        bingham_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, out, 0,
+                       out.shape[0])
+
+    def kernel(self) -> KernelSpec:
+        return KernelSpec("bingham", orientation_frame=self._fidx[0], A=self._A,
+                          bingham_log_norm=self._log_norm)
+
+    def kernel_observations(self, obs: FloatArray) -> FloatArray:
+        """The unit quaternions, normalised row by row exactly as :meth:`loglik` does."""
+        return unit_rows(obs)
 
 
 def align_yaw(robot: RobotModel, pose: PoseSeries, frame: str, ref: JointStateSeries,

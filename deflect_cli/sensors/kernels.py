@@ -5,6 +5,16 @@ They are the filter's per-step hot path (one call per term and step over all par
 they are compiled loops over the ``(…, N)`` particle layout. Each one equals its reference
 density in :mod:`deflect_cli.distributions` (``vonmises_logpdf``, ``gaussian_logpdf``,
 ``bingham_logpdf``); the tests check them against those on random inputs.
+
+Each kernel fills ``out[n0:n1]`` for the particles ``n0 .. n1 − 1``: the terms call them on all
+particles (``0, N``), the filter's compiled loop (:mod:`deflect_cli.filterloop`) block by block.
+The loops run over views indexed from 0 (a loop index that may be negative makes numba wrap it
+at every access, and LLVM then cannot vectorise the loop); a particle's value does not depend
+on the range it is computed in, as long as ranges start at multiples of the vector width (the
+filter's blocks do: :data:`~deflect_cli.filterloop.BLOCK`).
+
+The terms' packed form for the compiled loop (:class:`~deflect_cli.sensors.base.KernelSpec`)
+names one of :data:`KERNELS`; :func:`term_kernel` is that dispatch.
 """
 
 from __future__ import annotations
@@ -13,42 +23,58 @@ import numba
 
 from deflect_cli.fastmath import FLAGS, sincos
 
+#: the compiled loop's likelihood kernels, by id (``KernelSpec.kernel``)
+VON_MISES, GAUSSIAN3, BINGHAM, POSE = 0, 1, 2, 3
+KERNELS = {"von_mises": VON_MISES, "gaussian3": GAUSSIAN3, "bingham": BINGHAM, "pose": POSE}
+
 
 @numba.njit(cache=True, fastmath=FLAGS)
-def vm_kernel(theta, u, kappa, log_norm, out):  # type: ignore[no-untyped-def]
-    m, N = theta.shape
-    for n in range(N):
-        out[n] = 0.0
+def vm_kernel(theta, u, kappa, log_norm, out, n0, n1):  # type: ignore[no-untyped-def]
+    """Σ_j VM(κ_j)(u_j − θ_j) over the joints with a value (NaN: absent at this tick)."""
+    m = theta.shape[0]
+    o = out[n0:n1]
+    for i in range(o.shape[0]):
+        o[i] = 0.0
     for j in range(m):
         uj = u[j]
         if uj != uj:  # NaN: joint absent at this tick
             continue
         k = kappa[j]
         c = -log_norm[j] - k
-        for n in range(N):
-            out[n] += k * sincos(uj - theta[j, n])[1] + c
+        th = theta[j, n0:n1]
+        for i in range(o.shape[0]):
+            o[i] += k * sincos(uj - th[i])[1] + c
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
-def gauss3_kernel(pos, f, p_obs, Linv, log_norm, out):  # type: ignore[no-untyped-def]
-    N = pos.shape[2]
-    for n in range(N):
-        d0 = p_obs[0] - pos[f, 0, n]
-        d1 = p_obs[1] - pos[f, 1, n]
-        d2 = p_obs[2] - pos[f, 2, n]
+def gauss3_kernel(pos, f, p_obs, Linv, log_norm, out, n0, n1):  # type: ignore[no-untyped-def]
+    """N(0, Σ) on p_obs − pos[f], Σ⁻¹ = Linvᵀ Linv (Linv lower triangular)."""
+    px = pos[f, 0, n0:n1]
+    py = pos[f, 1, n0:n1]
+    pz = pos[f, 2, n0:n1]
+    o = out[n0:n1]
+    for i in range(o.shape[0]):
+        d0 = p_obs[0] - px[i]
+        d1 = p_obs[1] - py[i]
+        d2 = p_obs[2] - pz[i]
         z0 = Linv[0, 0] * d0
         z1 = Linv[1, 0] * d0 + Linv[1, 1] * d1
         z2 = Linv[2, 0] * d0 + Linv[2, 1] * d1 + Linv[2, 2] * d2
-        out[n] = -0.5 * (z0 * z0 + z1 * z1 + z2 * z2) - log_norm
+        o[i] = -0.5 * (z0 * z0 + z1 * z1 + z2 * z2) - log_norm
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
-def bingham_kernel(quat, f, q, A, log_norm, out):  # type: ignore[no-untyped-def]
-    N = quat.shape[2]
+def bingham_kernel(quat, f, q, A, log_norm, out, n0, n1):  # type: ignore[no-untyped-def]
+    """Bingham with exp(rᵀ A r) on r = q ⊙ conj(quat[f]) (xyzw)."""
     qx, qy, qz, qw = q[0], q[1], q[2], q[3]
-    for n in range(N):
+    ex = quat[f, 0, n0:n1]
+    ey = quat[f, 1, n0:n1]
+    ez = quat[f, 2, n0:n1]
+    ew = quat[f, 3, n0:n1]
+    o = out[n0:n1]
+    for i in range(o.shape[0]):
         # r = q_obs ⊙ conj(p)
-        px, py, pz, pw = -quat[f, 0, n], -quat[f, 1, n], -quat[f, 2, n], quat[f, 3, n]
+        px, py, pz, pw = -ex[i], -ey[i], -ez[i], ew[i]
         r0 = qw * px + qx * pw + qy * pz - qz * py
         r1 = qw * py - qx * pz + qy * pw + qz * px
         r2 = qw * pz + qx * py - qy * px + qz * pw
@@ -56,4 +82,31 @@ def bingham_kernel(quat, f, q, A, log_norm, out):  # type: ignore[no-untyped-def
         s = (A[0, 0] * r0 * r0 + A[1, 1] * r1 * r1 + A[2, 2] * r2 * r2 + A[3, 3] * r3 * r3
              + 2.0 * (A[0, 1] * r0 * r1 + A[0, 2] * r0 * r2 + A[0, 3] * r0 * r3
                       + A[1, 2] * r1 * r2 + A[1, 3] * r1 * r3 + A[2, 3] * r2 * r3))
-        out[n] = s - log_norm
+        o[i] = s - log_norm
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _add_into(out, tmp, n0, n1):  # type: ignore[no-untyped-def]
+    o = out[n0:n1]
+    t = tmp[n0:n1]
+    for i in range(o.shape[0]):
+        o[i] += t[i]
+
+
+@numba.njit(cache=True)
+def term_kernel(kid, theta, pos, quat, obs, frames, kappa, vm_norm, Linv, g_norm, A, b_norm,  # type: ignore[no-untyped-def]
+                out, tmp, n0, n1):
+    """The log-likelihood of one packed term (``KernelSpec``) for particles ``n0 .. n1 − 1``
+    into ``out``: ``obs`` its packed observation (von Mises: θref (m,); Gaussian: p (3,);
+    Bingham: the unit quaternion (4,); pose: p then the unit quaternion), ``frames`` its FK
+    indices (position, orientation), the rest its parameters; ``tmp`` scratch (N,)."""
+    if kid == VON_MISES:
+        vm_kernel(theta, obs, kappa, vm_norm, out, n0, n1)
+    elif kid == GAUSSIAN3:
+        gauss3_kernel(pos, frames[0], obs[:3], Linv, g_norm, out, n0, n1)
+    elif kid == BINGHAM:
+        bingham_kernel(quat, frames[1], obs[:4], A, b_norm, out, n0, n1)
+    else:  # POSE: the Gaussian, plus the Bingham on the orientation
+        gauss3_kernel(pos, frames[0], obs[:3], Linv, g_norm, out, n0, n1)
+        bingham_kernel(quat, frames[1], obs[3:7], A, b_norm, tmp, n0, n1)
+        _add_into(out, tmp, n0, n1)

@@ -29,12 +29,14 @@ from deflect_cli.io.reader import StreamRequest
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors.base import (
     FloatArray,
+    KernelSpec,
     ObservationSeries,
     PrepareContext,
     SensorKind,
     StepContext,
     Term,
     drops,
+    unit_rows,
 )
 from deflect_cli.sensors.kernels import bingham_kernel, gauss3_kernel
 from deflect_cli.series import PoseSeries, TimeSource
@@ -95,13 +97,29 @@ class FramePose(Term):
             self._tmp = np.empty(0)
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
-        gauss3_kernel(ctx.pos, self._fidx[0], obs[:3], self._Linv, self._log_norm, out)
+        N = out.shape[0]
+        gauss3_kernel(ctx.pos, self._fidx[0], obs[:3], self._Linv, self._log_norm, out, 0, N)
         if self.lam is not None:
             if self._tmp.shape != out.shape:
                 self._tmp = np.empty_like(out)
             q = obs[3:] / np.sqrt(obs[3:] @ obs[3:])
-            bingham_kernel(ctx.quat, self._fidx[1], q, self._A, self._q_log_norm, self._tmp)
+            bingham_kernel(ctx.quat, self._fidx[1], q, self._A, self._q_log_norm, self._tmp,
+                           0, N)
             out += self._tmp
+
+    def kernel(self) -> KernelSpec:
+        if self.lam is None:
+            return KernelSpec("gaussian3", position_frame=self._fidx[0], Linv=self._Linv,
+                              gauss_log_norm=self._log_norm)
+        return KernelSpec("pose", position_frame=self._fidx[0], Linv=self._Linv,
+                          gauss_log_norm=self._log_norm, orientation_frame=self._fidx[1],
+                          A=self._A, bingham_log_norm=self._q_log_norm)
+
+    def kernel_observations(self, obs: FloatArray) -> FloatArray:
+        """The position, and the unit quaternion normalised as :meth:`loglik` does."""
+        if self.lam is None:
+            return obs[:, :3]
+        return np.concatenate([obs[:, :3], unit_rows(obs[:, 3:])], axis=1)
 
 
 class MarkerKind(SensorKind):

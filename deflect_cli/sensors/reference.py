@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.special import i0e
 
 from deflect_cli.configkeys import key, number, number_or_numbers, optional, string
@@ -20,6 +20,7 @@ from deflect_cli.errors import ConfigError, TopicError
 from deflect_cli.io.reader import StreamRequest
 from deflect_cli.sensors.base import (
     FloatArray,
+    KernelSpec,
     ObservationSeries,
     PrepareContext,
     SensorKind,
@@ -62,8 +63,14 @@ class ReferenceAngles(Term):
     def is_missing(self, obs: FloatArray) -> bool:
         return bool(np.isnan(obs).all())
 
+    def missing(self, obs: FloatArray) -> NDArray[np.bool_]:
+        return np.asarray(np.isnan(obs).all(axis=1))
+
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
-        vm_kernel(ctx.theta, obs, self.kappa, self._log_norm, out)
+        vm_kernel(ctx.theta, obs, self.kappa, self._log_norm, out, 0, out.shape[0])
+
+    def kernel(self) -> KernelSpec:
+        return KernelSpec("von_mises", kappa=self.kappa, log_norm=self._log_norm)
 
 
 class ReferenceKind(SensorKind):

@@ -1,0 +1,799 @@
+"""The particle filter's compiled pieces, and its tick loop compiled as a whole.
+
+Role: :class:`~deflect_cli.filter.ParticleFilter` keeps the state and runs a recording; this
+module holds what a tick computes. :func:`run_chunk` runs a chunk of ticks in one compiled call
+(predict, θeff, FK, every term, weigh with the collapse rule, the terms' posterior means,
+summarise, resample) and writes the chunk's rows; Python only runs between chunks (progress,
+Ctrl-C). The Python step (``ParticleFilter.step``, the reference, and the path for terms that
+have no compiled kernel) calls the same pieces one by one, so both give the same bits.
+
+Why hand-written and compiled as a whole: the per-particle loop is the hot path. The kernels
+of a step at N = 2048 took ~200 µs, and a Python step around them ~300-450 µs (the Python
+between the kernels: a dozen dispatches, numpy temporaries, the random draws); a chunk pays
+that once per chunk of ticks instead of once per tick.
+
+Terms (pluggable): a term that can run here describes itself as a
+:class:`~deflect_cli.sensors.base.KernelSpec`, one of the built-in kernels of
+:mod:`deflect_cli.sensors.kernels` (von Mises per joint, Gaussian position, Bingham
+orientation, pose = Gaussian + Bingham) with its parameters; the filter packs the specs into
+arrays per parameter (one row per term) and the loop dispatches on the kernel id
+(:func:`deflect_cli.sensors.kernels.term_kernel`). The observations are packed once per run:
+each term's :meth:`~deflect_cli.sensors.base.Term.kernel_observations` (e.g. quaternions
+normalised as its ``loglik`` does) side by side in one (T, W) array, and a (T, K) table of
+which terms have data at each tick. A term with no spec (a new kind's numpy term) makes the
+filter run its Python step loop instead; numba's first-class functions would let kinds bring
+their own compiled kernels, but a chunk calling them could not be cached.
+
+Blocks: particle loops run over blocks of :data:`BLOCK` particles, and every sum over particles
+(the weights' normaliser and ESS, the terms' posterior means, the circular means, the interval's
+histogram) is a sum per block, then over the blocks in order, in both paths. With N ≤ BLOCK
+(the default 2048) that is the single-loop sum of before, to the bit; beyond, it is what makes
+the result independent of how blocks are spread over threads. Elementwise kernels give the same
+value for a particle whatever range they are called on, since the ranges start at multiples of
+BLOCK (a multiple of every vector width).
+
+Random numbers: drawn from the filter's numpy Generator inside the compiled loop
+(``next_uint64`` / ``next_double`` of its bit generator: the same stream, in the same order as
+the Python step draws them with numpy: the system noise's 32-bit words, the compliance
+errors' words, then the resampling uniforms), always on one thread before the parallel parts,
+so they do not depend on the thread count.
+
+Threads (``filter.threads``): with ``parallel`` the block loops are numba ``prange`` loops
+(blocks in any order on any thread; each block's FK has its own work area); the serial parts
+are the draws, the resampling's merge and the blocks' sums in order. Results are the same
+bits for any thread count.
+
+Conventions: particles (R, N) with R = m + compliance errors (rows m..), joint-major as in
+filter.py; weights normalised, log-weights with the maximum subtracted; a tick's rows: mean,
+lo, hi (m,), ESS, log-evidence increment, per-term posterior-weighted mean log-likelihood (K,).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numba
+import numpy as np
+from numba.np.random.generator_core import next_double, next_uint64
+
+from deflect_cli.fastmath import FLAGS, sincos
+from deflect_cli.fastmath import wrap as fm_wrap
+from deflect_cli.kinematics import fk_kernel
+from deflect_cli.noise import add_noise_range
+from deflect_cli.resampling import _cumsum, _inverse_cdf, _residual_finish, _residual_split, _strata
+from deflect_cli.sensors.kernels import term_kernel
+
+#: particles per block (a compile-time constant; see the module docstring)
+BLOCK = 2048
+#: bins of the interval's histogram (filter._weighted_quantiles)
+HIST_BINS = 256
+#: the ESS fraction below which a tick counts as degenerate (filter.LOW_ESS)
+LOW_ESS = 0.01
+
+_LITTLE = sys.byteorder == "little"
+
+
+def blocks(N: int) -> int:
+    """The number of blocks of N particles."""
+    return (N + BLOCK - 1) // BLOCK
+
+
+# --------------------------------------------------------------------------- random numbers
+
+
+@numba.njit(cache=True)
+def draw_words(bitgen, words, n):  # type: ignore[no-untyped-def]
+    """n 32-bit words into ``words`` (≥ n rounded up to even), as numpy's
+    ``random_raw((n + 1) // 2).view(np.uint32)`` gives them (noise._random_words)."""
+    for i in range((n + 1) // 2):
+        u = next_uint64(bitgen)
+        lo = np.uint32(u & np.uint64(0xFFFFFFFF))
+        hi = np.uint32(u >> np.uint64(32))
+        if _LITTLE:
+            words[2 * i] = lo
+            words[2 * i + 1] = hi
+        else:
+            words[2 * i] = hi
+            words[2 * i + 1] = lo
+
+
+@numba.njit(cache=True)
+def _draw_doubles(bitgen, out, n):  # type: ignore[no-untyped-def]
+    # numpy's Generator.random(n)
+    for i in range(n):
+        out[i] = next_double(bitgen)
+
+
+# --------------------------------------------------------------------------- predict
+
+
+@numba.njit(cache=True)
+def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, e_body, e_tail,  # type: ignore[no-untyped-def]
+                  e_step, n0, n1):
+    """Particles n0..n1−1: x ← wrap(ρ·x + v) on the m angle rows (offset: ρ per joint, else
+    1), unresolved joints back to 0, the compliance errors (rows m..) plus their jitter."""
+    if offset:
+        for j in range(m):
+            r = rho[j]
+            xr = x[j, n0:n1]
+            for i in range(xr.shape[0]):
+                xr[i] *= r
+    add_noise_range(x, words, body, tail, n0, n1)
+    for j in range(m):
+        if not resolved[j]:
+            xr = x[j, n0:n1]
+            for i in range(xr.shape[0]):
+                xr[i] = 0.0
+    E = e_step.shape[0]
+    if E:
+        # N(0, 1) from the von Mises table of κ = 1e4 scaled by 100 (filter.predict)
+        for i in range(E):
+            zr = e_z[i, n0:n1]
+            for k in range(zr.shape[0]):
+                zr[k] = 0.0
+        add_noise_range(e_z, e_words, e_body, e_tail, n0, n1)
+        for i in range(E):
+            s = e_step[i]
+            xr = x[m + i, n0:n1]
+            zr = e_z[i, n0:n1]
+            for k in range(xr.shape[0]):
+                xr[k] += s * zr[k]
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _shift_wrap(x, ref, out, n0, n1):  # type: ignore[no-untyped-def]
+    m = out.shape[0]
+    for j in range(m):
+        r = ref[j]
+        xr = x[j, n0:n1]
+        o = out[j, n0:n1]
+        for i in range(o.shape[0]):
+            o[i] = fm_wrap(xr[i] + r)
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _shift_wrap_e(x, e_joint, ref, g, out, n0, n1):  # type: ignore[no-untyped-def]
+    """θ = wrap(Δ + μ + e·g): rows 0..m−1 of x are Δ, row m + i the compliance error e of joint
+    e_joint[i]; g the gravity torque of this tick."""
+    m = out.shape[0]
+    for j in range(m):
+        r = ref[j]
+        xr = x[j, n0:n1]
+        o = out[j, n0:n1]
+        for i in range(o.shape[0]):
+            o[i] = xr[i] + r
+    for k in range(e_joint.shape[0]):
+        j = e_joint[k]
+        gj = g[j]
+        er = x[m + k, n0:n1]
+        o = out[j, n0:n1]
+        for i in range(o.shape[0]):
+            o[i] += gj * er[i]
+    for j in range(m):
+        o = out[j, n0:n1]
+        for i in range(o.shape[0]):
+            o[i] = fm_wrap(o[i])
+
+
+@numba.njit(cache=True)
+def theta_block(x, offset, e_joint, ref, g, theta, n0, n1):  # type: ignore[no-untyped-def]
+    """θeff of particles n0..n1−1: the offset state adds μ (and e·g), the absolute copies."""
+    if e_joint.shape[0]:
+        _shift_wrap_e(x, e_joint, ref, g, theta, n0, n1)
+    elif offset:
+        _shift_wrap(x, ref, theta, n0, n1)
+    else:
+        for j in range(theta.shape[0]):
+            xr = x[j, n0:n1]
+            o = theta[j, n0:n1]
+            for i in range(o.shape[0]):
+                o[i] = xr[i]
+
+
+# --------------------------------------------------------------------------- weigh
+
+
+@numba.njit(cache=True)
+def scan_block(ll, check, finite, b, n0, n1):  # type: ignore[no-untyped-def]
+    """The collapse rule's scan of block b: a NaN log-likelihood is −inf; finite[b, k] says
+    whether checked term k has any finite value in the block."""
+    for k in range(ll.shape[0]):
+        if not check[k]:
+            continue
+        row = ll[k, n0:n1]
+        anyfinite = False
+        for i in range(row.shape[0]):
+            v = row[i]
+            if v != v:
+                row[i] = -np.inf
+            elif v > -np.inf:
+                anyfinite = True
+        finite[b, k] = anyfinite
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _sum_active(terms_ll, use, logw_prev, total, n0, n1):  # type: ignore[no-untyped-def]
+    t = total[n0:n1]
+    lw = logw_prev[n0:n1]
+    for i in range(t.shape[0]):
+        t[i] = lw[i]
+    for k in range(terms_ll.shape[0]):
+        if use[k]:
+            r = terms_ll[k, n0:n1]
+            for i in range(t.shape[0]):
+                t[i] += r[i]
+
+
+@numba.njit(cache=True)
+def _block_max(w, n0, n1):  # type: ignore[no-untyped-def]
+    mx = -np.inf
+    v = w[n0:n1]
+    for i in range(v.shape[0]):
+        if v[i] > mx:
+            mx = v[i]
+    return mx
+
+
+@numba.njit(cache=True)
+def total_block(ll, use, logw, w, bmax, b, n0, n1):  # type: ignore[no-untyped-def]
+    """w = log w_prev + Σ used terms (block b), and the block's maximum."""
+    _sum_active(ll, use, logw, w, n0, n1)
+    bmax[b] = _block_max(w, n0, n1)
+
+
+@numba.njit(cache=True)
+def keep_block(logw, w, bmax, b, n0, n1):  # type: ignore[no-untyped-def]
+    """A collapsed step keeps the predictive weights (block b)."""
+    src = logw[n0:n1]
+    v = w[n0:n1]
+    for i in range(v.shape[0]):
+        v[i] = src[i]
+    bmax[b] = _block_max(w, n0, n1)
+
+
+@numba.njit(cache=True)
+def exp_block(w, mx, btot, b, n0, n1):  # type: ignore[no-untyped-def]
+    """w ← exp(w − max) in block b; btot[b] its sum (in order)."""
+    v = w[n0:n1]
+    tot = 0.0
+    for i in range(v.shape[0]):
+        v[i] = np.exp(v[i] - mx)
+        tot += v[i]
+    btot[b] = tot
+
+
+@numba.njit(cache=True)
+def normalise_block(w, inv, bss, b, n0, n1):  # type: ignore[no-untyped-def]
+    """w ← w / Σw in block b; bss[b] its Σw² (in order)."""
+    v = w[n0:n1]
+    ss = 0.0
+    for i in range(v.shape[0]):
+        v[i] *= inv
+        ss += v[i] * v[i]
+    bss[b] = ss
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def term_means_block(terms_ll, use, w, part, b, n0, n1):  # type: ignore[no-untyped-def]
+    """part[b, k] = Σ_n w_n ℓ_k,n over block b for the used terms (particles of zero weight do
+    not count: their ℓ may be −inf)."""
+    wv = w[n0:n1]
+    for k in range(terms_ll.shape[0]):
+        acc = 0.0
+        if use[k]:
+            r = terms_ll[k, n0:n1]
+            for i in range(wv.shape[0]):
+                if wv[i] > 0.0:
+                    acc += wv[i] * r[i]
+        part[b, k] = acc
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def circular_block(theta, w, part, b, n0, n1):  # type: ignore[no-untyped-def]
+    """part[b, j] = (Σ w sin θ_j, Σ w cos θ_j) over block b."""
+    wv = w[n0:n1]
+    for j in range(theta.shape[0]):
+        S = 0.0
+        C = 0.0
+        th = theta[j, n0:n1]
+        for i in range(wv.shape[0]):
+            sn, cs = sincos(th[i])
+            S += wv[i] * sn
+            C += wv[i] * cs
+        part[b, j, 0] = S
+        part[b, j, 1] = C
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def circular_means(cpart, nb, mean):  # type: ignore[no-untyped-def]
+    """The weighted circular mean per joint from the blocks' sums (in block order)."""
+    for j in range(mean.shape[0]):
+        S = cpart[0, j, 0]
+        C = cpart[0, j, 1]
+        for b in range(1, nb):
+            S += cpart[b, j, 0]
+            C += cpart[b, j, 1]
+        mean[j] = np.arctan2(S, C)
+
+
+@numba.njit(cache=True)
+def combine(part, nb):  # type: ignore[no-untyped-def]
+    """Σ over the first nb blocks of part (nb, …), in block order: part[0] itself for one."""
+    out = part[0].copy()
+    for b in range(1, nb):
+        out += part[b]
+    return out
+
+
+@numba.njit(cache=True)
+def _sum_blocks(v, nb):  # type: ignore[no-untyped-def]
+    s = v[0]
+    for b in range(1, nb):
+        s += v[b]
+    return s
+
+
+# --------------------------------------------------------------------------- summarise
+
+
+@numba.njit(cache=True)
+def wrap_block(theta, mean, d, dmin, dmax, b, n0, n1):  # type: ignore[no-untyped-def]
+    """d = wrap(θ − mean) per joint in block b, and its extremes."""
+    for j in range(theta.shape[0]):
+        mu = mean[j]
+        th = theta[j, n0:n1]
+        dv = d[j, n0:n1]
+        lo_v = np.inf
+        hi_v = -np.inf
+        for i in range(dv.shape[0]):
+            dv[i] = fm_wrap(th[i] - mu)
+            lo_v = min(lo_v, dv[i])
+            hi_v = max(hi_v, dv[i])
+        dmin[b, j] = lo_v
+        dmax[b, j] = hi_v
+
+
+@numba.njit(cache=True)
+def hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, n1):  # type: ignore[no-untyped-def]
+    """Histogram of d per joint in block b: each particle's bin (of HIST_BINS over [lo, hi])
+    and the bins' weights."""
+    wv = w[n0:n1]
+    for j in range(d.shape[0]):
+        h = hist[b, j]
+        for i in range(h.shape[0]):
+            h[i] = 0.0
+        if hi_v[j] <= lo_v[j]:
+            continue
+        lo = lo_v[j]
+        scale = HIST_BINS / (hi_v[j] - lo)
+        dv = d[j, n0:n1]
+        bv = bins[j, n0:n1]
+        for i in range(dv.shape[0]):
+            c = int((dv[i] - lo) * scale)
+            bv[i] = c
+            h[c] += wv[i]
+
+
+@numba.njit(cache=True)
+def _select(d, w, bins, hist, p, hi_v):  # type: ignore[no-untyped-def]
+    # the smallest d whose cumulative weight (ascending d) reaches p: the bin that holds it,
+    # then that bin's few values sorted
+    acc = 0.0
+    c = 0
+    while c < HIST_BINS and acc + hist[c] < p:
+        acc += hist[c]
+        c += 1
+    N = d.shape[0]
+    cnt = 0
+    for n in range(N):
+        if bins[n] == c:
+            cnt += 1
+    vals = np.empty(cnt)
+    ws = np.empty(cnt)
+    k = 0
+    for n in range(N):
+        if bins[n] == c:
+            vals[k] = d[n]
+            ws[k] = w[n]
+            k += 1
+    order = np.argsort(vals)
+    out = vals[order[cnt - 1]] if cnt > 0 else hi_v
+    for i in range(cnt):
+        acc += ws[order[i]]
+        if acc >= p:
+            out = vals[order[i]]
+            break
+    return out
+
+
+@numba.njit(cache=True)
+def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi):  # type: ignore[no-untyped-def]
+    """The interval around each joint's mean from the blocks' histograms (inverted-CDF
+    weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean."""
+    p_lo = 0.5 * (1.0 - level)
+    p_hi = 0.5 * (1.0 + level)
+    for j in range(d.shape[0]):
+        lo_v = dmin[0, j]
+        hi_v = dmax[0, j]
+        for b in range(1, nb):
+            lo_v = min(lo_v, dmin[b, j])
+            hi_v = max(hi_v, dmax[b, j])
+        if hi_v <= lo_v:
+            ql = lo_v
+            qh = lo_v
+        else:
+            h = hist[0, j].copy()
+            for b in range(1, nb):
+                h += hist[b, j]
+            ql = _select(d[j], w, bins[j], h, p_lo, hi_v)
+            qh = _select(d[j], w, bins[j], h, p_hi, hi_v)
+        # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
+        # the tail mass sits on one side of the mean
+        mu = mean[j]
+        lo[j] = mu + min(ql, 0.0)
+        hi[j] = mu + max(qh, 0.0)
+
+
+@numba.njit(cache=True)
+def extremes(dmin, dmax, nb, lo_v, hi_v):  # type: ignore[no-untyped-def]
+    for j in range(lo_v.shape[0]):
+        lo_v[j] = dmin[0, j]
+        hi_v[j] = dmax[0, j]
+        for b in range(1, nb):
+            lo_v[j] = min(lo_v[j], dmin[b, j])
+            hi_v[j] = max(hi_v[j], dmax[b, j])
+
+
+@numba.njit(cache=True)
+def hold_unresolved(mean, lo, hi, ref0, resolved, prior_half):  # type: ignore[no-untyped-def]
+    """An unsampled joint: μ wrapped to [−π, π), and the prior's interval around it."""
+    for j in range(mean.shape[0]):
+        if not resolved[j]:
+            mu = (ref0[j] + np.pi) % (2 * np.pi) - np.pi
+            mean[j] = mu
+            lo[j] = mu - prior_half[j]
+            hi[j] = mu + prior_half[j]
+
+
+# --------------------------------------------------------------------------- resample
+
+
+@numba.njit(cache=True)
+def gather_block(x, idx, out, n0, n1):  # type: ignore[no-untyped-def]
+    for j in range(x.shape[0]):
+        xr = x[j]
+        o = out[j, n0:n1]
+        ir = idx[n0:n1]
+        for i in range(o.shape[0]):
+            o[i] = xr[ir[i]]
+
+
+@numba.njit(cache=True)
+def log_block(w, logw, n0, n1):  # type: ignore[no-untyped-def]
+    """log w in block n0..n1−1 (a zero weight is −inf, by design)."""
+    v = w[n0:n1]
+    o = logw[n0:n1]
+    for i in range(v.shape[0]):
+        o[i] = np.log(v[i])
+
+
+@numba.njit(cache=True)
+def _ancestors(scheme, bitgen, w, U):  # type: ignore[no-untyped-def]
+    # resampling.SCHEMES with the uniforms drawn from bitgen as numpy draws them there
+    N = w.shape[0]
+    if scheme == 0:  # stratified
+        _draw_doubles(bitgen, U, N)
+        return _strata(w, U)
+    if scheme == 1:  # systematic
+        u = next_double(bitgen)
+        for i in range(N):
+            U[i] = u
+        return _strata(w, U)
+    if scheme == 2:  # multinomial
+        _draw_doubles(bitgen, U, N)
+        return _inverse_cdf(_cumsum(w), np.sort(U))
+    det, frac = _residual_split(w)  # residual
+    rest = N - det.shape[0]
+    if rest == 0:
+        return det
+    _draw_doubles(bitgen, U, rest)
+    return _residual_finish(det, frac, np.sort(U[:rest]))
+
+
+# --------------------------------------------------------------------------- the tick loop
+
+
+@numba.njit(cache=True)
+def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2,  # type: ignore[no-untyped-def]
+                   e_body, e_tail, e_step, e_joint, ref0, g, theta, has_fk, fk_args, work,
+                   pos, quat, kid, act, obs, obs_off, frames, kappa, vm_norm, Linv, g_norm, A,
+                   b_norm, ll, tmp, check, finite):
+    # predict, θeff, FK and every active term for block b, and the collapse rule's scan
+    n0 = b * BLOCK
+    n1 = min(N, n0 + BLOCK)
+    predict_block(x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2, e_body,
+                  e_tail, e_step, n0, n1)
+    theta_block(x, offset, e_joint, ref0, g, theta, n0, n1)
+    if has_fk:
+        (parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident, need_pos,
+         need_quat) = fk_args
+        fk_kernel(theta, n0, n1, parent, col, kind, axis, qj, tj, ident, fparent, fq, ft,
+                  fident, need_pos, need_quat, work[b], pos, quat)
+    for k in range(kid.shape[0]):
+        if act[k]:
+            term_kernel(kid[k], theta, pos, quat, obs[obs_off[k]:obs_off[k + 1]], frames[k],
+                        kappa[k], vm_norm[k], Linv[k], g_norm[k], A[k], b_norm[k], ll[k],
+                        tmp, n0, n1)
+    scan_block(ll, check, finite, b, n0, n1)
+
+
+@numba.njit(cache=True)
+def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ignore[no-untyped-def]
+    n0 = b * BLOCK
+    n1 = min(N, n0 + BLOCK)
+    normalise_block(w, inv, bss, b, n0, n1)
+    term_means_block(ll, use2, w, tpart, b, n0, n1)
+    circular_block(theta, w, cpart, b, n0, n1)
+
+
+@numba.njit(cache=True, parallel=True)
+def run_chunk(parallel, rng, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
+              x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
+              m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
+              e_step, e_z, has_fk, fk_args, work, kid, obs_off, frames, kappa, vm_norm, Linv,
+              g_norm, A, b_norm, weighed, level, scheme, resample_below, w_uniform, logw_uniform,
+              words, e_words, U, d, bins, finite, bmax, btot, bss, tpart, cpart, dmin, dmax,
+              hist, out_mean, out_lo, out_hi, out_ess, out_inc, out_loglik, counts):
+    """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call;
+    the rows go to ``out_*[t − T0]``. ``counts``: low-ESS ticks, collapsed ticks, then each
+    term's dropped ticks, added to. Returns whether the particles now live in ``x_spare``
+    (the caller swaps its two buffers then). Everything else: ParticleFilter's state, packed
+    by ``ParticleFilter._chunk_args``; scratch sized by it."""
+    N = w.shape[0]
+    K = kid.shape[0]
+    nb = (N + BLOCK - 1) // BLOCK
+    E = e_step.shape[0]
+    bitgen = rng.bit_generator
+    swapped = False
+    check = np.zeros(K, dtype=np.bool_)
+    use = np.zeros(K, dtype=np.bool_)
+    use2 = np.zeros(K, dtype=np.bool_)
+    lo_v = np.empty(m)
+    hi_v = np.empty(m)
+    mean = np.empty(m)
+    lo = np.empty(m)
+    hi = np.empty(m)
+    words2 = words[: m * N].reshape((m, N))
+    e_words2 = e_words[: E * N].reshape((E, N))
+    for t in range(T0, T1):
+        r = t - T0
+        for j in range(m):
+            v = reference[t, j]
+            if v == v:
+                ref[j] = v
+                ref0[j] = v
+        if has_gravity:
+            for j in range(m):
+                g[j] = gravity[t, j]
+        for k in range(K):
+            check[k] = active[t, k] and weighed[k]
+        draw_words(bitgen, words, m * N)
+        if E:
+            draw_words(bitgen, e_words, E * N)
+        ob = obs[t]
+        act = active[t]
+        if parallel:
+            for b in numba.prange(nb):
+                _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
+                               e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
+                               has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
+                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+        else:
+            for b in range(nb):
+                _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
+                               e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
+                               has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
+                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+        # the collapse rule: a checked term with no finite value anywhere is dropped
+        for k in range(K):
+            use[k] = check[k]
+            if check[k]:
+                anyf = False
+                for b in range(nb):
+                    anyf = anyf or finite[b, k]
+                if not anyf:
+                    use[k] = False
+                    counts[2 + k] += 1
+            use2[k] = act[k] and (use[k] or not check[k])
+        if parallel:
+            for b in numba.prange(nb):
+                n0 = b * BLOCK
+                total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+        else:
+            for b in range(nb):
+                n0 = b * BLOCK
+                total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+        mx = bmax[0]
+        for b in range(1, nb):
+            mx = max(mx, bmax[b])
+        collapsed = not (mx > -np.inf)
+        if collapsed:  # keep the predictive weights
+            for b in range(nb):
+                n0 = b * BLOCK
+                keep_block(logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+            mx = bmax[0]
+            for b in range(1, nb):
+                mx = max(mx, bmax[b])
+            counts[1] += 1
+        if parallel:
+            for b in numba.prange(nb):
+                n0 = b * BLOCK
+                exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
+        else:
+            for b in range(nb):
+                n0 = b * BLOCK
+                exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
+        tot = _sum_blocks(btot, nb)
+        inv = 1.0 / tot
+        if parallel:
+            for b in numba.prange(nb):
+                _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart)
+        else:
+            for b in range(nb):
+                _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart)
+        ess = 1.0 / _sum_blocks(bss, nb)
+        inc = 0.0 if collapsed else mx + np.log(tot)
+        tm = combine(tpart, nb)
+        circular_means(cpart, nb, mean)
+        if parallel:
+            for b in numba.prange(nb):
+                n0 = b * BLOCK
+                wrap_block(theta, mean, d, dmin, dmax, b, n0, min(N, n0 + BLOCK))
+        else:
+            for b in range(nb):
+                n0 = b * BLOCK
+                wrap_block(theta, mean, d, dmin, dmax, b, n0, min(N, n0 + BLOCK))
+        extremes(dmin, dmax, nb, lo_v, hi_v)
+        if parallel:
+            for b in numba.prange(nb):
+                n0 = b * BLOCK
+                hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
+        else:
+            for b in range(nb):
+                n0 = b * BLOCK
+                hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
+        interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi)
+        hold_unresolved(mean, lo, hi, ref0, resolved, prior_half)
+        for j in range(m):
+            out_mean[r, j] = mean[j]
+            out_lo[r, j] = lo[j]
+            out_hi[r, j] = hi[j]
+        out_ess[r] = ess
+        out_inc[r] = inc
+        for k in range(K):
+            out_loglik[r, k] = tm[k] if use2[k] else 0.0
+        if ess < LOW_ESS * N:
+            counts[0] += 1
+        # resample: every step by default, else when ESS < resample_below · N
+        if resample_below >= 1.0 or ess < resample_below * N:
+            idx = _ancestors(scheme, bitgen, w, U)
+            if parallel:
+                for b in numba.prange(nb):
+                    n0 = b * BLOCK
+                    gather_block(x, idx, x_spare, n0, min(N, n0 + BLOCK))
+            else:
+                for b in range(nb):
+                    n0 = b * BLOCK
+                    gather_block(x, idx, x_spare, n0, min(N, n0 + BLOCK))
+            x, x_spare = x_spare, x
+            swapped = not swapped
+            for n in range(N):
+                w[n] = w_uniform
+                logw[n] = logw_uniform
+        else:
+            for b in range(nb):
+                n0 = b * BLOCK
+                log_block(w, logw, n0, min(N, n0 + BLOCK))
+    return swapped
+
+
+# --------------------------------------------------------------------------- the Python step's
+
+
+@numba.njit(cache=True)
+def weigh(ll, check, logw, w, finite, bmax, btot, bss):  # type: ignore[no-untyped-def]
+    """Combine the checked terms' log-likelihoods with the predictive log-weights, apply the
+    collapse rule, normalise into ``w`` (the blocks of :func:`run_chunk`, one after another).
+
+    Returns (log-evidence increment, ESS, dropped-term flags, collapsed)."""
+    K, N = ll.shape
+    nb = (N + BLOCK - 1) // BLOCK
+    for b in range(nb):
+        n0 = b * BLOCK
+        scan_block(ll, check, finite, b, n0, min(N, n0 + BLOCK))
+    dropped = np.zeros(K, dtype=np.bool_)
+    use = check.copy()
+    for k in range(K):
+        if check[k]:
+            anyf = False
+            for b in range(nb):
+                anyf = anyf or finite[b, k]
+            if not anyf:
+                dropped[k] = True
+                use[k] = False
+    for b in range(nb):
+        n0 = b * BLOCK
+        total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+    mx = bmax[0]
+    for b in range(1, nb):
+        mx = max(mx, bmax[b])
+    collapsed = not (mx > -np.inf)
+    if collapsed:
+        for b in range(nb):
+            n0 = b * BLOCK
+            keep_block(logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+        mx = bmax[0]
+        for b in range(1, nb):
+            mx = max(mx, bmax[b])
+    for b in range(nb):
+        n0 = b * BLOCK
+        exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
+    tot = _sum_blocks(btot, nb)
+    inv = 1.0 / tot
+    for b in range(nb):
+        n0 = b * BLOCK
+        normalise_block(w, inv, bss, b, n0, min(N, n0 + BLOCK))
+    ess = 1.0 / _sum_blocks(bss, nb)
+    if collapsed:
+        return 0.0, ess, dropped, True
+    # log Σ_i w_prev,i ℓ_i with Σ w_prev = 1 (logw_prev normalised)
+    return mx + np.log(tot), ess, dropped, False
+
+
+@numba.njit(cache=True)
+def term_means(ll, use, w, part, out):  # type: ignore[no-untyped-def]
+    """Posterior-weighted mean of each used term's log-likelihood, Σ_n w_n ℓ_k,n (0 for a term
+    not used at this step), block by block."""
+    N = w.shape[0]
+    nb = (N + BLOCK - 1) // BLOCK
+    for b in range(nb):
+        n0 = b * BLOCK
+        term_means_block(ll, use, w, part, b, n0, min(N, n0 + BLOCK))
+    tm = combine(part, nb)
+    for k in range(out.shape[0]):
+        out[k] = tm[k]
+
+
+@numba.njit(cache=True)
+def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart):  # type: ignore[no-untyped-def]
+    """Weighted circular mean per joint and the weighted quantiles of the angles wrapped
+    around it, block by block: the interval is [mean + q_lo, mean + q_hi]. Scratch: ``d``
+    (m, N), ``bins`` (m, N) int64, ``hist`` (blocks, m, HIST_BINS + 1), ``dmin``, ``dmax``
+    (blocks, m), ``cpart`` (blocks, m, 2)."""
+    N = w.shape[0]
+    nb = (N + BLOCK - 1) // BLOCK
+    for b in range(nb):
+        n0 = b * BLOCK
+        circular_block(theta, w, cpart, b, n0, min(N, n0 + BLOCK))
+    circular_means(cpart, nb, mean)
+    for b in range(nb):
+        n0 = b * BLOCK
+        wrap_block(theta, mean, d, dmin, dmax, b, n0, min(N, n0 + BLOCK))
+    lo_v = np.empty(mean.shape[0])
+    hi_v = np.empty(mean.shape[0])
+    extremes(dmin, dmax, nb, lo_v, hi_v)
+    for b in range(nb):
+        n0 = b * BLOCK
+        hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
+    interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi)
+
+
+def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
+    """The per-block scratch of the weigh and summary pieces for m joints, K terms, N
+    particles."""
+    nb = blocks(N)
+    return {"finite": np.zeros((nb, K), dtype=np.bool_), "bmax": np.zeros(nb),
+            "btot": np.zeros(nb), "bss": np.zeros(nb), "tpart": np.zeros((nb, K)),
+            "cpart": np.zeros((nb, m, 2)), "dmin": np.zeros((nb, m)), "dmax": np.zeros((nb, m)),
+            "hist": np.zeros((nb, m, HIST_BINS + 1)), "d": np.zeros((m, N)),
+            "bins": np.zeros((m, N), dtype=np.int64)}
