@@ -142,7 +142,7 @@ def _summarise(theta: FloatArray, w: FloatArray, level: float, mean: FloatArray,
     weights the two are equal."""
     scr = scratch(theta.shape[0], 0, theta.shape[1])
     summarise(theta, w, level, mean, lo, hi, scr["d"], scr["bins"], scr["hist"], scr["dmin"],
-              scr["dmax"], scr["cpart"])
+              scr["dmax"], scr["cpart"], scr["qbuf"])
 
 
 @dataclass
@@ -531,7 +531,7 @@ class ParticleFilter:
         hi = np.empty(self.m)
         sc = self._scratch
         summarise(self._theta, self._w, self.settings.level, mean, lo, hi, sc["d"], sc["bins"],
-                  sc["hist"], sc["dmin"], sc["dmax"], sc["cpart"])
+                  sc["hist"], sc["dmin"], sc["dmax"], sc["cpart"], sc["qbuf"])
         hold_unresolved(mean, lo, hi, self._ref0, self.resolved, self._prior_half)
         return mean, lo, hi
 
@@ -644,6 +644,10 @@ class ParticleFilter:
             t = res.steps
         if t >= T or flag.is_set():
             return
+        state = filterloop.pcg_state(self.rng)
+        if state is None:  # not numpy's PCG64: the stream is numpy's to draw
+            self._run_steps(reference, observations, gravity, res, t, T, progress, flag)
+            return
         args = self._chunk_args(specs, reference, observations, gravity)
         parallel = self.settings.threads > 1 and filterloop.blocks(self.N) > 1
         chunk = chunk_ticks(self.N)
@@ -651,10 +655,13 @@ class ParticleFilter:
         with _numba_threads(self.settings.threads if parallel else 1):
             while t < T and not flag.is_set():
                 t1 = min(T, (t // chunk + 1) * chunk)
-                swapped = filterloop.run_chunk(*(
-                    parallel, self.rng, t, t1, *args, res.mean[t:t1], res.lo[t:t1],
-                    res.hi[t:t1], res.ess[t:t1], res.log_evidence_step[t:t1],
-                    res.loglik[t:t1], counts))
+                try:
+                    swapped = filterloop.run_chunk(*(
+                        parallel, state, t, t1, *args, res.mean[t:t1], res.lo[t:t1],
+                        res.hi[t:t1], res.ess[t:t1], res.log_evidence_step[t:t1],
+                        res.loglik[t:t1], counts))
+                finally:
+                    filterloop.set_pcg_state(self.rng, state)
                 if swapped:
                     self._x, self._x_spare = self._x_spare, self._x
                     args[5], args[6] = self._x, self._x_spare
@@ -724,7 +731,8 @@ class ParticleFilter:
                 float(self.settings.resample_below), 1.0 / N, float(-np.log(N)),
                 np.zeros(m * N + 1, dtype=np.uint32), np.zeros(E * N + 1, dtype=np.uint32),
                 np.zeros(N), sc["d"], sc["bins"], sc["finite"], sc["bmax"], sc["btot"],
-                sc["bss"], sc["tpart"], sc["cpart"], sc["dmin"], sc["dmax"], sc["hist"]]
+                sc["bss"], sc["tpart"], sc["cpart"], sc["dmin"], sc["dmax"], sc["hist"],
+                sc["qbuf"]]
 
 
 def chunk_ticks(N: int) -> int:

@@ -32,11 +32,11 @@ the result independent of how blocks are spread over threads. Elementwise kernel
 value for a particle whatever range they are called on, since the ranges start at multiples of
 BLOCK (a multiple of every vector width).
 
-Random numbers: drawn from the filter's numpy Generator inside the compiled loop
-(``next_uint64`` / ``next_double`` of its bit generator: the same stream, in the same order as
-the Python step draws them with numpy: the system noise's 32-bit words, the compliance
-errors' words, then the resampling uniforms), always on one thread before the parallel parts,
-so they do not depend on the thread count.
+Random numbers: the filter's numpy Generator (PCG64) is stepped inside the compiled loop from
+its state, which is written back after each chunk: the same stream, in the same order as the
+Python step draws it with numpy (the system noise's 32-bit words, the compliance errors' words,
+then the resampling uniforms), always on one thread before the parallel parts, so the draws do
+not depend on the thread count.
 
 Threads (``filter.threads``): with ``parallel`` the block loops are numba ``prange`` loops
 (blocks in any order on any thread; each block's FK has its own work area); the serial parts
@@ -54,7 +54,9 @@ import sys
 
 import numba
 import numpy as np
-from numba.np.random.generator_core import next_double, next_uint64
+from llvmlite import ir
+from numba.core import types
+from numba.core.extending import intrinsic
 
 from deflect_cli.fastmath import FLAGS, sincos
 from deflect_cli.fastmath import wrap as fm_wrap
@@ -79,16 +81,82 @@ def blocks(N: int) -> int:
 
 
 # --------------------------------------------------------------------------- random numbers
+#
+# numpy's PCG64 (the filter's default_rng), stepped here: the 128-bit LCG state s ← s·M + inc,
+# the output XSL-RR(s) (O'Neill's pcg64; numpy's random_raw and the source of its doubles,
+# (x >> 11)·2⁻⁵³). The state is read from and written back to the Generator around each chunk
+# (PCG64.state), so the stream is the one numpy continues, and numpy's per-call overhead
+# (~8 ns a draw through the bit generator's function pointer, twice the step itself) is gone.
+
+_M_HI = np.uint64(2549297995355413924)
+_M_LO = np.uint64(4865540595714422341)
+_U32 = np.uint64(0xFFFFFFFF)
+_S11 = np.uint64(11)
+_S32 = np.uint64(32)
+_S58 = np.uint64(58)
+_S63 = np.uint64(63)
+_S64 = np.uint64(64)
+_ONE = np.uint64(1)
+_ZERO = np.uint64(0)
+
+
+@intrinsic
+def _mulhi(typingctx, a, b):  # type: ignore[no-untyped-def]
+    """The high 64 bits of the 128-bit product of two uint64."""
+    sig = types.uint64(types.uint64, types.uint64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        w = ir.IntType(128)
+        p = builder.mul(builder.zext(args[0], w), builder.zext(args[1], w))
+        return builder.trunc(builder.lshr(p, ir.Constant(w, 64)), ir.IntType(64))
+
+    return sig, codegen
+
+
+@numba.njit(inline="always")
+def _next64(st):  # type: ignore[no-untyped-def]
+    # st: (state hi, state lo, inc hi, inc lo) as uint64
+    sh, sl = st[0], st[1]
+    lo = sl * _M_LO
+    hi = _mulhi(sl, _M_LO) + sh * _M_LO + sl * _M_HI
+    lo2 = lo + st[3]
+    hi2 = hi + st[2] + (_ONE if lo2 < lo else _ZERO)
+    st[0] = hi2
+    st[1] = lo2
+    x = hi2 ^ lo2
+    r = hi2 >> _S58
+    return (x >> r) | (x << ((_S64 - r) & _S63))
+
+
+def pcg_state(rng: np.random.Generator) -> np.ndarray | None:
+    """The Generator's PCG64 state as (state hi, state lo, inc hi, inc lo) uint64, or None for
+    another bit generator (the filter then runs its Python steps)."""
+    bg = rng.bit_generator
+    if type(bg) is not np.random.PCG64:
+        return None
+    st = bg.state["state"]
+    mask = (1 << 64) - 1
+    return np.array([st["state"] >> 64, st["state"] & mask, st["inc"] >> 64, st["inc"] & mask],
+                    dtype=np.uint64)
+
+
+def set_pcg_state(rng: np.random.Generator, st: np.ndarray) -> None:
+    """Write a state from :func:`pcg_state` back into the Generator (its buffered 32-bit half,
+    which 64-bit draws never touch, is kept)."""
+    full = rng.bit_generator.state
+    full["state"] = {"state": (int(st[0]) << 64) | int(st[1]),
+                     "inc": (int(st[2]) << 64) | int(st[3])}
+    rng.bit_generator.state = full
 
 
 @numba.njit(cache=True)
-def draw_words(bitgen, words, n):  # type: ignore[no-untyped-def]
+def draw_words(st, words, n):  # type: ignore[no-untyped-def]
     """n 32-bit words into ``words`` (≥ n rounded up to even), as numpy's
     ``random_raw((n + 1) // 2).view(np.uint32)`` gives them (noise._random_words)."""
     for i in range((n + 1) // 2):
-        u = next_uint64(bitgen)
-        lo = np.uint32(u & np.uint64(0xFFFFFFFF))
-        hi = np.uint32(u >> np.uint64(32))
+        u = _next64(st)
+        lo = np.uint32(u & _U32)
+        hi = np.uint32(u >> _S32)
         if _LITTLE:
             words[2 * i] = lo
             words[2 * i + 1] = hi
@@ -98,10 +166,10 @@ def draw_words(bitgen, words, n):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _draw_doubles(bitgen, out, n):  # type: ignore[no-untyped-def]
-    # numpy's Generator.random(n)
+def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
+    """numpy's Generator.random(n) into out[:n]."""
     for i in range(n):
-        out[i] = next_double(bitgen)
+        out[i] = np.float64(_next64(st) >> _S11) * (1.0 / 9007199254740992.0)
 
 
 # --------------------------------------------------------------------------- predict
@@ -338,15 +406,17 @@ def _sum_blocks(v, nb):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def wrap_block(theta, mean, d, dmin, dmax, b, n0, n1):  # type: ignore[no-untyped-def]
-    """d = wrap(θ − mean) per joint in block b, and its extremes."""
+    """d = wrap(θ − mean) per joint in block b, and its extremes (two loops: the first
+    vectorises; strict IEEE arithmetic either way)."""
     for j in range(theta.shape[0]):
         mu = mean[j]
         th = theta[j, n0:n1]
         dv = d[j, n0:n1]
+        for i in range(dv.shape[0]):
+            dv[i] = fm_wrap(th[i] - mu)
         lo_v = np.inf
         hi_v = -np.inf
         for i in range(dv.shape[0]):
-            dv[i] = fm_wrap(th[i] - mu)
             lo_v = min(lo_v, dv[i])
             hi_v = max(hi_v, dv[i])
         dmin[b, j] = lo_v
@@ -369,45 +439,61 @@ def hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, n1):  # type: ignore[no-unty
         dv = d[j, n0:n1]
         bv = bins[j, n0:n1]
         for i in range(dv.shape[0]):
-            c = int((dv[i] - lo) * scale)
-            bv[i] = c
-            h[c] += wv[i]
+            bv[i] = int((dv[i] - lo) * scale)
+        for i in range(dv.shape[0]):
+            h[bv[i]] += wv[i]
 
 
 @numba.njit(cache=True)
-def _select(d, w, bins, hist, p, hi_v):  # type: ignore[no-untyped-def]
-    # the smallest d whose cumulative weight (ascending d) reaches p: the bin that holds it,
-    # then that bin's few values sorted
+def _bin_of(hist, p):  # type: ignore[no-untyped-def]
+    # the bin that holds the weighted quantile p, and the weight below it
     acc = 0.0
     c = 0
     while c < HIST_BINS and acc + hist[c] < p:
         acc += hist[c]
         c += 1
-    N = d.shape[0]
-    cnt = 0
-    for n in range(N):
-        if bins[n] == c:
-            cnt += 1
-    vals = np.empty(cnt)
-    ws = np.empty(cnt)
-    k = 0
-    for n in range(N):
-        if bins[n] == c:
-            vals[k] = d[n]
-            ws[k] = w[n]
-            k += 1
-    order = np.argsort(vals)
-    out = vals[order[cnt - 1]] if cnt > 0 else hi_v
+    return c, acc
+
+
+@numba.njit(cache=True)
+def _quantile_in(vals, ws, cnt, acc, p, hi_v):  # type: ignore[no-untyped-def]
+    # the smallest of the bin's values whose cumulative weight (from acc, ascending) reaches p
+    v = vals[:cnt]
+    order = np.argsort(v)
+    out = v[order[cnt - 1]] if cnt > 0 else hi_v
     for i in range(cnt):
         acc += ws[order[i]]
         if acc >= p:
-            out = vals[order[i]]
+            out = v[order[i]]
             break
     return out
 
 
 @numba.njit(cache=True)
-def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi):  # type: ignore[no-untyped-def]
+def _quantiles(d, w, bins, hist, p_lo, p_hi, hi_v, buf):  # type: ignore[no-untyped-def]
+    """The weighted quantiles p_lo and p_hi of d (N,) (inverted CDF: the smallest d whose
+    cumulative weight in ascending d reaches p): the bins that hold them from the histogram,
+    then those bins' few values, gathered in one pass (``buf`` (4, N) scratch) and sorted."""
+    c_lo, a_lo = _bin_of(hist, p_lo)
+    c_hi, a_hi = _bin_of(hist, p_hi)
+    n_lo = 0
+    n_hi = 0
+    for n in range(d.shape[0]):
+        c = bins[n]
+        if c == c_lo:
+            buf[0, n_lo] = d[n]
+            buf[1, n_lo] = w[n]
+            n_lo += 1
+        if c == c_hi:
+            buf[2, n_hi] = d[n]
+            buf[3, n_hi] = w[n]
+            n_hi += 1
+    return (_quantile_in(buf[0], buf[1], n_lo, a_lo, p_lo, hi_v),
+            _quantile_in(buf[2], buf[3], n_hi, a_hi, p_hi, hi_v))
+
+
+@numba.njit(cache=True)
+def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf):  # type: ignore[no-untyped-def]
     """The interval around each joint's mean from the blocks' histograms (inverted-CDF
     weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean."""
     p_lo = 0.5 * (1.0 - level)
@@ -425,8 +511,7 @@ def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi):  # type: ig
             h = hist[0, j].copy()
             for b in range(1, nb):
                 h += hist[b, j]
-            ql = _select(d[j], w, bins[j], h, p_lo, hi_v)
-            qh = _select(d[j], w, bins[j], h, p_hi, hi_v)
+            ql, qh = _quantiles(d[j], w, bins[j], h, p_lo, p_hi, hi_v, buf)
         # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
         # the tail mass sits on one side of the mean
         mu = mean[j]
@@ -479,24 +564,25 @@ def log_block(w, logw, n0, n1):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def _ancestors(scheme, bitgen, w, U):  # type: ignore[no-untyped-def]
-    # resampling.SCHEMES with the uniforms drawn from bitgen as numpy draws them there
+    # resampling.SCHEMES with the uniforms drawn from the PCG64 state ``bitgen`` as numpy
+    # draws them there
     N = w.shape[0]
     if scheme == 0:  # stratified
-        _draw_doubles(bitgen, U, N)
+        draw_doubles(bitgen, U, N)
         return _strata(w, U)
     if scheme == 1:  # systematic
-        u = next_double(bitgen)
-        for i in range(N):
-            U[i] = u
+        draw_doubles(bitgen, U, 1)
+        for i in range(1, N):
+            U[i] = U[0]
         return _strata(w, U)
     if scheme == 2:  # multinomial
-        _draw_doubles(bitgen, U, N)
+        draw_doubles(bitgen, U, N)
         return _inverse_cdf(_cumsum(w), np.sort(U))
     det, frac = _residual_split(w)  # residual
     rest = N - det.shape[0]
     if rest == 0:
         return det
-    _draw_doubles(bitgen, U, rest)
+    draw_doubles(bitgen, U, rest)
     return _residual_finish(det, frac, np.sort(U[:rest]))
 
 
@@ -537,14 +623,15 @@ def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ign
 
 
 @numba.njit(cache=True, parallel=True)
-def run_chunk(parallel, rng, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
+def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
               x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
               e_step, e_z, has_fk, fk_args, work, kid, obs_off, frames, kappa, vm_norm, Linv,
               g_norm, A, b_norm, weighed, level, scheme, resample_below, w_uniform, logw_uniform,
               words, e_words, U, d, bins, finite, bmax, btot, bss, tpart, cpart, dmin, dmax,
-              hist, out_mean, out_lo, out_hi, out_ess, out_inc, out_loglik, counts):
-    """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call;
+              hist, qbuf, out_mean, out_lo, out_hi, out_ess, out_inc, out_loglik, counts):
+    """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call,
+    drawing from ``bitgen`` (:func:`pcg_state`, advanced in place);
     the rows go to ``out_*[t − T0]``. ``counts``: low-ESS ticks, collapsed ticks, then each
     term's dropped ticks, added to. Returns whether the particles now live in ``x_spare``
     (the caller swaps its two buffers then). Everything else: ParticleFilter's state, packed
@@ -553,7 +640,6 @@ def run_chunk(parallel, rng, T0, T1, reference, gravity, has_gravity, obs, activ
     K = kid.shape[0]
     nb = (N + BLOCK - 1) // BLOCK
     E = e_step.shape[0]
-    bitgen = rng.bit_generator
     swapped = False
     check = np.zeros(K, dtype=np.bool_)
     use = np.zeros(K, dtype=np.bool_)
@@ -662,7 +748,7 @@ def run_chunk(parallel, rng, T0, T1, reference, gravity, has_gravity, obs, activ
             for b in range(nb):
                 n0 = b * BLOCK
                 hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
-        interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi)
+        interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, qbuf)
         hold_unresolved(mean, lo, hi, ref0, resolved, prior_half)
         for j in range(m):
             out_mean[r, j] = mean[j]
@@ -765,11 +851,11 @@ def term_means(ll, use, w, part, out):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart):  # type: ignore[no-untyped-def]
+def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart, qbuf):  # type: ignore[no-untyped-def]
     """Weighted circular mean per joint and the weighted quantiles of the angles wrapped
     around it, block by block: the interval is [mean + q_lo, mean + q_hi]. Scratch: ``d``
     (m, N), ``bins`` (m, N) int64, ``hist`` (blocks, m, HIST_BINS + 1), ``dmin``, ``dmax``
-    (blocks, m), ``cpart`` (blocks, m, 2)."""
+    (blocks, m), ``cpart`` (blocks, m, 2), ``qbuf`` (4, N)."""
     N = w.shape[0]
     nb = (N + BLOCK - 1) // BLOCK
     for b in range(nb):
@@ -785,7 +871,7 @@ def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart): 
     for b in range(nb):
         n0 = b * BLOCK
         hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
-    interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi)
+    interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, qbuf)
 
 
 def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
@@ -796,4 +882,4 @@ def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
             "btot": np.zeros(nb), "bss": np.zeros(nb), "tpart": np.zeros((nb, K)),
             "cpart": np.zeros((nb, m, 2)), "dmin": np.zeros((nb, m)), "dmax": np.zeros((nb, m)),
             "hist": np.zeros((nb, m, HIST_BINS + 1)), "d": np.zeros((m, N)),
-            "bins": np.zeros((m, N), dtype=np.int64)}
+            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((4, N))}
