@@ -143,7 +143,7 @@ def pcg_state(rng: np.random.Generator) -> np.ndarray | None:
 def set_pcg_state(rng: np.random.Generator, st: np.ndarray) -> None:
     """Write a state from :func:`pcg_state` back into the Generator (its buffered 32-bit half,
     which 64-bit draws never touch, is kept)."""
-    full = rng.bit_generator.state
+    full = dict(rng.bit_generator.state)
     full["state"] = {"state": (int(st[0]) << 64) | int(st[1]),
                      "inc": (int(st[2]) << 64) | int(st[3])}
     rng.bit_generator.state = full
