@@ -149,10 +149,45 @@ def boolean(key: str, v: Any) -> Any:
     return v
 
 
+#: the variances (m²) a marker covariance may hold: 1 µm² to 100 m². Outside, the Gaussian's
+#: log normaliser reaches hundreds of digits (a determinant of 1e-300) and says nothing useful.
+VARIANCE_RANGE = (1e-12, 1e2)
+
+
 def covariance(key: str, v: Any) -> Any:
-    if isinstance(v, list) and v and isinstance(v[0], list):
-        return matrix(3, 3)(key, v)
-    return numbers(3, lo=0.0)(key, v)
+    """Σ of a position measurement (m²): three variances (its diagonal) or a 3×3 matrix, which
+    must be symmetric (to a relative 1e-9) and positive definite; every variance (the matrix's
+    eigenvalues) in :data:`VARIANCE_RANGE`."""
+    import numpy as np
+
+    lo, hi = VARIANCE_RANGE
+    valid = f"variances in [{lo:g}, {hi:g}] m²"
+    if not (isinstance(v, list) and v and isinstance(v[0], list)):
+        out = numbers(3)(key, v)
+        bad = [x for x in out if not lo <= x <= hi]
+        if bad:
+            raise ConfigError(f"{key}: {bad[0]!r} is not a usable variance; give {valid}")
+        return out
+    rows = matrix(3, 3)(key, v)
+    a = np.asarray(rows, dtype=float)
+    if not np.isfinite(a).all():
+        raise ConfigError(f"{key}: must be finite, got {v!r}")
+    scale = float(np.abs(a).max())
+    asym = np.abs(a - a.T)
+    if asym.max() > 1e-9 * scale:
+        i, j = np.unravel_index(int(np.argmax(asym)), a.shape)
+        raise ConfigError(
+            f"{key}: must be symmetric, but [{i}][{j}] = {a[i, j]!r} and [{j}][{i}] = "
+            f"{a[j, i]!r}"
+        )
+    eig = np.linalg.eigvalsh(a)
+    if eig.min() <= 0.0:
+        raise ConfigError(f"{key}: must be positive definite (eigenvalues "
+                          f"{', '.join(f'{x:.3g}' for x in eig)}); give {valid}")
+    if eig.min() < lo or eig.max() > hi:
+        raise ConfigError(f"{key}: eigenvalues {', '.join(f'{x:.3g}' for x in eig)} m²; give "
+                          f"{valid} along every axis")
+    return rows
 
 
 def did_you_mean(word: str, options: Sequence[str] | Mapping[str, Any]) -> str:
