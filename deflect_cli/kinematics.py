@@ -16,9 +16,15 @@ joint placements and axis rotations for all particles in one compiled loop.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import os
+import re
+import sys
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numba
 import numpy as np
@@ -58,20 +64,83 @@ def resolve_urdf(urdf: str | Path) -> Path:
     )
 
 
+@contextmanager
+def _c_stderr() -> Iterator[list[str]]:
+    """Capture what C/C++ code writes to file descriptor 2 inside the block (urdfdom prints its
+    parse errors there, two lines each); the text is in the yielded list afterwards."""
+    said: list[str] = []
+    sys.stderr.flush()
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to redirect
+        yield said
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            said.append(tmp.read().decode(errors="replace"))
+
+
+def _urdfdom_messages(text: str) -> list[str]:
+    """urdfdom's ``Error:   what`` lines, without their ``at line N in file.cpp`` lines."""
+    out = []
+    for line in text.splitlines():
+        line = " ".join(line.split())
+        if not line or re.fullmatch(r"at line \d+ in \S+", line):
+            continue
+        out.append(re.sub(r"^(Error|Warning):\s*", "", line))
+    return out
+
+
 def _load(urdf: str | Path) -> pin.Model:
     path = resolve_urdf(urdf)
+    failure: Exception | None = None
+    with _c_stderr() as said:
+        try:
+            model = pin.buildModelFromUrdf(str(path))
+        except (RuntimeError, ValueError) as err:
+            failure = err
+    text = "".join(said)
+    if failure is not None:
+        why = "; ".join(_urdfdom_messages(text))
+        raise ModelError(f"{path}: Pinocchio cannot load this URDF: "
+                         + (f"{why} ({' '.join(str(failure).split())})" if why
+                            else " ".join(str(failure).split()))) from failure
+    if text:  # warnings of a model that loaded: pass them on unchanged
+        sys.stderr.write(text)
+    return model
+
+
+def mimic_joints(urdf: str | Path) -> dict[str, str]:
+    """``{joint: the joint it mimics}`` for the URDF's ``<mimic>`` joints (Pinocchio loads them
+    as free joints; their angle follows another joint's, so they cannot be state joints)."""
+    path = resolve_urdf(urdf)
     try:
-        return pin.buildModelFromUrdf(str(path))
-    except (RuntimeError, ValueError) as err:
-        raise ModelError(f"{path}: Pinocchio cannot load this URDF: {err}") from err
+        root = ElementTree.parse(path).getroot()
+    except (ElementTree.ParseError, OSError):
+        return {}  # _load reports an unreadable file
+    out = {}
+    for j in root.iter("joint"):
+        m = j.find("mimic")
+        if m is not None and j.get("name") and m.get("joint"):
+            out[str(j.get("name"))] = str(m.get("joint"))
+    return out
 
 
 def revolute_joints(urdf: str | Path) -> list[str]:
-    """The joints of a URDF that can be state joints (revolute and continuous), in order."""
+    """The joints of a URDF that can be state joints (revolute and continuous, not mimic
+    joints), in order."""
     model = _load(urdf)
     kinds = set(_REVOLUTE) | set(_CONTINUOUS) | _UNALIGNED
+    mimic = mimic_joints(urdf)
     return [n for n in list(model.names)[1:]
-            if model.joints[model.getJointId(n)].shortname() in kinds]
+            if model.joints[model.getJointId(n)].shortname() in kinds and n not in mimic]
 
 
 def urdf_frames(urdf: str | Path) -> list[str]:
@@ -107,6 +176,7 @@ class RobotModel:
             raise ModelError("robot.joints: a joint is listed twice")
         names = list(self.model.names)
         movable = [n for n in names[1:] if self.model.joints[self.model.getJointId(n)].nq > 0]
+        mimic = mimic_joints(self.urdf_path)
         self._jid: list[int] = []
         self._axis: list[tuple[float, float, float]] = []
         self._continuous: list[bool] = []
@@ -115,6 +185,12 @@ class RobotModel:
                 raise ModelError(
                     f"robot.joints: '{name}' is not a joint of {self.urdf_path.name} "
                     f"(movable joints: {', '.join(movable)})"
+                )
+            if name in mimic:
+                raise ModelError(
+                    f"robot.joints: '{name}' is a mimic joint of {self.urdf_path.name} (it "
+                    f"follows '{mimic[name]}'); it cannot be a state joint: list '{mimic[name]}' "
+                    "instead"
                 )
             jid = self.model.getJointId(name)
             jm = self.model.joints[jid]

@@ -1,0 +1,80 @@
+"""URDF problems as one-line ModelErrors (the reliability issue): urdfdom's own stderr lines
+folded into the message, and a mimic joint refused as a state joint."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deflect_cli.errors import ModelError
+from deflect_cli.kinematics import RobotModel
+
+from .conftest import ROOT
+
+NO_LIMITS = """<robot name="x">
+  <link name="a"/><link name="b"/>
+  <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>
+</robot>
+"""
+
+GRIPPER = """<robot name="g">
+  <link name="base"/><link name="l1"/><link name="f1"/><link name="f2"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="finger1" type="revolute"><parent link="l1"/><child link="f1"/>
+    <origin xyz="0.1 0 0"/><axis xyz="0 1 0"/><limit lower="0" upper="1" effort="1" velocity="1"/>
+  </joint>
+  <joint name="finger2" type="revolute"><parent link="l1"/><child link="f2"/>
+    <origin xyz="0.1 0 0"/><axis xyz="0 1 0"/><limit lower="-1" upper="0" effort="1" velocity="1"/>
+    <mimic joint="finger1" multiplier="-1" offset="0"/></joint>
+</robot>
+"""
+
+
+def test_urdfdom_lines_are_folded_into_one_error(tmp_path: Path,
+                                                 capfd: pytest.CaptureFixture[str]) -> None:
+    urdf = tmp_path / "nolimits.urdf"
+    urdf.write_text(NO_LIMITS)
+    with pytest.raises(ModelError) as e:
+        RobotModel(urdf, ["j"])
+    msg = str(e.value)
+    assert "\n" not in msg
+    assert "nolimits.urdf" in msg and "does not specify limits" in msg
+    assert "joint.cpp" not in msg  # urdfdom's source positions are noise
+    out, err = capfd.readouterr()
+    assert err == "" and out == ""  # nothing printed past the error
+
+
+def test_cli_prints_one_line_for_a_broken_urdf(tmp_path: Path) -> None:
+    from deflect_cli.io.writer import write_recording
+
+    from .io_fixtures import synthetic_streams
+
+    urdf = tmp_path / "nolimits.urdf"
+    urdf.write_text(NO_LIMITS)
+    log = write_recording(tmp_path / "r.mcap", synthetic_streams(0.2))
+    p = subprocess.run([sys.executable, "-m", "deflect_cli.cli", "inspect", str(log),
+                        "--config-skeleton", "--urdf", str(urdf)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert lines[0].startswith("deflect: error: ") and "does not specify limits" in lines[0]
+
+
+def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
+    from deflect_cli.kinematics import mimic_joints, revolute_joints
+
+    urdf = tmp_path / "gripper.urdf"
+    urdf.write_text(GRIPPER)
+    assert mimic_joints(urdf) == {"finger2": "finger1"}
+    RobotModel(urdf, ["j1", "finger1"])  # the mimicked joint itself is fine
+    with pytest.raises(ModelError, match=r"robot\.joints: 'finger2' is a mimic joint.*"
+                                         r"follows 'finger1'") as e:
+        RobotModel(urdf, ["j1", "finger2"])
+    assert "\n" not in str(e.value)
+    # the config skeleton does not offer it either
+    assert revolute_joints(urdf) == ["j1", "finger1"]
