@@ -1,13 +1,19 @@
-"""What the commands share: error mapping to exit codes, common options, progress, notes.
+"""What the commands share: error mapping to exit codes, common options, progress, notes, and
+reports written all or nothing.
 
 Exit status: 0 success, 2 usage or config error, 1 any other failure, 130 interrupted.
-Errors print one line (no traceback unless ``--debug``).
+Errors print one line (no traceback unless ``--debug``): the environment's too (an unwritable or
+full output directory, a path under a regular file: the path and the cause; out of memory: what
+to lower).
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import shutil
 import sys
+import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -16,13 +22,26 @@ from typing import Any, TypeVar
 import click
 
 from deflect_cli.errors import DeflectError, UsageError
+from deflect_cli.io.atomic import interrupt_deferred
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+OUT_OF_MEMORY = ("out of memory: lower filter.particles (--set filter.particles=N) or read a "
+                 "shorter recording")
 
 
 def fail(message: str, code: int) -> None:
     click.echo(f"deflect: error: {message}", err=True)
     sys.exit(code)
+
+
+def os_message(err: OSError, where: Any = None) -> str:
+    """``PATH: cause`` for an OSError (the path it names, else ``where``), on one line."""
+    path = err.filename if err.filename is not None else where
+    why = err.strerror or " ".join(str(err).split()) or type(err).__name__
+    if err.filename2 is not None:
+        path = f"{path} -> {err.filename2}"
+    return f"{path}: {why}" if path is not None else why
 
 
 def guarded(fn: F) -> F:
@@ -41,6 +60,14 @@ def guarded(fn: F) -> F:
             if debug:
                 raise
             fail(str(err), 1)
+        except MemoryError:
+            if debug:
+                raise
+            fail(OUT_OF_MEMORY, 1)
+        except OSError as err:  # the environment: permissions, a full disk, a bad -o path
+            if debug:
+                raise
+            fail(os_message(err, kwargs.get("out") or kwargs.get("log")), 1)
         except KeyboardInterrupt:
             if debug:
                 raise
@@ -141,3 +168,68 @@ def report_losses(summary: dict[str, Any]) -> None:
 def say(quiet: bool, text: str) -> None:
     if not quiet:
         click.echo(text)
+
+
+# --------------------------------------------------------------------------------------------
+# memory, checked before the filter allocates
+
+
+def check_memory(config: Any, particles: int | None = None) -> None:
+    """Refuse (ConfigError) a particle count whose filter cannot fit in memory, up front."""
+    from deflect_cli.resources import check_particles_fit
+
+    items = config.sensor_items()
+    frames = len({f for kind, item in items for f, _ in kind.frames(item)})
+    n = config.filter.particles if particles is None else particles
+    check_particles_fit(n, len(config.robot.joints), frames, len(items))
+
+
+# --------------------------------------------------------------------------------------------
+# reports written all or nothing
+
+
+def stage_dir(out_dir: Path) -> Path:
+    """A hidden directory in ``out_dir`` where a report is written before it is moved in place
+    (:func:`publish`). Made before the work starts, so an unwritable ``-o`` fails at once."""
+    try:
+        return Path(tempfile.mkdtemp(dir=out_dir, prefix=".partial-"))
+    except OSError as err:
+        raise DeflectError(f"-o {out_dir}: cannot write there: {os_message(err)}") from err
+
+
+def discard(stage: Path) -> None:
+    shutil.rmtree(stage, ignore_errors=True)
+
+
+def publish(stage: Path, out_dir: Path, files: list[Path]) -> list[Path]:
+    """Move ``files`` (written under ``stage``) to the same places under ``out_dir``, with
+    Ctrl-C held until the last one is in place, so the report is either all there or none of
+    it; the stage is removed. Returns the final paths."""
+    out: list[Path] = []
+    try:
+        with interrupt_deferred():
+            for f in files:
+                rel = Path(f).relative_to(stage)
+                dst = out_dir / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(f, dst)
+                out.append(dst)
+    finally:
+        discard(stage)
+    return out
+
+
+def write_report(write: Callable[[Any, Path], list[Path]], result: Any, out_dir: Path,
+                 stage: Path) -> list[Path]:
+    """``write(result, stage)`` (a ``report.write_*``), then :func:`publish`. An OSError (a
+    full disk, ...) becomes one line naming ``-o``; nothing of the report is left behind."""
+    try:
+        files = write(result, stage)
+    except OSError as err:
+        discard(stage)
+        raise DeflectError(f"-o {out_dir}: cannot write the report: "
+                           f"{err.strerror or os_message(err)}") from err
+    except BaseException:
+        discard(stage)
+        raise
+    return publish(stage, out_dir, files)

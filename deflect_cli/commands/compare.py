@@ -1,14 +1,37 @@
 """``deflect compare CONFIG LOG -o OUT``: naive FK, direct fusion and filter variants against
-the recording's truth."""
+the recording's truth. The report is written all or nothing, as ``run``'s."""
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
-from deflect_cli.commands.common import common, config_log_out, guarded, progress_bar, with_seed
+from deflect_cli.commands.common import (
+    OUT_OF_MEMORY,
+    check_memory,
+    common,
+    config_log_out,
+    discard,
+    guarded,
+    progress_bar,
+    stage_dir,
+    with_seed,
+    write_report,
+)
+from deflect_cli.errors import DeflectError
+
+
+def _largest_particles(cfg: Any) -> int:
+    """The largest filter.particles of the config and its variants."""
+    n = int(cfg.filter.particles)
+    for v in getattr(cfg, "variant", ()) or ():
+        value = dict(v.set).get("filter.particles")
+        if isinstance(value, int) and not isinstance(value, bool):
+            n = max(n, value)
+    return n
 
 
 @click.command(short_help="Score naive FK, direct fusion and the filter against truth.")
@@ -22,13 +45,29 @@ def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed
     from deflect_cli.config import load_config
 
     cfg = load_config(config, with_seed(overrides, seed))
+    check_memory(cfg, _largest_particles(cfg))
     out_dir = report.prepare_out(out, force)
+    stage = stage_dir(out_dir)
     try:
         with progress_bar("filtering", quiet) as bar:
             result = pipeline.compare(cfg, log, progress=bar)
-            report.write_compare(result, out_dir)
     except KeyboardInterrupt:
-        click.echo(f"deflect: interrupted before metrics were written to {out}", err=True)
+        discard(stage)
+        click.echo(f"deflect: interrupted before the metrics were computed: nothing written to "
+                   f"{out}", err=True)
+        sys.exit(130)
+    except MemoryError as err:
+        discard(stage)
+        raise DeflectError(f"{OUT_OF_MEMORY} (filter.particles = {_largest_particles(cfg)})"
+                           ) from err
+    except BaseException:
+        discard(stage)
+        raise
+    try:
+        write_report(report.write_compare, result, out_dir, stage)
+    except KeyboardInterrupt:
+        click.echo(f"deflect: interrupted while writing the report (the metrics were "
+                   f"computed): nothing written to {out}", err=True)
         sys.exit(130)
     if not quiet:
         m = result.metrics

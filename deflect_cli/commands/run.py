@@ -1,4 +1,8 @@
-"""``deflect run CONFIG LOG -o OUT``: the filter on one recording, and its report."""
+"""``deflect run CONFIG LOG -o OUT``: the filter on one recording, and its report.
+
+The report is written all or nothing (:func:`~deflect_cli.commands.common.write_report`): a
+Ctrl-C while it is written leaves none of it, and the message says so.
+"""
 
 from __future__ import annotations
 
@@ -8,14 +12,20 @@ from pathlib import Path
 import click
 
 from deflect_cli.commands.common import (
+    OUT_OF_MEMORY,
+    check_memory,
     common,
     config_log_out,
+    discard,
     guarded,
     progress_bar,
     report_losses,
     say,
+    stage_dir,
     with_seed,
+    write_report,
 )
+from deflect_cli.errors import DeflectError
 
 
 @click.command(short_help="Run the filter on one recording.")
@@ -29,20 +39,37 @@ def run(config: Path, log: Path, out: Path, overrides: tuple[str, ...], seed: in
     from deflect_cli.config import load_config
 
     cfg = load_config(config, with_seed(overrides, seed))
+    check_memory(cfg)
     out_dir = report.prepare_out(out, force)
+    stage = stage_dir(out_dir)
     try:
         with progress_bar("filtering", quiet) as bar:
             result = pipeline.run(cfg, log, progress=bar)
-            report.write_run(result, out_dir)
     except KeyboardInterrupt:
-        click.echo("deflect: interrupted before the report was written: nothing written to "
-                   f"{out}", err=True)
+        discard(stage)
+        click.echo(f"deflect: interrupted before the first tick: nothing written to {out}",
+                   err=True)
         sys.exit(130)
+    except MemoryError as err:
+        discard(stage)
+        raise DeflectError(f"{OUT_OF_MEMORY} (filter.particles = {cfg.filter.particles})"
+                           ) from err
+    except BaseException:
+        discard(stage)
+        raise
     s = result.summary
+    try:
+        files = write_report(report.write_run, result, out_dir, stage)
+    except KeyboardInterrupt:
+        done = (f"{s['ticks_done']} of {s['ticks']} ticks" if result.interrupted
+                else f"all {s['ticks']} ticks")
+        click.echo(f"deflect: interrupted while writing the report (the filter had finished "
+                   f"{done}): nothing written to {out}", err=True)
+        sys.exit(130)
     if result.interrupted:
         click.echo(f"deflect: interrupted after {s['ticks_done']} of {s['ticks']} ticks: the "
-                   f"report in {out_dir} covers those (summary.json: \"interrupted\": true)",
-                   err=True)
+                   f"report in {out_dir} covers those (summary.json: \"interrupted\": true; "
+                   f"{len(files)} files)", err=True)
         sys.exit(130)
     say(quiet, f"{s['ticks']} ticks, log evidence {s['log_evidence']:.1f}, "
                f"mean ESS {s['ess_mean']:.0f}, {s['run_time_s']:.1f} s")

@@ -1,7 +1,12 @@
-"""``deflect simulate CONFIG -o LOG``: a recording of a deflected robot with known truth."""
+"""``deflect simulate CONFIG -o LOG``: a recording of a deflected robot with known truth.
+
+The recording and its ``LOG.truth.json`` are written all or nothing
+(:func:`~deflect_cli.pipeline.simulate.write_simulation`).
+"""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import click
@@ -36,8 +41,14 @@ def simulate(config: Path, out: Path, duration: float | None, seed: int | None,
     if storage is not None and out.suffix in (".bag", ".mcap"):
         raise UsageError(f"--storage {storage}: only for a ROS2 bag directory, not {out.name}")
     cfg = load_config(config, list(overrides))
-    sim = run_simulation(cfg, duration=duration, seed=seed, gain=gain)
-    path = write_simulation(sim, out, storage, force)
+    try:
+        sim = run_simulation(cfg, duration=duration, seed=seed, gain=gain)
+        path = write_simulation(sim, out, storage, force)
+    except KeyboardInterrupt:
+        click.echo(f"deflect: interrupted: nothing written to {out}"
+                   + (" (the existing recording is unchanged)" if out.exists() else ""),
+                   err=True)
+        sys.exit(130)
     source = ("given" if sim.truth_parameters.get("gain_from") == "gain"
               else f"from simulate.max_bend_deg = {cfg.simulate.max_bend_deg:g}°")
     bends = {j: b for j, b in sim.largest_bend_deg.items() if b >= 0.01}

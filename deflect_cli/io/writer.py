@@ -12,7 +12,6 @@ input always gives the same bytes.
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Callable, Iterator, Sequence
 from functools import cache
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 
 from ..errors import RecordingError
 from ..series import ImuSeries, JointStateSeries, OutStream, PoseSeries
+from .atomic import interrupt_deferred, place, staging
 
 __all__ = ["OutStream", "write_recording", "typestore_for", "TFMESSAGE_MSG"]
 
@@ -279,6 +279,9 @@ def write_recording(
 ) -> Path:
     """Write ``streams`` into a new recording at ``path`` and return the path.
 
+    The recording is written whole: under a hidden name beside ``path`` (:mod:`.atomic`), then
+    renamed, so a failure or a Ctrl-C leaves nothing at ``path``.
+
     Parameters
     ----------
     path : ``*.bag`` (ROS1), ``*.mcap`` (bare MCAP, ros2 profile) or a ROS2 bag directory
@@ -302,30 +305,27 @@ def write_recording(
     suffix = path.suffix.lower()
     if storage is not None and suffix in (".bag", ".mcap"):
         raise ValueError(f"{path}: storage={storage!r} only applies to a ROS2 bag directory")
+    st = storage or "mcap"
+    if suffix not in (".bag", ".mcap") and st not in ("mcap", "sqlite3"):
+        raise ValueError(f"{path}: storage {st!r} unknown; use 'mcap' or 'sqlite3'")
     try:
-        if suffix == ".bag":
-            _write_ros1(path, streams, msgtypes)
-        elif suffix == ".mcap":
-            _write_mcap(path, streams, msgtypes)
-        else:
-            st = storage or "mcap"
-            if st not in ("mcap", "sqlite3"):
-                raise ValueError(f"{path}: storage {st!r} unknown; use 'mcap' or 'sqlite3'")
-            _write_ros2(path, streams, msgtypes, st)
+        with staging(path) as stage:
+            tmp = stage / path.name  # the final name inside: a bag directory names its files
+            if suffix == ".bag":
+                _write_ros1(tmp, streams, msgtypes)
+            elif suffix == ".mcap":
+                _write_mcap(tmp, streams, msgtypes)
+            else:
+                _write_ros2(tmp, streams, msgtypes, st)
+            with interrupt_deferred():
+                place(tmp, path)
+    except FileExistsError as err:
+        raise RecordingError(f"{path}: exists already; give a new path to write the "
+                             "recording") from err
     except (OSError, RuntimeError) as err:
-        _cleanup(path)
         raise RecordingError(f"{path}: cannot write recording: {err}") from err
     except Exception as err:
-        _cleanup(path)
         if type(err).__name__ == "WriterError":
             raise RecordingError(f"{path}: cannot write recording: {err}") from err
         raise
     return path
-
-
-def _cleanup(path: Path) -> None:
-    if path.is_dir():
-        shutil.rmtree(path, ignore_errors=True)
-    elif path.exists():
-        path.unlink()
-

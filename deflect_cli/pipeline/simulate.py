@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -57,18 +56,22 @@ def read_truth(log: str | Path) -> dict[str, Any] | None:
 def write_simulation(sim: Simulation, out: str | Path, storage: str | None = None,
                      force: bool = False) -> Path:
     """Write the simulated streams as a recording at ``out`` (``--force`` replaces one), and its
-    true parameters beside it (:func:`truth_path`)."""
+    true parameters beside it (:func:`truth_path`).
+
+    All or nothing: both are written in a staging directory beside ``out`` and renamed into
+    place together at the end (Ctrl-C held meanwhile); a failure or an interrupt leaves no
+    recording and no ``.truth.json`` (a replaced recording stays as it was)."""
+    from deflect_cli.io.atomic import interrupt_deferred, place, staging
     from deflect_cli.io.writer import write_recording
-    from deflect_cli.report.files import write_atomic
 
     out_p = Path(out)
-    if out_p.exists():
-        if not force:
-            raise UsageError(f"-o {out_p}: already exists (use --force to overwrite)")
-        if out_p.is_dir():
-            shutil.rmtree(out_p)
-        else:
-            out_p.unlink()
-    path = write_recording(out_p, sim.streams, storage)
-    write_atomic(truth_path(path), json.dumps(sim.truth_parameters, indent=2))
-    return path
+    if out_p.exists() and not force:
+        raise UsageError(f"-o {out_p}: already exists (use --force to overwrite)")
+    with staging(out_p) as stage:
+        rec = write_recording(stage / out_p.name, sim.streams, storage)
+        truth = truth_path(rec)
+        truth.write_text(json.dumps(sim.truth_parameters, indent=2))
+        with interrupt_deferred():
+            place(rec, out_p, replace=force)
+            place(truth, truth_path(out_p), replace=True)
+    return out_p
