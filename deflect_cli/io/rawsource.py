@@ -37,7 +37,7 @@ import mmap
 import re
 import struct
 import zlib
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 
 from .bulk import Packed
 
-__all__ = ["RawSourceError", "RawTopic", "read_raw"]
+__all__ = ["RawRecording", "RawSourceError", "RawTopic", "Sink", "open_raw", "read_raw"]
 
 I64 = NDArray[np.int64]
 U8 = NDArray[np.uint8]
@@ -102,6 +102,23 @@ def _map(path: Path) -> U8:
     return np.frombuffer(mm, dtype=np.uint8)
 
 
+def _release(buf: U8, start: int, size: int) -> None:
+    """Drop the mapped pages of ``buf[start:start + size]`` from this process's memory (the file
+    stays in the page cache; a later access reads it again), so that a streamed read does not
+    keep the whole file resident."""
+    mm = buf.base
+    if not isinstance(mm, mmap.mmap) or not hasattr(mm, "madvise"):
+        return
+    page = mmap.PAGESIZE
+    lo = (start // page) * page
+    hi = ((start + size) // page) * page  # whole pages only: the next block may share one
+    if hi > lo:
+        try:
+            mm.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+        except (OSError, ValueError, AttributeError):
+            pass
+
+
 @numba.njit(cache=True)
 def _gather(src, starts, sizes, dst, at):  # type: ignore[no-untyped-def]
     """Copy spans src[starts[i]:+sizes[i]] to dst from ``at`` on; their new starts."""
@@ -115,13 +132,19 @@ def _gather(src, starts, sizes, dst, at):  # type: ignore[no-untyped-def]
     return out
 
 
-class _Collector:
-    """Message spans gathered, chunk by chunk, into one compact buffer, with sort keys."""
+#: where streamed messages go: (topic index, its messages of one block, their log times)
+Sink = Callable[[int, Packed, I64], None]
 
-    def __init__(self) -> None:
+
+class _Collector:
+    """Message spans gathered, chunk by chunk, into one compact buffer, with sort keys; or,
+    with a ``sink``, handed on block by block (nothing kept but the sort keys)."""
+
+    def __init__(self, sink: Sink | None = None) -> None:
         self.parts: list[U8] = []
         self.total = 0
         self.cols: list[tuple[I64, ...]] = []  # per block: topic, group, time, rank, start, size
+        self.sink = sink
 
     def add(self, src: U8, starts: I64, sizes: I64, key: I64, time: I64, group: int = 0,
             rank: I64 | int = 0, chunk: bool = False) -> None:
@@ -130,8 +153,8 @@ class _Collector:
         if starts.shape[0] == 0:
             return
         total = int(sizes.sum())
-        if chunk and 2 * total >= src.shape[0]:  # keep it whole rather than copy it
-            self.append(src, starts, sizes, key, time, group, rank)
+        if self.sink is not None or (chunk and 2 * total >= src.shape[0]):
+            self.append(src, starts, sizes, key, time, group, rank)  # no copy
             return
         dst = np.empty(total, dtype=np.uint8)
         new = _gather(src, starts.astype(np.int64), sizes.astype(np.int64), dst, 0)
@@ -141,27 +164,47 @@ class _Collector:
                rank: I64 | int = 0) -> None:
         """Take ``buf`` as it is, with message spans ``starts``/``sizes`` into it."""
         n = starts.shape[0]
+        key = key.astype(np.int64)
+        time = time.astype(np.int64)
+        ranks = (np.broadcast_to(np.int64(rank), (n,)).copy() if np.ndim(rank) == 0
+                 else np.asarray(rank, dtype=np.int64))
+        if self.sink is not None:
+            if n == 0:
+                return
+            self.cols.append((key, np.full(n, group, dtype=np.int64), time, ranks))
+            starts = starts.astype(np.int64)
+            sizes = sizes.astype(np.int64)
+            one = bool((key == key[0]).all())
+            for k in ([int(key[0])] if one else np.unique(key).tolist()):
+                sel = slice(None) if one else key == k
+                self.sink(k, Packed(buf, starts[sel], sizes[sel]), time[sel])
+            return
         self.parts.append(buf)
-        self.cols.append((key.astype(np.int64), np.full(n, group, dtype=np.int64),
-                          time.astype(np.int64), np.broadcast_to(np.int64(rank), (n,)).copy()
-                          if np.ndim(rank) == 0 else np.asarray(rank, dtype=np.int64),
+        self.cols.append((key, np.full(n, group, dtype=np.int64), time, ranks,
                           starts.astype(np.int64) + self.total, sizes.astype(np.int64)))
         self.total += buf.shape[0]
+
+    def _order(self, by_time: bool) -> tuple[I64, I64, list[I64]]:
+        """(topic key, the final order of all rows, the columns) over every block so far."""
+        if self.cols:
+            cols = [np.concatenate(c) for c in zip(*self.cols, strict=True)]
+        else:
+            cols = [np.zeros(0, np.int64) for _ in range(4 if self.sink else 6)]
+        key, group, time, rank = cols[:4]
+        order = np.argsort(key, kind="stable")
+        by = (group, time, rank) if by_time else (group, rank)
+        if not _in_order(key[order], *(c[order] for c in by)):
+            seq = np.arange(key.shape[0])
+            order = np.lexsort((seq, *by[::-1], key))
+        return key, order, cols
 
     def finish(self, topics: list[tuple[str, str, bool]], by_time: bool) -> dict[str, RawTopic]:
         """Per topic, ordered by (group, time, rank, arrival) or, without ``by_time``, by
         (group, rank, arrival)."""
         buf = np.concatenate(self.parts) if self.parts else np.zeros(0, np.uint8)
-        if self.cols:
-            key, group, time, rank, start, size = (np.concatenate(c) for c in zip(*self.cols,
-                                                                               strict=True))
-        else:
-            key = group = time = rank = start = size = np.zeros(0, np.int64)
-        order = np.argsort(key, kind="stable")
-        cols = (group, time, rank) if by_time else (group, rank)
-        if not _in_order(key[order], *(c[order] for c in cols)):
-            seq = np.arange(key.shape[0])
-            order = np.lexsort((seq, *cols[::-1], key))
+        self.parts = []
+        key, order, cols = self._order(by_time)
+        time, start, size = cols[2], cols[4], cols[5]
         key, time, start, size = key[order], time[order], start[order], size[order]
         bounds = np.searchsorted(key, np.arange(len(topics) + 1))
         out: dict[str, RawTopic] = {}
@@ -170,6 +213,17 @@ class _Collector:
             out[topic] = RawTopic(topic, msgtype, ros1, time[a:b].copy(),
                                   Packed(buf, start[a:b].copy(), size[a:b].copy()))
         return out
+
+    def ranks(self, topics: list[tuple[str, str, bool]], by_time: bool) -> dict[str, I64]:
+        """Sink mode: per topic, the rank of each delivered message (in delivery order) in the
+        order :meth:`finish` would give (rosbags' order)."""
+        key, order, _ = self._order(by_time)
+        final = np.empty(key.shape[0], dtype=np.int64)
+        final[order] = np.arange(key.shape[0])
+        delivered = np.argsort(key, kind="stable")  # per topic, in delivery order
+        bounds = np.searchsorted(key[delivered], np.arange(len(topics) + 1))
+        return {topic: final[delivered[bounds[k]:bounds[k + 1]]] - bounds[k]
+                for k, (topic, _mt, _r1) in enumerate(topics)}
 
 
 def _in_order(key: I64, *cols: I64) -> bool:
@@ -292,15 +346,16 @@ def _bag_msgs(c, offs):  # type: ignore[no-untyped-def]
 _IDX_DTYPE = np.dtype([("sec", "<u4"), ("nsec", "<u4"), ("off", "<u4")])
 
 
-def _decompress_bag(kind: bytes, data: bytes) -> bytes:
+def _decompress_bag(kind: bytes, data: U8) -> U8:
+    """A chunk's records (a view of ``data`` when it is not compressed)."""
     if kind == b"none":
         return data
     if kind == b"lz4":
         import lz4.frame
 
-        return bytes(lz4.frame.decompress(data))
+        return np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
     if kind == b"bz2":
-        return bz2.decompress(data)
+        return np.frombuffer(bz2.decompress(data.data), dtype=np.uint8)
     raise RawSourceError(f"chunk compression {kind.decode(errors='replace')!r} unsupported")
 
 
@@ -309,86 +364,102 @@ def _normalize_topic(name: str) -> str:
     return f'{"/" * (name[:1] == "/")}{"/".join(x for x in name.split("/") if x)}'
 
 
-def _read_bag(path: Path, topics: Collection[str] | None) -> dict[str, RawTopic]:
-    return _read_bag_buf(_map(path), topics)
+class _BagPlan:
+    """A ROS1 bag's index (connections, chunk infos), read once; :meth:`fill` reads chunks."""
 
+    def __init__(self, buf: U8) -> None:
+        end = buf.shape[0]
+        if buf[:13].tobytes() != BAG_MAGIC:
+            raise RawSourceError("not a ROS1 bag v2.0")
+        fields, _, _, _ = _bag_record(buf, 13, end)
+        if fields.get(b"op") != b"\x03":
+            raise RawSourceError("no bag header record")
+        index_pos = _u64(fields[b"index_pos"])
+        conn_count = _u32(fields[b"conn_count"])
+        chunk_count = _u32(fields[b"chunk_count"])
+        if b"encryptor" in fields and fields[b"encryptor"]:
+            raise RawSourceError("encrypted bag")
+        if index_pos == 0:
+            raise RawSourceError("bag is not indexed")
+        # connections then chunk infos, at index_pos
+        p = index_pos
+        self.conns: list[tuple[int, str, str]] = []  # id, topic, type
+        self.definitions: dict[str, tuple[str, str]] = {}
+        for _ in range(conn_count):
+            f, ds, dl, p = _bag_record(buf, p, end)
+            if f.get(b"op") != b"\x07":
+                raise RawSourceError("expected a connection record")
+            inner, _ = _bag_fields_block(buf, ds, ds + dl)
+            topic = _normalize_topic(f[b"topic"].decode())
+            self.conns.append((_u32(f[b"conn"]), topic, _norm_type(inner[b"type"].decode())))
+            self.definitions.setdefault(topic, (
+                "ros1msg", inner.get(b"message_definition", b"").decode(errors="replace")))
+        self.chunk_pos: list[int] = []
+        self.chunk_conns: list[int] = []
+        self.message_count = 0
+        for _ in range(chunk_count):
+            f, ds, dl, p = _bag_record(buf, p, end)
+            if f.get(b"op") != b"\x06" or _u32(f[b"ver"]) != 1:
+                raise RawSourceError("expected a chunk info record (version 1)")
+            self.chunk_pos.append(_u64(f[b"chunk_pos"]))
+            self.chunk_conns.append(_u32(f[b"count"]))
+            if dl != 8 * self.chunk_conns[-1]:
+                raise RawSourceError("chunk info size mismatch")
+            self.message_count += int(np.frombuffer(buf, "<u4", 2 * self.chunk_conns[-1],
+                                                    ds)[1::2].astype(np.int64).sum())
+        self.buf = buf
+        self.topics: dict[str, str] = {}
+        for _cid, topic, msgtype in self.conns:
+            self.topics.setdefault(topic, msgtype)
 
-def _read_bag_buf(buf: U8, want: Collection[str] | None) -> dict[str, RawTopic]:
-    end = buf.shape[0]
-    if buf[:13].tobytes() != BAG_MAGIC:
-        raise RawSourceError("not a ROS1 bag v2.0")
-    fields, _, _, _ = _bag_record(buf, 13, end)
-    if fields.get(b"op") != b"\x03":
-        raise RawSourceError("no bag header record")
-    index_pos = _u64(fields[b"index_pos"])
-    conn_count = _u32(fields[b"conn_count"])
-    chunk_count = _u32(fields[b"chunk_count"])
-    if b"encryptor" in fields and fields[b"encryptor"]:
-        raise RawSourceError("encrypted bag")
-    if index_pos == 0:
-        raise RawSourceError("bag is not indexed")
-    # connections then chunk infos, at index_pos
-    p = index_pos
-    conns: list[tuple[int, str, str]] = []  # id, topic, type
-    for _ in range(conn_count):
-        f, ds, dl, p = _bag_record(buf, p, end)
-        if f.get(b"op") != b"\x07":
-            raise RawSourceError("expected a connection record")
-        inner, _ = _bag_fields_block(buf, ds, ds + dl)
-        conns.append((_u32(f[b"conn"]), _normalize_topic(f[b"topic"].decode()),
-                      _norm_type(inner[b"type"].decode())))
-    chunk_pos: list[int] = []
-    chunk_conns: list[int] = []
-    for _ in range(chunk_count):
-        f, ds, dl, p = _bag_record(buf, p, end)
-        if f.get(b"op") != b"\x06" or _u32(f[b"ver"]) != 1:
-            raise RawSourceError("expected a chunk info record (version 1)")
-        chunk_pos.append(_u64(f[b"chunk_pos"]))
-        chunk_conns.append(_u32(f[b"count"]))
-    # topics wanted, in the bag's connection order (rosbags' tie-break between connections)
-    topic_list: list[tuple[str, str, bool]] = []
-    topic_of: dict[str, int] = {}
-    conn_key: dict[int, tuple[int, int]] = {}  # conn id -> (topic index, rank)
-    for rank, (cid, topic, msgtype) in enumerate(conns):
-        if want is not None and topic not in want:
-            continue
-        if topic not in topic_of:
-            topic_of[topic] = len(topic_list)
-            topic_list.append((topic, msgtype, True))
-        elif topic_list[topic_of[topic]][1] != msgtype:
-            raise RawSourceError(f"topic {topic} has connections of different types")
-        conn_key[cid] = (topic_of[topic], rank)
-    col = _Collector()
-    for pos, ncon in zip(chunk_pos, chunk_conns, strict=True):
-        f, ds, dl, q = _bag_record(buf, pos, end)
-        if f.get(b"op") != b"\x05":
-            raise RawSourceError("expected a chunk record")
-        entries: list[tuple[int, NDArray[Any]]] = []
-        for _ in range(ncon):
-            fi, ids, idl, q = _bag_record(buf, q, end)
-            if fi.get(b"op") != b"\x04" or _u32(fi[b"ver"]) != 1:
-                raise RawSourceError("expected an index data record (version 1)")
-            cid, count = _u32(fi[b"conn"]), _u32(fi[b"count"])
-            if idl != 12 * count:
-                raise RawSourceError("index data size mismatch")
-            if cid in conn_key:
-                entries.append((cid, np.frombuffer(buf, _IDX_DTYPE, count, ids)))
-        if not entries:
-            continue
-        chunk = np.frombuffer(_decompress_bag(f[b"compression"], buf[ds:ds + dl].tobytes()),
-                              dtype=np.uint8)
-        offs = np.concatenate([idx["off"] for _, idx in entries]).astype(np.int64)
-        t = np.concatenate([idx["sec"].astype(np.int64) * 1_000_000_000
-                            + idx["nsec"].astype(np.int64) for _, idx in entries])
-        recs = _bag_msgs(chunk, offs)
-        if (recs[:, 0] < 0).any():
-            raise RawSourceError("index points at no message record")
-        if ((recs[:, 3] * 1_000_000_000 + recs[:, 4]) != t).any():
-            raise RawSourceError("index time differs from the message record's")
-        key = np.concatenate([np.full(idx.shape[0], conn_key[cid][0]) for cid, idx in entries])
-        ranks = np.concatenate([np.full(idx.shape[0], conn_key[cid][1]) for cid, idx in entries])
-        col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, ranks, chunk=True)
-    return col.finish(topic_list, by_time=True)
+    def fill(self, want: Collection[str] | None, col: _Collector
+             ) -> tuple[list[tuple[str, str, bool]], bool]:
+        buf, end = self.buf, self.buf.shape[0]
+        # topics wanted, in the bag's connection order (rosbags' tie-break between connections)
+        topic_list: list[tuple[str, str, bool]] = []
+        topic_of: dict[str, int] = {}
+        conn_key: dict[int, tuple[int, int]] = {}  # conn id -> (topic index, rank)
+        for rank, (cid, topic, msgtype) in enumerate(self.conns):
+            if want is not None and topic not in want:
+                continue
+            if topic not in topic_of:
+                topic_of[topic] = len(topic_list)
+                topic_list.append((topic, msgtype, True))
+            elif topic_list[topic_of[topic]][1] != msgtype:
+                raise RawSourceError(f"topic {topic} has connections of different types")
+            conn_key[cid] = (topic_of[topic], rank)
+        for pos, ncon in zip(self.chunk_pos, self.chunk_conns, strict=True):
+            f, ds, dl, q = _bag_record(buf, pos, end)
+            if f.get(b"op") != b"\x05":
+                raise RawSourceError("expected a chunk record")
+            entries: list[tuple[int, NDArray[Any]]] = []
+            for _ in range(ncon):
+                fi, ids, idl, q = _bag_record(buf, q, end)
+                if fi.get(b"op") != b"\x04" or _u32(fi[b"ver"]) != 1:
+                    raise RawSourceError("expected an index data record (version 1)")
+                cid, count = _u32(fi[b"conn"]), _u32(fi[b"count"])
+                if idl != 12 * count:
+                    raise RawSourceError("index data size mismatch")
+                if cid in conn_key:
+                    entries.append((cid, np.frombuffer(buf, _IDX_DTYPE, count, ids)))
+            if not entries:
+                continue
+            chunk = _decompress_bag(f[b"compression"], buf[ds:ds + dl])
+            offs = np.concatenate([idx["off"] for _, idx in entries]).astype(np.int64)
+            t = np.concatenate([idx["sec"].astype(np.int64) * 1_000_000_000
+                                + idx["nsec"].astype(np.int64) for _, idx in entries])
+            recs = _bag_msgs(chunk, offs)
+            if (recs[:, 0] < 0).any():
+                raise RawSourceError("index points at no message record")
+            if ((recs[:, 3] * 1_000_000_000 + recs[:, 4]) != t).any():
+                raise RawSourceError("index time differs from the message record's")
+            key = np.concatenate([np.full(idx.shape[0], conn_key[cid][0])
+                                  for cid, idx in entries])
+            ranks = np.concatenate([np.full(idx.shape[0], conn_key[cid][1])
+                                    for cid, idx in entries])
+            col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, ranks, chunk=True)
+            _release(buf, ds, dl)
+        return topic_list, True
 
 
 def _bag_fields_block(buf: U8, p: int, stop: int) -> tuple[dict[bytes, bytes], int]:
@@ -463,29 +534,32 @@ def _mcap_str(b: U8, p: int) -> tuple[str, int]:
     return b[p + 4:p + 4 + n].tobytes().decode(), p + 4 + n
 
 
-def _mcap_decompress(kind: str, data: bytes, size: int, crc: int) -> bytes:
+def _mcap_decompress(kind: str, data: U8, size: int, crc: int) -> U8:
+    """A chunk's records (a view of ``data`` when it is not compressed), checked against its
+    size and CRC."""
     if kind == "":
         raw = data
     elif kind == "zstd":
         import zstandard
 
-        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        raw = np.frombuffer(zstandard.ZstdDecompressor().decompress(
+            data.data, max_output_size=size), dtype=np.uint8)
     elif kind == "lz4":
         import lz4.frame
 
-        raw = bytes(lz4.frame.decompress(data))
+        raw = np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
     else:
         raise RawSourceError(f"chunk compression {kind!r} unsupported")
-    if len(raw) != size:
+    if raw.shape[0] != size:
         raise RawSourceError("chunk size mismatch")
-    if crc and zlib.crc32(raw) != crc:
+    if crc and zlib.crc32(raw.data) != crc:
         raise RawSourceError("chunk checksum mismatch")
     return raw
 
 
 @dataclass
 class _McapMeta:
-    schemas: dict[int, tuple[str, str]]  # id -> name, encoding
+    schemas: dict[int, tuple[str, str, str]]  # id -> name, encoding, definition text
     channels: dict[int, tuple[str, int, str]]  # id -> topic, schema id, message encoding
 
 
@@ -494,8 +568,10 @@ def _mcap_meta(b: U8, recs: NDArray[np.int64], meta: _McapMeta) -> None:
         if op == 0x03:
             (sid,) = _unpack("<H", b, s)
             name, q = _mcap_str(b, s + 2)
-            enc, _ = _mcap_str(b, q)
-            meta.schemas.setdefault(sid, (name, enc))
+            enc, q = _mcap_str(b, q)
+            (dlen,) = _unpack("<I", b, q)
+            text = b[q + 4:q + 4 + dlen].tobytes().decode(errors="replace")
+            meta.schemas.setdefault(sid, (name, enc, text))
         elif op == 0x04:
             cid, sid = _unpack("<HH", b, s)
             topic, q = _mcap_str(b, s + 4)
@@ -503,70 +579,117 @@ def _mcap_meta(b: U8, recs: NDArray[np.int64], meta: _McapMeta) -> None:
             meta.channels.setdefault(cid, (topic, sid, enc))
 
 
-def _read_mcap_files(files: list[Path], want: Collection[str] | None) -> dict[str, RawTopic]:
-    col = _Collector()
-    topic_list: list[tuple[str, str, bool]] = []
-    topic_of: dict[str, int] = {}
-    for group, path in enumerate(files):
-        _read_mcap_buf(_map(path), want, col, topic_list, topic_of, group)
-    # files are concatenated (as rosbags' directory reader does); within a file, log time order
-    return col.finish(topic_list, by_time=True)
+class _McapFile:
+    """One MCAP file's summary (schemas, channels, chunk index, message count), read once;
+    :meth:`fill` reads its chunks. Without a chunk index, a linear scan (as rosbags does)."""
 
+    def __init__(self, path: Path) -> None:
+        buf = _map(path)
+        self.buf = buf
+        end = buf.shape[0]
+        if (end < 8 + 9 + 37 or buf[:8].tobytes() != MCAP_MAGIC
+                or buf[-8:].tobytes() != MCAP_MAGIC):
+            raise RawSourceError("not an MCAP file (magic), or cut short")
+        footer = buf[end - 37:end].tobytes()
+        if footer[0:9] != b"\x02\x14\x00\x00\x00\x00\x00\x00\x00":
+            raise RawSourceError("invalid MCAP footer")
+        (summary_start,) = struct.unpack_from("<Q", footer, 9)
+        (hlen,) = _unpack("<Q", buf, 9)
+        if buf[8] != 0x01 or 17 + hlen > end:
+            raise RawSourceError("no MCAP header record")
+        self.data_start = 17 + hlen
+        footer_start = end - 37
+        if summary_start and not self.data_start <= summary_start <= footer_start:
+            raise RawSourceError("invalid MCAP summary offset")
+        self.meta = _McapMeta({}, {})
+        self.chunks: list[tuple[int, int, int, dict[int, int]]] = []  # start, t0, t1, counts
+        self.data_end = summary_start if summary_start else footer_start
+        statistics: int | None = None
+        if summary_start:
+            recs, _stop = _mcap_scan(buf, summary_start, footer_start)
+            _mcap_meta(buf, recs, self.meta)
+            for op, s, _ln in recs.tolist():
+                if op == 0x08:
+                    t0, t1, cstart, clen = _unpack("<QQQQ", buf, s)
+                    (mlen,) = _unpack("<I", buf, s + 32)
+                    ents = buf[s + 36:s + 36 + mlen].tobytes()
+                    offsets = {k: v for k, v in struct.iter_unpack("<HQ", ents)}
+                    (milen,) = _unpack("<Q", buf, s + 36 + mlen)
+                    # rosbags counts a channel's messages in a chunk from its message index size
+                    order = sorted((v, k) for k, v in offsets.items())
+                    bounds = [v for v, _ in order] + [cstart + clen + milen]
+                    counts = {k: (bounds[j + 1] - v - 15) // 16 for j, (v, k) in enumerate(order)
+                              if bounds[j + 1] - v - 15}
+                    self.chunks.append((cstart, t0, t1, counts))
+                elif op == 0x0B:
+                    (statistics,) = _unpack("<Q", buf, s)
+        self.linear = not self.chunks
+        if self.linear:  # the channels may be inside chunks: scan for them (and the count)
+            counted = _Collector(sink=lambda k, p, t: None)
+            self._linear(set(), counted, [], {}, 0, scan_only=True)
+            statistics = self._linear_count
+        self.message_count = (statistics if statistics is not None
+                              else sum(sum(c.values()) for *_x, c in self.chunks))
 
-def _read_mcap_buf(buf: U8, want: Collection[str] | None, col: _Collector,
-                   topic_list: list[tuple[str, str, bool]], topic_of: dict[str, int],
-                   group: int) -> None:
-    end = buf.shape[0]
-    if end < 8 + 9 + 37 or buf[:8].tobytes() != MCAP_MAGIC or buf[-8:].tobytes() != MCAP_MAGIC:
-        raise RawSourceError("not an MCAP file (magic), or cut short")
-    footer = buf[end - 37:end].tobytes()
-    if footer[0:9] != b"\x02\x14\x00\x00\x00\x00\x00\x00\x00":
-        raise RawSourceError("invalid MCAP footer")
-    (summary_start,) = struct.unpack_from("<Q", footer, 9)
-    (hlen,) = _unpack("<Q", buf, 9)
-    if buf[8] != 0x01 or 17 + hlen > end:
-        raise RawSourceError("no MCAP header record")
-    data_start = 17 + hlen
-    footer_start = end - 37
-    if summary_start and not data_start <= summary_start <= footer_start:
-        raise RawSourceError("invalid MCAP summary offset")
-    meta = _McapMeta({}, {})
-    chunks: list[tuple[int, int, int, dict[int, int]]] = []  # start, t0, t1, index counts
-    data_end = summary_start if summary_start else footer_start
-    if summary_start:
-        recs, stop = _mcap_scan(buf, summary_start, footer_start)
+    def fill(self, want: Collection[str] | None, col: _Collector,
+             topic_list: list[tuple[str, str, bool]], topic_of: dict[str, int],
+             group: int) -> None:
+        if self.linear:
+            self._linear(want, col, topic_list, topic_of, group)
+            return
+        buf, end = self.buf, self.buf.shape[0]
+        wanted = _mcap_channels(self.meta, want, topic_list, topic_of)
+        lut = _lut(wanted)
+        for cstart, t0, t1, counts in sorted(self.chunks):
+            if not any(counts.get(c, 0) for c in wanted):
+                continue
+            c, span = _mcap_chunk(buf, cstart, end)
+            recs, _stop = _mcap_scan(c, 0, c.shape[0])
+            msgs = _mcap_msgs(c, recs)
+            keep = (lut[msgs[:, 0]] >= 0) & (msgs[:, 1] >= t0) & (msgs[:, 1] <= t1)
+            msgs = msgs[keep]
+            # rosbags sorts each chunk by log time (stable) and merges chunks by (time, offset)
+            col.add(c, msgs[:, 2], msgs[:, 3], lut[msgs[:, 0]], msgs[:, 1], group, cstart,
+                    chunk=True)
+            if col.sink is not None:
+                _release(buf, cstart, span)
+
+    def _linear(self, want: Collection[str] | None, col: _Collector,
+                topic_list: list[tuple[str, str, bool]], topic_of: dict[str, int],
+                group: int, scan_only: bool = False) -> None:
+        """Every message of the data section in file order (no chunk index); as rosbags,
+        refuse messages out of log-time order."""
+        buf, p, end = self.buf, self.data_start, self.data_end
+        recs, stop = _mcap_scan(buf, p, end)
+        if stop != end:
+            raise RawSourceError("damaged MCAP data section")
+        meta = self.meta
         _mcap_meta(buf, recs, meta)
+        blocks: list[tuple[int, U8, NDArray[np.int64]]] = [(0, buf, _mcap_msgs(buf, recs))]
         for op, s, _ln in recs.tolist():
-            if op == 0x08:
-                t0, t1, cstart, clen = _unpack("<QQQQ", buf, s)
-                (mlen,) = _unpack("<I", buf, s + 32)
-                ents = buf[s + 36:s + 36 + mlen].tobytes()
-                offsets = {k: v for k, v in struct.iter_unpack("<HQ", ents)}
-                (milen,) = _unpack("<Q", buf, s + 36 + mlen)
-                # rosbags counts a channel's messages in a chunk from its message index size
-                order = sorted((v, k) for k, v in offsets.items())
-                bounds = [v for v, _ in order] + [cstart + clen + milen]
-                counts = {k: (bounds[j + 1] - v - 15) // 16 for j, (v, k) in enumerate(order)
-                          if bounds[j + 1] - v - 15}
-                chunks.append((cstart, t0, t1, counts))
-    if not chunks:
-        # no chunk index: every record of the data section, in order (rosbags' scan)
-        _mcap_linear(buf, data_start, data_end, want, col, topic_list, topic_of, meta, group)
-        return
-    wanted = _mcap_channels(meta, want, topic_list, topic_of)
-    lut = _lut(wanted)
-    for cstart, t0, t1, counts in sorted(chunks):
-        if not any(counts.get(c, 0) for c in wanted):
-            continue
-        raw = _mcap_chunk(buf, cstart, end)
-        c = np.frombuffer(raw, dtype=np.uint8)
-        recs, stop = _mcap_scan(c, 0, c.shape[0])
-        msgs = _mcap_msgs(c, recs)
-        keep = (lut[msgs[:, 0]] >= 0) & (msgs[:, 1] >= t0) & (msgs[:, 1] <= t1)
-        msgs = msgs[keep]
-        # rosbags sorts each chunk by log time (stable) and merges chunks by (time, offset)
-        col.add(c, msgs[:, 2], msgs[:, 3], lut[msgs[:, 0]], msgs[:, 1], group, cstart,
-                chunk=True)
+            if op == 0x06:
+                c, _span = _mcap_chunk(buf, s - 9, buf.shape[0])
+                inner, _ = _mcap_scan(c, 0, c.shape[0])
+                _mcap_meta(c, inner, meta)
+                blocks.append((s, c, _mcap_msgs(c, inner)))
+        if scan_only:
+            self._linear_count = sum(int(m.shape[0]) for _, _, m in blocks)
+            return
+        wanted = _mcap_channels(meta, want, topic_list, topic_of)
+        lut = _lut(wanted)
+        ids = np.array(sorted(wanted), dtype=np.int64)
+        # file position of each message: its record's for top-level ones, its chunk's otherwise
+        ranks, times = [], []
+        for pos, src, m in blocks:
+            sel = m[np.isin(m[:, 0], ids)]
+            rank = sel[:, 2] if pos == 0 else np.full(sel.shape[0], pos)
+            col.add(src, sel[:, 2], sel[:, 3], lut[sel[:, 0]], sel[:, 1], group, rank)
+            ranks.append(rank)
+            times.append(sel[:, 1])
+        r, t = np.concatenate(ranks), np.concatenate(times)
+        t = t[np.argsort(r, kind="stable")]
+        if (np.diff(t) < 0).any():
+            raise RawSourceError("unindexed MCAP messages are not in log-time order")
 
 
 def _lut(wanted: dict[int, int]) -> I64:
@@ -586,7 +709,7 @@ def _mcap_channels(meta: _McapMeta, want: Collection[str] | None,
             continue
         if enc not in ("cdr", "ros1"):
             raise RawSourceError(f"topic {topic}: message encoding {enc!r} unsupported")
-        name = meta.schemas.get(sid, ("__schemaless__", ""))[0]
+        name = meta.schemas.get(sid, ("__schemaless__", "", ""))[0]
         msgtype = _norm_type(name)
         if topic not in topic_of:
             topic_of[topic] = len(topic_list)
@@ -597,8 +720,8 @@ def _mcap_channels(meta: _McapMeta, want: Collection[str] | None,
     return out
 
 
-def _mcap_chunk(buf: U8, p: int, end: int) -> bytes:
-    """The decompressed records of the chunk record at ``p``."""
+def _mcap_chunk(buf: U8, p: int, end: int) -> tuple[U8, int]:
+    """The decompressed records of the chunk record at ``p``, and the record's size."""
     if p + 9 + 40 > end or buf[p] != 0x06:
         raise RawSourceError("chunk index points at no chunk")
     (ln,) = _unpack("<Q", buf, p + 1)
@@ -610,40 +733,31 @@ def _mcap_chunk(buf: U8, p: int, end: int) -> bytes:
     (csize,) = _unpack("<Q", buf, q)
     if q + 8 + csize > s + ln:
         raise RawSourceError("compressed data exceeds its chunk record")
-    return _mcap_decompress(kind, buf[q + 8:q + 8 + csize].tobytes(), usize, crc)
+    return _mcap_decompress(kind, buf[q + 8:q + 8 + csize], usize, crc), 9 + ln
 
 
-def _mcap_linear(buf: U8, p: int, end: int, want: Collection[str] | None, col: _Collector,
-                 topic_list: list[tuple[str, str, bool]], topic_of: dict[str, int],
-                 meta: _McapMeta, group: int) -> None:
-    """Every message of the data section in file order (no chunk index); as rosbags, refuse
-    messages out of log-time order."""
-    recs, stop = _mcap_scan(buf, p, end)
-    if stop != end:
-        raise RawSourceError("damaged MCAP data section")
-    _mcap_meta(buf, recs, meta)
-    blocks: list[tuple[int, U8, NDArray[np.int64]]] = [(0, buf, _mcap_msgs(buf, recs))]
-    for op, s, _ln in recs.tolist():
-        if op == 0x06:
-            c = np.frombuffer(_mcap_chunk(buf, s - 9, end), dtype=np.uint8)
-            inner, _ = _mcap_scan(c, 0, c.shape[0])
-            _mcap_meta(c, inner, meta)
-            blocks.append((s, c, _mcap_msgs(c, inner)))
-    wanted = _mcap_channels(meta, want, topic_list, topic_of)
-    lut = _lut(wanted)
-    ids = np.array(sorted(wanted), dtype=np.int64)
-    # file position of each message: its record's for top-level ones, its chunk's otherwise
-    ranks, times = [], []
-    for pos, src, m in blocks:
-        sel = m[np.isin(m[:, 0], ids)]
-        rank = sel[:, 2] if pos == 0 else np.full(sel.shape[0], pos)
-        col.add(src, sel[:, 2], sel[:, 3], lut[sel[:, 0]], sel[:, 1], group, rank)
-        ranks.append(rank)
-        times.append(sel[:, 1])
-    r, t = np.concatenate(ranks), np.concatenate(times)
-    t = t[np.argsort(r, kind="stable")]
-    if (np.diff(t) < 0).any():
-        raise RawSourceError("unindexed MCAP messages are not in log-time order")
+class _McapPlan:
+    """The MCAP files of a recording (a bare file, or a ROS2 bag's storage), concatenated as
+    rosbags' directory reader does; within a file, log-time order."""
+
+    def __init__(self, files: list[Path]) -> None:
+        self.files = [_McapFile(f) for f in files]
+        self.topics: dict[str, str] = {}
+        self.definitions: dict[str, tuple[str, str]] = {}
+        for f in self.files:
+            for _cid, (topic, sid, _enc) in sorted(f.meta.channels.items()):
+                name, enc, text = f.meta.schemas.get(sid, ("__schemaless__", "", ""))
+                self.topics.setdefault(topic, _norm_type(name))
+                self.definitions.setdefault(topic, (enc, text))
+        self.message_count = sum(f.message_count for f in self.files)
+
+    def fill(self, want: Collection[str] | None, col: _Collector
+             ) -> tuple[list[tuple[str, str, bool]], bool]:
+        topic_list: list[tuple[str, str, bool]] = []
+        topic_of: dict[str, int] = {}
+        for group, f in enumerate(self.files):
+            f.fill(want, col, topic_list, topic_of, group)
+        return topic_list, True
 
 
 # --------------------------------------------------------------------------------------------
@@ -809,9 +923,10 @@ def _sqlite_blobs(b, rows, page_size, usable, dst):  # type: ignore[no-untyped-d
     return True
 
 
-def _db3_direct(path: Path, db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
-    """(buffer, start, size, topic index, timestamp) of the wanted rows in the order of rosbags'
-    query, read from the file's pages; RawSourceError where that is not safe."""
+def _db3_rows(path: Path, db: Any, tkey: dict[int, int]
+              ) -> tuple[U8, NDArray[np.int64], int, int, I64]:
+    """(file, rows, page size, usable size, topic lut) of the wanted rows, in the order of
+    rosbags' query, from the file's pages; RawSourceError where that is not safe."""
     for side in ("-wal", "-journal"):
         extra = path.with_name(path.name + side)
         if extra.exists() and extra.stat().st_size > 0:
@@ -843,6 +958,12 @@ def _db3_direct(path: Path, db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64
     rows = rows[(rows[:, 1] >= 0) & (lut[np.maximum(rows[:, 1], 0)] >= 0)]
     # the query scans timestamp_idx, whose entries are ordered by (timestamp, rowid)
     rows = rows[np.lexsort((rows[:, 0], rows[:, 2]))]
+    return buf, rows, page_size, usable, lut
+
+
+def _db3_blobs(path: Path, buf: U8, rows: NDArray[np.int64], page_size: int, usable: int,
+               lut: I64) -> tuple[U8, I64, I64, I64, I64]:
+    """(buffer, start, size, topic index, timestamp) of ``rows``, their blobs copied out."""
     size = rows[:, 3].copy()
     start = np.zeros(rows.shape[0], dtype=np.int64)
     if rows.shape[0] > 1:
@@ -851,6 +972,15 @@ def _db3_direct(path: Path, db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64
     if not _sqlite_blobs(buf, rows, page_size, usable, dst):
         raise RawSourceError(f"{path}: broken overflow page chain")
     return dst, start, size, lut[rows[:, 1]], rows[:, 2].copy()
+
+
+def _db3_direct(path: Path, db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
+    """(buffer, start, size, topic index, timestamp) of the wanted rows in the order of rosbags'
+    query, read from the file's pages; RawSourceError where that is not safe."""
+    buf, rows, page_size, usable, lut = _db3_rows(path, db, tkey)
+    return _db3_blobs(path, buf, rows, page_size, usable, lut)
+
+
 
 
 def _db3_query(db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
@@ -874,28 +1004,65 @@ def _db3_query(db: Any, tkey: dict[int, int]) -> tuple[U8, I64, I64, I64, I64]:
             lut[np.asarray(tid_col, dtype=np.int64)], np.asarray(ts_col, dtype=np.int64))
 
 
-def _read_db3(files: list[Path], want: Collection[str] | None, direct: bool = True
-              ) -> dict[str, RawTopic]:
+def _connect(p: Path) -> Any:
     try:
         import apsw
 
-        def connect(p: Path) -> Any:
-            return apsw.Connection(str(p), flags=apsw.SQLITE_OPEN_READONLY)
+        return apsw.Connection(str(p), flags=apsw.SQLITE_OPEN_READONLY)
     except ImportError:  # rosbags uses apsw; sqlite3 runs the same query
         import sqlite3
 
-        def connect(p: Path) -> Any:
-            return sqlite3.connect(f"file:{p}?mode=ro", uri=True)
+        return sqlite3.connect(f"file:{p}?mode=ro", uri=True)
 
-    topic_list: list[tuple[str, str, bool]] = []
-    topic_of: dict[str, int] = {}
-    col = _Collector()
-    for group, path in enumerate(files):
-        db = connect(path)
-        try:
+
+#: rows per block when a sqlite3 file is streamed
+_DB3_BLOCK = 1 << 16
+
+
+class _Db3Plan:
+    """The sqlite3 files of a ROS2 bag: topics (and definitions) read once; :meth:`fill` reads
+    the rows, file after file, each in the query's order."""
+
+    def __init__(self, files: list[Path], message_count: int | None,
+                 direct: bool = True) -> None:
+        self.files = files
+        self.direct = direct
+        self.tables: list[list[tuple[int, str, str, str]]] = []  # per file: id, name, type, fmt
+        self.topics: dict[str, str] = {}
+        self.definitions: dict[str, tuple[str, str]] = {}
+        counted = 0
+        for path in files:
+            db = _connect(path)
+            try:
+                rows = [(int(a), str(b), str(c), str(d)) for a, b, c, d in db.execute(
+                    "SELECT id,name,type,serialization_format FROM topics")]
+                names = {str(n) for (n,) in db.execute(
+                    "SELECT name FROM sqlite_master WHERE type='table'")}
+                defs: dict[str, tuple[str, str]] = {}
+                if "message_definitions" in names:
+                    for typ, enc, text in db.execute(
+                            "SELECT topic_type,encoding,encoded_message_definition "
+                            "FROM message_definitions"):
+                        defs[_norm_type(str(typ))] = (str(enc), str(text))
+                if message_count is None:
+                    ((n,),) = list(db.execute("SELECT count(*) FROM messages"))
+                    counted += int(n)
+            finally:
+                db.close()
+            self.tables.append(rows)
+            for _tid, name, typ, _fmt in rows:
+                self.topics.setdefault(name, _norm_type(typ))
+                if _norm_type(typ) in defs:
+                    self.definitions.setdefault(name, defs[_norm_type(typ)])
+        self.message_count = counted if message_count is None else message_count
+
+    def fill(self, want: Collection[str] | None, col: _Collector
+             ) -> tuple[list[tuple[str, str, bool]], bool]:
+        topic_list: list[tuple[str, str, bool]] = []
+        topic_of: dict[str, int] = {}
+        for group, (path, table) in enumerate(zip(self.files, self.tables, strict=True)):
             tkey: dict[int, int] = {}
-            for tid, name, typ, fmt in list(db.execute(
-                    "SELECT id,name,type,serialization_format FROM topics")):
+            for tid, name, typ, fmt in table:
                 if want is not None and name not in want:
                     continue
                 if fmt != "cdr":
@@ -906,33 +1073,66 @@ def _read_db3(files: list[Path], want: Collection[str] | None, direct: bool = Tr
                     topic_list.append((name, mt, False))
                 elif topic_list[topic_of[name]][1] != mt:
                     raise RawSourceError(f"topic {name} has several types")
-                tkey[int(tid)] = topic_of[name]
+                tkey[tid] = topic_of[name]
             if not tkey:
                 continue
-            got = None
-            if direct:
-                try:
-                    got = _db3_direct(path, db, tkey)
-                except RawSourceError:
-                    got = None
-            if got is None:
-                got = _db3_query(db, tkey)
-        finally:
-            db.close()
-        buf, start, size, key, ts = got
-        col.append(buf, start, size, key, ts, group, np.arange(key.shape[0]))
-    # files concatenated, each in the query's order
-    return col.finish(topic_list, by_time=False)
+            db = _connect(path)
+            try:
+                plan = None
+                if self.direct:
+                    try:
+                        plan = _db3_rows(path, db, tkey)
+                    except RawSourceError:
+                        plan = None
+                if plan is None:
+                    buf, start, size, key, ts = _db3_query(db, tkey)
+                    col.append(buf, start, size, key, ts, group, np.arange(key.shape[0]))
+                    continue
+            finally:
+                db.close()
+            fbuf, rows, page_size, usable, lut = plan
+            step = _DB3_BLOCK if col.sink is not None else max(rows.shape[0], 1)
+            for a in range(0, rows.shape[0], step):
+                buf, start, size, key, ts = _db3_blobs(path, fbuf, rows[a:a + step], page_size,
+                                                       usable, lut)
+                col.append(buf, start, size, key, ts, group,
+                           np.arange(a, a + key.shape[0], dtype=np.int64))
+        # files concatenated, each in the query's order
+        return topic_list, False
+
+
+def _read_db3(files: list[Path], want: Collection[str] | None, direct: bool = True
+              ) -> dict[str, RawTopic]:
+    col = _Collector()
+    topic_list, by_time = _Db3Plan(files, 0, direct).fill(want, col)
+    return col.finish(topic_list, by_time)
 
 
 # --------------------------------------------------------------------------------------------
 # read_raw
 
 
-def _bag_dir(path: Path) -> tuple[str, list[Path]]:
+def _bag_files(path: Path, ext: str) -> list[Path]:
+    """rosbag2's own files of a directory without metadata.yaml (a recording that crashed):
+    ``<dir>.ext`` or ``<dir>_<n>.ext``, by n."""
+    found = []
+    for f in path.glob(f"*.{ext}"):
+        m = re.fullmatch(rf"{re.escape(path.name)}(?:_(\d+))?\.{ext}", f.name)
+        if m:
+            found.append((int(m.group(1) or -1), f))
+    return [f for _, f in sorted(found)]
+
+
+def _bag_dir(path: Path) -> tuple[str, list[Path], int | None]:
+    """(storage, files, message count from the metadata) of a ROS2 bag directory; without
+    metadata.yaml, its rosbag2-named files and no count."""
     meta = path / "metadata.yaml"
     if not meta.is_file():
-        raise RawSourceError(f"{path}: no metadata.yaml")
+        for ext, storage in (("mcap", "mcap"), ("db3", "sqlite3")):
+            files = _bag_files(path, ext)
+            if files:
+                return storage, files, None
+        raise RawSourceError(f"{path}: no metadata.yaml and no rosbag2 storage files")
     from ruamel.yaml import YAML
 
     try:
@@ -940,13 +1140,87 @@ def _bag_dir(path: Path) -> tuple[str, list[Path]]:
         storage = str(info["storage_identifier"])
         files = [path / Path(x).name for x in info["relative_file_paths"]]
         mode = str(info.get("compression_mode", "") or "").lower()
+        count = int(info["message_count"])
     except Exception as err:  # any malformed metadata: let rosbags report it
         raise RawSourceError(f"{path}: unreadable metadata.yaml ({err})") from err
     if mode and mode != "none":
         raise RawSourceError(f"{path}: compressed bag ({mode}) not handled by the fast path")
     if storage not in ("mcap", "sqlite3") or not all(f.is_file() for f in files):
         raise RawSourceError(f"{path}: storage {storage!r} or its files missing")
-    return storage, files
+    return storage, files, count
+
+
+_PlanT = _BagPlan | _McapPlan | _Db3Plan
+
+
+def _wrapped(p: Path, what: Callable[[], Any]) -> Any:
+    try:
+        return what()
+    except RawSourceError:
+        raise
+    except (KeyError, ValueError, IndexError, struct.error, OSError, RuntimeError) as err:
+        raise RawSourceError(f"{p}: {type(err).__name__}: {err}") from err
+
+
+class RawRecording:
+    """A recording opened by the fast path: its catalogue, then its messages.
+
+    topics : every topic and its type (the first connection's, as rosbags)
+    definitions : per topic, the message definition recorded with it, ``(encoding, text)``
+        (``ros1msg``, ``ros2msg``, ``ros2idl``; empty where the recording has none)
+    message_count : messages of all topics, as rosbags counts them
+    """
+
+    def __init__(self, path: Path, plan: _PlanT) -> None:
+        self.path = path
+        self._plan = plan
+        self.topics: dict[str, str] = dict(plan.topics)
+        self.definitions: dict[str, tuple[str, str]] = dict(plan.definitions)
+        self.message_count = int(plan.message_count)
+
+    def read(self, topics: Collection[str] | None = None) -> dict[str, RawTopic]:
+        """The raw messages of ``topics`` (all when None), per topic, in rosbags' order."""
+        want = None if topics is None else set(topics)
+        col = _Collector()
+        topic_list, by_time = _wrapped(self.path, lambda: self._plan.fill(want, col))
+        return col.finish(topic_list, by_time)
+
+    def stream(self, topics: Collection[str], sink: Sink) -> dict[str, I64]:
+        """Hand the messages of ``topics`` to ``sink`` block by block (a chunk, or a slice of a
+        sqlite3 file), in file order, keeping no message; returns per topic the rank of each
+        delivered message in rosbags' order (``ranks[i]`` for the i-th one delivered)."""
+        col = _Collector(sink=sink)
+        topic_list, by_time = _wrapped(self.path, lambda: self._plan.fill(set(topics), col))
+        return col.ranks(topic_list, by_time)
+
+
+def open_raw(path: str | Path) -> RawRecording:
+    """Open a recording for the fast path (see the module docstring).
+
+    Raises
+    ------
+    RawSourceError
+        A recording the fast path does not read; use rosbags.
+    """
+    p = Path(path)
+
+    def plan() -> _PlanT:
+        if p.is_dir():
+            storage, files, count = _bag_dir(p)
+            if storage == "mcap":
+                mc = _McapPlan(files)
+                if count is not None:
+                    mc.message_count = count
+                return mc
+            return _Db3Plan(files, count)
+        suffix = p.suffix.lower()
+        if suffix == ".bag":
+            return _BagPlan(_map(p))
+        if suffix == ".mcap":
+            return _McapPlan([p])
+        raise RawSourceError(f"{p}: not a .bag, .mcap or ROS2 bag directory")
+
+    return RawRecording(p, _wrapped(p, plan))
 
 
 def read_raw(path: str | Path, topics: Collection[str] | None = None) -> dict[str, RawTopic]:
@@ -967,24 +1241,7 @@ def read_raw(path: str | Path, topics: Collection[str] | None = None) -> dict[st
     RawSourceError
         A recording the fast path does not read (see the module docstring); use rosbags.
     """
-    p = Path(path)
-    want = None if topics is None else set(topics)
-    try:
-        if p.is_dir():
-            storage, files = _bag_dir(p)
-            if storage == "mcap":
-                return _read_mcap_files(files, want)
-            return _read_db3(files, want)
-        suffix = p.suffix.lower()
-        if suffix == ".bag":
-            return _read_bag(p, want)
-        if suffix == ".mcap":
-            return _read_mcap_files([p], want)
-    except RawSourceError:
-        raise
-    except (KeyError, ValueError, IndexError, struct.error, OSError, RuntimeError) as err:
-        raise RawSourceError(f"{p}: {type(err).__name__}: {err}") from err
-    raise RawSourceError(f"{p}: not a .bag, .mcap or ROS2 bag directory")
+    return open_raw(path).read(topics)
 
 
 def iter_messages(raw: RawTopic) -> Iterator[tuple[int, bytes]]:
