@@ -644,6 +644,8 @@ def _same_seqs(ids, off, n, ro, rn):  # type: ignore[no-untyped-def]
 
 def _groups(h: NDArray[np.uint64]) -> tuple[I64, I64]:
     """(first index of each group in order of appearance, group of each element)."""
+    if h.shape[0] and bool((h == h[0]).all()):  # one string for all (a topic's frame id)
+        return np.zeros(1, dtype=np.int64), np.zeros(h.shape[0], dtype=np.int64)
     _, first, inv = np.unique(h, return_index=True, return_inverse=True)
     order = np.argsort(first, kind="stable")
     rank = np.empty_like(order)

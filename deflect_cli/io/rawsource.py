@@ -102,12 +102,38 @@ def _map(path: Path) -> U8:
     return np.frombuffer(mm, dtype=np.uint8)
 
 
+def _is_view_of(a: U8, buf: U8) -> bool:
+    base: Any = a
+    while isinstance(base, np.ndarray):
+        if base is buf:
+            return True
+        base = base.base
+    return False
+
+
+def _release_view(a: U8) -> None:
+    """:func:`_release` for a view into a mapped file (anything else: nothing to do)."""
+    base: Any = a
+    while isinstance(base.base, np.ndarray):
+        base = base.base
+    if _mapping(base) is not None:
+        _release(base, int(a.ctypes.data - base.ctypes.data), int(a.nbytes))
+
+
+def _mapping(buf: U8) -> mmap.mmap | None:
+    """The mmap under an array made by :func:`_map` (numpy holds it through a memoryview)."""
+    mm = buf.base
+    if isinstance(mm, memoryview):
+        mm = mm.obj
+    return mm if isinstance(mm, mmap.mmap) else None
+
+
 def _release(buf: U8, start: int, size: int) -> None:
     """Drop the mapped pages of ``buf[start:start + size]`` from this process's memory (the file
     stays in the page cache; a later access reads it again), so that a streamed read does not
     keep the whole file resident."""
-    mm = buf.base
-    if not isinstance(mm, mmap.mmap) or not hasattr(mm, "madvise"):
+    mm = _mapping(buf)
+    if mm is None or not hasattr(mm, "madvise"):
         return
     page = mmap.PAGESIZE
     lo = (start // page) * page
@@ -132,8 +158,11 @@ def _gather(src, starts, sizes, dst, at):  # type: ignore[no-untyped-def]
     return out
 
 
-#: where streamed messages go: (topic index, its messages of one block, their log times)
-Sink = Callable[[int, Packed, I64], None]
+#: messages handed to a sink at once (at least; a block is never split)
+BATCH = 32768
+
+#: where streamed messages go: (topic, msgtype, ros1, its messages of one block, their log times)
+Sink = Callable[[str, str, bool, Packed, I64], None]
 
 
 class _Collector:
@@ -145,6 +174,11 @@ class _Collector:
         self.total = 0
         self.cols: list[tuple[I64, ...]] = []  # per block: topic, group, time, rank, start, size
         self.sink = sink
+        #: (topic, msgtype, ros1) by topic index; the format's fill sets it before any block
+        self.topics: list[tuple[str, str, bool]] = []
+        self._pending: list[tuple[U8, I64, I64, I64, I64]] = []
+        self._pending_n = 0
+        self._dense = False
 
     def add(self, src: U8, starts: I64, sizes: I64, key: I64, time: I64, group: int = 0,
             rank: I64 | int = 0, chunk: bool = False) -> None:
@@ -153,7 +187,11 @@ class _Collector:
         if starts.shape[0] == 0:
             return
         total = int(sizes.sum())
-        if self.sink is not None or (chunk and 2 * total >= src.shape[0]):
+        if self.sink is not None:
+            self._dense = chunk and 2 * total >= src.shape[0]
+            self.append(src, starts, sizes, key, time, group, rank)
+            return
+        if chunk and 2 * total >= src.shape[0]:
             self.append(src, starts, sizes, key, time, group, rank)  # no copy
             return
         dst = np.empty(total, dtype=np.uint8)
@@ -172,17 +210,53 @@ class _Collector:
             if n == 0:
                 return
             self.cols.append((key, np.full(n, group, dtype=np.int64), time, ranks))
-            starts = starts.astype(np.int64)
-            sizes = sizes.astype(np.int64)
-            one = bool((key == key[0]).all())
-            for k in ([int(key[0])] if one else np.unique(key).tolist()):
-                sel = slice(None) if one else key == k
-                self.sink(k, Packed(buf, starts[sel], sizes[sel]), time[sel])
+            self._pend(buf, starts.astype(np.int64), sizes.astype(np.int64), key, time)
             return
         self.parts.append(buf)
         self.cols.append((key, np.full(n, group, dtype=np.int64), time, ranks,
                           starts.astype(np.int64) + self.total, sizes.astype(np.int64)))
         self.total += buf.shape[0]
+
+    def _pend(self, buf: U8, starts: I64, sizes: I64, key: I64, time: I64) -> None:
+        """Queue a block; hand the queue on once it holds :data:`BATCH` messages (small chunks
+        would cost a decoding call each). A block that is mostly wanted messages (a decompressed
+        chunk) is kept whole, any other has its messages copied out."""
+        dense, self._dense = self._dense, False
+        if not dense:
+            if not self._pending and starts.shape[0] >= BATCH:  # a batch by itself: no copy
+                self._pending.append((buf, starts, sizes, key, time))
+                self.flush()
+                return
+            dst = np.empty(int(sizes.sum()), dtype=np.uint8)
+            starts = _gather(buf, starts, sizes, dst, 0)
+            buf = dst
+        self._pending.append((buf, starts, sizes, key, time))
+        self._pending_n += starts.shape[0]
+        if self._pending_n >= BATCH:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand on every queued message (sink mode: a full batch, the end of the read)."""
+        q, self._pending, self._pending_n = self._pending, [], 0
+        if not q:
+            return
+        assert self.sink is not None
+        if len(q) == 1:
+            buf, starts, sizes, key, time = q[0]
+        else:  # one buffer for the batch
+            offs = np.cumsum([0] + [x[0].shape[0] for x in q[:-1]])
+            buf = np.concatenate([x[0] for x in q])
+            starts = np.concatenate([x[1] + o for x, o in zip(q, offs.tolist(), strict=True)])
+            sizes, key, time = (np.concatenate([x[i] for x in q]) for i in (2, 3, 4))
+            for x in q:  # pages of the file these blocks were views of: read, let them go
+                _release_view(x[0])
+        counts = np.bincount(key)
+        one = int(np.count_nonzero(counts)) == 1
+        for k in np.flatnonzero(counts).tolist():
+            sel = slice(None) if one else key == k
+            self.sink(*self.topics[k], Packed(buf, starts[sel], sizes[sel]), time[sel])
+        if len(q) == 1:
+            _release_view(buf)
 
     def _order(self, by_time: bool) -> tuple[I64, I64, list[I64]]:
         """(topic key, the final order of all rows, the columns) over every block so far."""
@@ -217,13 +291,23 @@ class _Collector:
     def ranks(self, topics: list[tuple[str, str, bool]], by_time: bool) -> dict[str, I64]:
         """Sink mode: per topic, the rank of each delivered message (in delivery order) in the
         order :meth:`finish` would give (rosbags' order)."""
-        key, order, _ = self._order(by_time)
-        final = np.empty(key.shape[0], dtype=np.int64)
-        final[order] = np.arange(key.shape[0])
-        delivered = np.argsort(key, kind="stable")  # per topic, in delivery order
-        bounds = np.searchsorted(key[delivered], np.arange(len(topics) + 1))
-        return {topic: final[delivered[bounds[k]:bounds[k + 1]]] - bounds[k]
-                for k, (topic, _mt, _r1) in enumerate(topics)}
+        if self.cols:
+            key, group, time, rank = (np.concatenate(c) for c in zip(*self.cols, strict=True))
+        else:
+            key = group = time = rank = np.zeros(0, np.int64)
+        out: dict[str, I64] = {}
+        for k, (topic, _mt, _r1) in enumerate(topics):
+            rows = np.flatnonzero(key == k)  # in delivery order
+            by = (group[rows], time[rows], rank[rows]) if by_time else (group[rows], rank[rows])
+            n = rows.shape[0]
+            if _in_order(np.zeros(n, np.int64), *by):
+                out[topic] = np.arange(n, dtype=np.int64)
+                continue
+            order = np.lexsort((np.arange(n), *by[::-1]))
+            r = np.empty(n, dtype=np.int64)
+            r[order] = np.arange(n)
+            out[topic] = r
+        return out
 
 
 def _in_order(key: I64, *cols: I64) -> bool:
@@ -417,6 +501,7 @@ class _BagPlan:
         buf, end = self.buf, self.buf.shape[0]
         # topics wanted, in the bag's connection order (rosbags' tie-break between connections)
         topic_list: list[tuple[str, str, bool]] = []
+        col.topics = topic_list
         topic_of: dict[str, int] = {}
         conn_key: dict[int, tuple[int, int]] = {}  # conn id -> (topic index, rank)
         for rank, (cid, topic, msgtype) in enumerate(self.conns):
@@ -458,7 +543,8 @@ class _BagPlan:
             ranks = np.concatenate([np.full(idx.shape[0], conn_key[cid][1])
                                     for cid, idx in entries])
             col.add(chunk, recs[:, 0], recs[:, 1], key, t, 0, ranks, chunk=True)
-            _release(buf, ds, dl)
+            if col.sink is not None and not _is_view_of(chunk, buf):
+                _release(buf, ds, dl)  # compressed: the record itself is done with
         return topic_list, True
 
 
@@ -625,8 +711,7 @@ class _McapFile:
                     (statistics,) = _unpack("<Q", buf, s)
         self.linear = not self.chunks
         if self.linear:  # the channels may be inside chunks: scan for them (and the count)
-            counted = _Collector(sink=lambda k, p, t: None)
-            self._linear(set(), counted, [], {}, 0, scan_only=True)
+            self._linear(set(), _Collector(), [], {}, 0, scan_only=True)
             statistics = self._linear_count
         self.message_count = (statistics if statistics is not None
                               else sum(sum(c.values()) for *_x, c in self.chunks))
@@ -651,8 +736,8 @@ class _McapFile:
             # rosbags sorts each chunk by log time (stable) and merges chunks by (time, offset)
             col.add(c, msgs[:, 2], msgs[:, 3], lut[msgs[:, 0]], msgs[:, 1], group, cstart,
                     chunk=True)
-            if col.sink is not None:
-                _release(buf, cstart, span)
+            if col.sink is not None and c.base is not buf and not _is_view_of(c, buf):
+                _release(buf, cstart, span)  # compressed: the record itself is done with
 
     def _linear(self, want: Collection[str] | None, col: _Collector,
                 topic_list: list[tuple[str, str, bool]], topic_of: dict[str, int],
@@ -754,6 +839,7 @@ class _McapPlan:
     def fill(self, want: Collection[str] | None, col: _Collector
              ) -> tuple[list[tuple[str, str, bool]], bool]:
         topic_list: list[tuple[str, str, bool]] = []
+        col.topics = topic_list
         topic_of: dict[str, int] = {}
         for group, f in enumerate(self.files):
             f.fill(want, col, topic_list, topic_of, group)
@@ -801,17 +887,20 @@ def _sqlite_int(b, p, st):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _sqlite_rows(b, root, page_size, usable):  # type: ignore[no-untyped-def]
-    """Every row of the table b-tree at page ``root`` whose columns are (NULL id, integer,
-    integer, blob): rows (R, 7) of rowid, topic_id, timestamp, blob size, cell payload start,
-    payload size, offset of the blob in the payload; and an error code (0 = fine)."""
+def _sqlite_rows(b, pages, page_size, usable, leaves_only):  # type: ignore[no-untyped-def]
+    """Every row under the table b-tree pages ``pages`` (the root, or leaf pages) whose
+    columns are (NULL id, integer, integer, blob): rows (R, 7) of rowid, topic_id, timestamp,
+    blob size, cell payload start, payload size, offset of the blob in the payload; with
+    ``leaves_only``, the leaf pages reached instead (R, 7) with the page in column 0; and an
+    error code (0 = fine)."""
     npages = b.shape[0] // page_size
     cap = 4096
     out = np.empty((cap, 7), np.int64)
     n = 0
-    stack = np.empty(64, np.int64)
-    stack[0] = root
-    top = 1
+    stack = np.empty(max(64, 2 * pages.shape[0]), np.int64)
+    for i in range(pages.shape[0]):
+        stack[i] = pages[pages.shape[0] - 1 - i]
+    top = pages.shape[0]
     visits = 0
     x = usable - 35
     m = ((usable - 12) * 32) // 255 - 23
@@ -841,6 +930,15 @@ def _sqlite_rows(b, root, page_size, usable):  # type: ignore[no-untyped-def]
             continue
         if kind != 13:
             return out[:n], 2
+        if leaves_only:
+            if n == cap:
+                cap *= 2
+                new3 = np.empty((cap, 7), np.int64)
+                new3[:n] = out[:n]
+                out = new3
+            out[n, 0] = pg
+            n += 1
+            continue
         for c in range(ncell):
             cp = base + _be(b, h + 8 + 2 * c, 2)
             if cp + 18 > base + page_size:
@@ -948,9 +1046,17 @@ def _db3_rows(path: Path, db: Any, tkey: dict[int, int]
     usable = page_size - int(buf[20])
     if int(_be(buf, 56, 4)) not in (0, 1) or buf[18] == 2 or buf[19] == 2:
         raise RawSourceError(f"{path}: not a UTF-8 rollback-journal database")
-    rows, err = _sqlite_rows(buf, int(root), page_size, usable)
+    leaves, err = _sqlite_rows(buf, np.array([int(root)], np.int64), page_size, usable, True)
     if err:
         raise RawSourceError(f"{path}: unexpected page layout (code {err})")
+    parts = []
+    for a in range(0, leaves.shape[0], 4096):  # leaf pages by 16 MiB or so, then let them go
+        part, err = _sqlite_rows(buf, leaves[a:a + 4096, 0].copy(), page_size, usable, False)
+        _release(buf, 0, buf.shape[0])
+        if err:
+            raise RawSourceError(f"{path}: unexpected page layout (code {err})")
+        parts.append(part)
+    rows = np.concatenate(parts) if parts else np.zeros((0, 7), np.int64)
     lut = np.full(max(max(tkey, default=0), int(rows[:, 1].max(initial=0))) + 1, -1,
                   dtype=np.int64)
     for tid, k in tkey.items():
@@ -1059,6 +1165,7 @@ class _Db3Plan:
     def fill(self, want: Collection[str] | None, col: _Collector
              ) -> tuple[list[tuple[str, str, bool]], bool]:
         topic_list: list[tuple[str, str, bool]] = []
+        col.topics = topic_list
         topic_of: dict[str, int] = {}
         for group, (path, table) in enumerate(zip(self.files, self.tables, strict=True)):
             tkey: dict[int, int] = {}
@@ -1093,10 +1200,14 @@ class _Db3Plan:
             fbuf, rows, page_size, usable, lut = plan
             step = _DB3_BLOCK if col.sink is not None else max(rows.shape[0], 1)
             for a in range(0, rows.shape[0], step):
+                if col.sink is not None:  # pages scanned or copied out: let them go
+                    _release(fbuf, 0, fbuf.shape[0])
                 buf, start, size, key, ts = _db3_blobs(path, fbuf, rows[a:a + step], page_size,
                                                        usable, lut)
                 col.append(buf, start, size, key, ts, group,
                            np.arange(a, a + key.shape[0], dtype=np.int64))
+            if col.sink is not None:
+                _release(fbuf, 0, fbuf.shape[0])
         # files concatenated, each in the query's order
         return topic_list, False
 
@@ -1191,6 +1302,7 @@ class RawRecording:
         delivered message in rosbags' order (``ranks[i]`` for the i-th one delivered)."""
         col = _Collector(sink=sink)
         topic_list, by_time = _wrapped(self.path, lambda: self._plan.fill(set(topics), col))
+        col.flush()
         return col.ranks(topic_list, by_time)
 
 
