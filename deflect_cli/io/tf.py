@@ -1,9 +1,10 @@
 """Transforms on ``tf2_msgs/TFMessage`` topics (``/tf``, ``/tf_static``): every edge stored, and
 a chain of edges composed into one pose stream from a parent frame to a child frame.
 
-Each edge is cleaned on its own (:func:`~.decode.clean`); static edges take their last valid
-value; the chain's stamps are those of its busiest dynamic edge, where every other dynamic edge
-contributes its latest value at or before that stamp (no interpolation).
+Each edge is cleaned on its own (:func:`~.decode.clean`), in the recording's order (bulk blocks
+carry each message's rank); static edges take their last valid value; the chain's stamps are
+those of its busiest dynamic edge, where every other dynamic edge contributes its latest value
+at or before that stamp (no interpolation).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from .. import quat
 from ..errors import TopicError
 from ..series import PoseSeries, StreamCounts
-from .decode import clean, pose_reason, strip_frame, unit_quat
+from .decode import clean, pose_reasons, strip_frame, unit_quat
 
 if TYPE_CHECKING:
     from .reader import StreamRequest
@@ -27,10 +28,37 @@ __all__ = ["TfStore", "tf_chain"]
 
 @dataclass
 class _Edge:
-    t_header: list[int] = field(default_factory=list)
-    t_log: list[int] = field(default_factory=list)
-    vals: list[tuple[float, ...]] = field(default_factory=list)
+    """One (parent, child) edge's transforms: header and log times, values (x, y, z, qx, qy,
+    qz, qw), and where each came from (topic, message index in that topic, transform index in
+    the message) to restore the recording's order; per message in lists, per bulk block in
+    array parts."""
+
+    rows: list[tuple[int, int, tuple[float, ...], str, int, int]] = field(default_factory=list)
+    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
     static: bool = False
+
+    def arrays(self, ranks: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(header times, log times, values (n, 7)), in the recording's order."""
+        parts = list(self.parts)
+        if self.rows:
+            th, tl, v, tp, mg, sb = zip(*self.rows, strict=True)
+            parts.insert(0, (np.asarray(th, np.int64), np.asarray(tl, np.int64),
+                             np.asarray(v, np.float64).reshape(-1, 7), np.asarray(tp, object),
+                             np.asarray(mg, np.int64), np.asarray(sb, np.int64)))
+        if not parts:
+            e = np.zeros(0, np.int64)
+            return e, e, np.zeros((0, 7))
+        th_a, tl_a, vals, topic, msg, sub = (np.concatenate(c) for c in zip(*parts, strict=True))
+        topics = [str(x) for x in dict.fromkeys(topic.tolist())]
+        if any(x in ranks for x in topics):
+            rank = msg.copy()
+            for x in topics:
+                if x in ranks:
+                    sel = topic == x
+                    rank[sel] = ranks[x][msg[sel]]
+            order = np.lexsort((sub, rank))
+            th_a, tl_a, vals = th_a[order], tl_a[order], vals[order]
+        return th_a, tl_a, vals
 
 
 class TfStore:
@@ -38,21 +66,52 @@ class TfStore:
 
     def __init__(self) -> None:
         self.edges: dict[tuple[str, str], _Edge] = {}
+        self.messages: dict[str, int] = {}  # per topic, messages taken so far
+        self.undecodable: dict[str, int] = {}
+        #: per topic, the rank of each message in the recording's order (bulk blocks may come
+        #: out of it); absent: messages came in that order
+        self.ranks: dict[str, np.ndarray] = {}
+
+    def _edge(self, topic: str, parent: str, child: str) -> _Edge:
+        key = (strip_frame(parent), strip_frame(child))
+        e = self.edges.get(key)
+        if e is None:
+            e = self.edges[key] = _Edge(static=topic.rstrip("/").endswith("tf_static"))
+        return e
 
     def add(self, topic: str, log_ns: int, m: Any) -> None:
-        static = topic.rstrip("/").endswith("tf_static")
-        for tr in m.transforms:
-            key = (strip_frame(tr.header.frame_id), strip_frame(tr.child_frame_id))
-            e = self.edges.get(key)
-            if e is None:
-                e = self.edges[key] = _Edge(static=static)
+        k = self.messages.get(topic, 0)
+        self.messages[topic] = k + 1
+        for j, tr in enumerate(m.transforms):
+            e = self._edge(topic, tr.header.frame_id, tr.child_frame_id)
             st = tr.header.stamp
-            e.t_header.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))
-            e.t_log.append(log_ns)
             p, q = tr.transform.translation, tr.transform.rotation
-            e.vals.append((p.x, p.y, p.z, q.x, q.y, q.z, q.w))
+            e.rows.append((int(st.sec) * 1_000_000_000 + int(st.nanosec), log_ns,
+                           (p.x, p.y, p.z, q.x, q.y, q.z, q.w), topic, k, j))
 
-
+    def add_bulk(self, topic: str, table: Any, log_ns: np.ndarray) -> None:
+        """A :class:`~.bulk.TFTable` of a block of ``topic``'s messages, with their log times;
+        messages not ``ok`` are counted as undecodable."""
+        base = self.messages.get(topic, 0)
+        n = len(table)
+        self.messages[topic] = base + n
+        self.undecodable[topic] = (self.undecodable.get(topic, 0)
+                                   + int(np.count_nonzero(~np.asarray(table.ok))))
+        if table.msg.shape[0] == 0:
+            return
+        msg = np.asarray(table.msg, dtype=np.int64)
+        first = np.concatenate([[0], np.cumsum(table.count)[:-1]]) if n else np.zeros(0, int)
+        sub = np.arange(msg.shape[0]) - first[msg]
+        vals = np.concatenate([table.translation, table.rotation], axis=1)
+        pairs, inv = np.unique(np.stack([table.frame_id, table.child_frame_id], axis=1),
+                               axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        for g, (f, c) in enumerate(pairs.tolist()):
+            sel = np.flatnonzero(inv == g)
+            e = self._edge(topic, table.frames[f], table.frames[c])
+            e.parts.append((np.asarray(table.stamp_ns)[sel], np.asarray(log_ns)[msg[sel]],
+                            vals[sel], np.full(sel.shape[0], topic, dtype=object),
+                            base + msg[sel], sub[sel]))
 
 
 def tf_chain(store: TfStore, req: StreamRequest, counts: StreamCounts) -> PoseSeries:
@@ -81,18 +140,19 @@ def tf_chain(store: TfStore, req: StreamRequest, counts: StreamCounts) -> PoseSe
     segs: list[tuple[bool, np.ndarray, np.ndarray, bool]] = []  # static, t, vals(7), inverse
     for key, inverse in path:
         e = store.edges[key]
-        t_src = e.t_header if req.time_source == "header" else e.t_log
-        t = np.asarray(t_src, dtype=np.int64)
-        vals = np.asarray(e.vals, dtype=np.float64).reshape(-1, 7)
-        reasons = [pose_reason(tuple(v)) for v in vals]
+        th, tl, vals = e.arrays(store.ranks)
+        t = th if req.time_source == "header" else tl
+        reasons = pose_reasons(vals)
         if e.static:
-            good = [i for i, r in enumerate(reasons) if not r]
-            if not good:
+            good = np.flatnonzero(reasons == 0)
+            if not good.size:
                 raise TopicError(f"topic {req.topic}: static transform {key} has no valid value")
             segs.append((True, t[good[-1:]], vals[good[-1:]], inverse))
             continue
         c = StreamCounts()
-        idx = clean(t, vals, reasons, c)
+        header = req.time_source == "header"
+        idx = clean(t, vals, reasons, c, t_header=th if header else None,
+                    t_log=tl if header else None)
         for r, k in c.dropped.items():
             counts.drop(r, k)
         segs.append((False, t[idx], vals[idx], inverse))
