@@ -27,7 +27,7 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     assert cfg["reference"] == {"topic": "/joint_states", "kappa": 15.0}
     imus = {i["topic"]: i for i in cfg["imu"]}
     assert set(imus) == {"/imu/link2", "/imu/link3"}
-    assert imus["/imu/link2"]["orientation"] == "madgwick"
+    assert imus["/imu/link2"]["orientation"] == "vqf_offline"  # raw: no orientation given
     assert imus["/imu/link3"]["frame"].startswith("TODO")
     assert imus["/imu/link2"]["bingham"] == [-800.0, -800.0, 0.0, 0.0]
     assert len({i["name"] for i in cfg["imu"]}) == 2

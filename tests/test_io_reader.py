@@ -207,9 +207,12 @@ def test_ros1_profile_mcap_via_mcap_library(tmp_path: Path) -> None:
             w.add_message(cid, log_time=ns, publish_time=ns,
                           data=bytes(ts.serialize_ros1(m, "sensor_msgs/msg/Imu")))
         w.finish()
-    r = read_streams(path, [StreamRequest("imu", "/imu", "imu")])
+    r = read_streams(path, [StreamRequest("imu", "/imu", "imu")], fast=False)
     _eq(r.series["imu"], imu)
     assert any("mcap library" in w for w in r.warnings)
+    # the fast path reads the ros1 encoding itself
+    r = read_streams(path, [StreamRequest("imu", "/imu", "imu")])
+    _eq(r.series["imu"], imu)
 
 
 def test_fusion_csv_round_trip(tmp_path: Path) -> None:

@@ -4,14 +4,28 @@ The pieces: :mod:`.sources` finds the format and yields messages, :mod:`.decode`
 stream's messages into numbers (one decoder per request, chosen by name), :mod:`.tf` composes
 ``/tf`` chains. Several requests may share a topic. Conventions: time is int64 ns; each stream
 uses its header stamps (default) or the record/log time; quaternions xyzw.
+
+Two paths, the same numbers. The fast path (:mod:`.rawsource` + :mod:`.bulk`) streams the
+recording chunk by chunk and decodes each chunk's messages of a topic in one compiled call,
+for the types :data:`~.bulk.BULK_TYPES` whose recorded definition is the standard one and whose
+decoders all take bulk tables (:meth:`~.decode.Decoder.takes_bulk`); everything else (a custom
+decoder, another type, a definition that differs from the standard) is read message by message
+with rosbags, as is the whole recording when the fast path cannot read it (a compressed ROS2
+bag, a damaged file: :class:`~.rawsource.RawSourceError`). ``DEFLECT_READER=rosbags`` (or
+``read_streams(..., fast=False)``) forces the rosbags path, for comparisons.
+
+A message that does not decode is skipped and counted (``undecodable``) in its stream; a
+requested topic none of whose messages decodes is an error.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from ..errors import RecordingError, TopicError
 from ..series import Series, StreamCounts
@@ -20,7 +34,10 @@ from .msgtypes import TFMESSAGE
 from .sources import RecordingInfo, detect_format, one_line, open_source, recording_info
 from .tf import TfStore, tf_chain
 
-__all__ = ["ReadResult", "StreamRequest", "read_streams"]
+__all__ = ["READER_ENV", "ReadResult", "StreamRequest", "read_streams", "standard_definition"]
+
+#: environment variable: ``rosbags`` forces the message-by-message path
+READER_ENV = "DEFLECT_READER"
 
 
 @dataclass(frozen=True)
@@ -78,13 +95,123 @@ def _check_requests(
             )
 
 
-def read_streams(path: str | Path, requests: Sequence[StreamRequest]) -> ReadResult:
+@cache
+def standard_definition(msgtype: str, ros1: bool, encoding: str, text: str) -> bool:
+    """Whether a recorded message definition has the standard layout of ``msgtype`` (the
+    fields the bulk decoder reads, ROS1 Noetic's or ROS2 Humble's): every type it defines that
+    the standard store knows has the same fields. An empty text (none recorded) counts as the
+    standard one; one that does not parse, or differs, does not."""
+    if not text.strip():
+        return True
+    from rosbags.typesys import get_types_from_idl, get_types_from_msg
+
+    from .writer import typestore_for
+
+    try:
+        types = (get_types_from_idl(text) if encoding in ("ros2idl", "omgidl")
+                 else get_types_from_msg(text, msgtype))
+    except Exception:  # rosbags' parsers raise several classes
+        return False
+    store = typestore_for(ros1).fielddefs
+    if msgtype not in types:
+        return False
+    for name, (_consts, fields) in types.items():
+        if name in store and list(store[name][1]) != list(fields):
+            return False
+    return True
+
+
+class _Streams:
+    """The decoders of one read, by topic, and the /tf store."""
+
+    def __init__(self, path: Path, topics: dict[str, str],
+                 requests: Sequence[StreamRequest]) -> None:
+        requests = [r for r in requests if not (r.optional and r.topic not in topics)]
+        _check_requests(path, topics, requests)
+        self.requests = requests
+        self.tf_reqs = [r for r in requests if topics[r.topic] == TFMESSAGE]
+        self.tf_topics = {r.topic for r in self.tf_reqs}
+        if self.tf_reqs:  # a chain may need edges from the other tf topic too
+            self.tf_topics |= {
+                t
+                for t, mt in topics.items()
+                if mt == TFMESSAGE and t.rstrip("/").split("/")[-1] in ("tf", "tf_static")
+            }
+        self.store = TfStore()
+        self.decoders: dict[str, list[Decoder]] = {}
+        self.by_name: dict[str, Decoder] = {}
+        for r in requests:
+            if r in self.tf_reqs:
+                continue
+            dec = DECODERS[r.decoder](r)
+            self.decoders.setdefault(r.topic, []).append(dec)
+            self.by_name[r.name] = dec
+
+    @property
+    def topics(self) -> set[str]:
+        return set(self.decoders) | self.tf_topics
+
+    def take(self, topic: str, msgtype: str, log_ns: int, m: Any) -> None:
+        """One message (None: it did not deserialise)."""
+        if m is None:
+            if topic in self.tf_topics:
+                self.store.undecodable[topic] = self.store.undecodable.get(topic, 0) + 1
+            for d in self.decoders.get(topic, ()):
+                d.undecodable += 1
+            return
+        if topic in self.tf_topics:
+            self.store.add(topic, log_ns, m)
+        for d in self.decoders.get(topic, ()):
+            d.add(msgtype, log_ns, m)
+
+    def finish(self, path: Path, warnings: list[str], errors: dict[str, str]
+               ) -> tuple[dict[str, Series], dict[str, StreamCounts]]:
+        series: dict[str, Series] = {}
+        counts: dict[str, StreamCounts] = {}
+        for r in self.requests:
+            c = counts[r.name] = StreamCounts()
+            if r in self.tf_reqs:
+                bad = self.store.undecodable.get(r.topic, 0)
+                total = self.store.messages.get(r.topic, 0) + (
+                    bad if r.topic not in self.store.messages else 0)
+                if bad and bad >= total:
+                    raise _nothing_decodes(path, r.topic, bad, errors)
+                series[r.name] = tf_chain(self.store, r, c)
+            else:
+                dec = self.by_name[r.name]
+                bad = dec.undecodable
+                if bad and not len(dec.reason):
+                    raise _nothing_decodes(path, r.topic, bad, errors)
+                series[r.name] = dec.finish(c, warnings)
+                dec.release()
+            if bad:
+                c.read += bad
+                c.drop("undecodable", bad)
+                why = errors.get(r.topic)
+                warnings.append(f"topic {r.topic}: {bad} messages do not decode, skipped"
+                                + (f" (first: {why})" if why else ""))
+        return series, counts
+
+
+def _nothing_decodes(path: Path, topic: str, n: int, errors: dict[str, str]) -> RecordingError:
+    why = errors.get(topic, "their bytes do not fit the message type")
+    return RecordingError(f"{path}: topic {topic}: none of its {n} messages decodes ({why})")
+
+
+def _fast_default() -> bool:
+    return os.environ.get(READER_ENV, "").strip().lower() not in ("rosbags", "slow", "0", "off")
+
+
+def read_streams(path: str | Path, requests: Sequence[StreamRequest], *,
+                 fast: bool | None = None) -> ReadResult:
     """Read the requested streams of a recording in one pass.
 
     Parameters
     ----------
     path : a ``.bag`` file, a ``.mcap`` file or a ROS2 bag directory
     requests : the streams to read; several may share a topic
+    fast : use the fast path where it applies (default: unless ``DEFLECT_READER=rosbags``);
+        False reads every message with rosbags (the module docstring)
 
     Returns
     -------
@@ -97,52 +224,96 @@ def read_streams(path: str | Path, requests: Sequence[StreamRequest]) -> ReadRes
     Raises
     ------
     RecordingError
-        Missing, unknown or damaged recording (with nothing readable).
+        Missing, unknown or damaged recording (with nothing readable); a requested topic none
+        of whose messages decodes.
     TopicError
-        A requested topic absent (the message lists the topics present) or of the wrong type.
+        A requested topic absent (the message lists the topics present) or of the wrong type;
+        a stream whose times are (nearly) all equal.
     """
     p = Path(path)
     fmt = detect_format(p)
+    if fast if fast is not None else _fast_default():
+        from .rawsource import RawSourceError, open_raw
+
+        try:
+            rec = open_raw(p)
+        except RawSourceError:
+            rec = None
+        if rec is not None:
+            try:
+                return _read_fast(p, fmt, rec, requests)
+            except RawSourceError:
+                pass  # read it all again, with rosbags
+    return _read_rosbags(p, fmt, requests)
+
+
+def _read_rosbags(p: Path, fmt: str, requests: Sequence[StreamRequest]) -> ReadResult:
     src = open_source(p, fmt)
     try:
         warnings = list(src.warnings)
-        requests = [r for r in requests if not (r.optional and r.topic not in src.topics)]
-        _check_requests(p, src.topics, requests)
-        tf_reqs = [r for r in requests if src.topics[r.topic] == TFMESSAGE]
-        tf_topics = {r.topic for r in tf_reqs}
-        if tf_reqs:  # a chain may need edges from the other tf topic too
-            tf_topics |= {
-                t
-                for t, mt in src.topics.items()
-                if mt == TFMESSAGE and t.rstrip("/").split("/")[-1] in ("tf", "tf_static")
-            }
-        store = TfStore()
-        decoders: dict[str, list[Decoder]] = {}
-        by_name: dict[str, Decoder] = {}
-        for r in requests:
-            if r in tf_reqs:
-                continue
-            dec = DECODERS[r.decoder](r)
-            decoders.setdefault(r.topic, []).append(dec)
-            by_name[r.name] = dec
-        try:
-            for topic, msgtype, log_ns, m in src.messages(set(decoders) | tf_topics):
-                if topic in tf_topics:
-                    store.add(topic, log_ns, m)
-                for d in decoders.get(topic, ()):
-                    d.add(msgtype, log_ns, m)
-        except (RecordingError, TopicError):
-            raise
-        except Exception as err:
-            raise RecordingError(f"{p}: damaged recording: {one_line(err)}") from err
-        series: dict[str, Series] = {}
-        counts: dict[str, StreamCounts] = {}
-        for r in requests:
-            c = counts[r.name] = StreamCounts()
-            if r in tf_reqs:
-                series[r.name] = tf_chain(store, r, c)
-            else:
-                series[r.name] = by_name[r.name].finish(c, warnings)
+        streams = _Streams(p, src.topics, requests)
+        _feed(p, src, streams, streams.topics)
+        series, counts = streams.finish(p, warnings, src.errors)
         return ReadResult(series, counts, warnings, recording_info(p, src.message_count))
     finally:
         src.close()
+
+
+def _feed(p: Path, src: Any, streams: _Streams, topics: set[str]) -> None:
+    """Every message of ``topics`` from a rosbags (or mcap library) source."""
+    try:
+        for topic, msgtype, log_ns, m in src.messages(topics):
+            streams.take(topic, msgtype, log_ns, m)
+    except (RecordingError, TopicError):
+        raise
+    except Exception as err:  # the reader itself failed (a damaged chunk): the file is damaged
+        raise RecordingError(f"{p}: damaged recording: {one_line(err)}") from err
+
+
+def _read_fast(p: Path, fmt: str, rec: Any, requests: Sequence[StreamRequest]) -> ReadResult:
+    from .bulk import BULK_TYPES, decode_bulk
+
+    ros1 = fmt == "ros1"
+    streams = _Streams(p, rec.topics, requests)
+    warnings: list[str] = []
+    missing = sorted({mt for t, mt in rec.topics.items()
+                      if not rec.definitions.get(t, ("", ""))[1].strip()})
+    if missing and fmt != "ros1":  # as rosbags says it (a ROS1 bag always has them)
+        warnings.append(f"{p}: no message definitions for {', '.join(missing)}; used the "
+                        "default ROS2 Humble definitions")
+
+    def standard(topic: str) -> bool:
+        mt = rec.topics[topic]
+        enc, text = rec.definitions.get(topic, ("", ""))
+        return mt in BULK_TYPES and standard_definition(mt, ros1 or enc == "ros1msg", enc, text)
+
+    bulk = {t for t in streams.decoders
+            if standard(t) and all(type(d).takes_bulk(rec.topics[t])
+                                   for d in streams.decoders[t])}
+    bulk |= {t for t in streams.tf_topics if standard(t)}
+
+    def sink(topic: str, msgtype: str, raw_ros1: bool, data: Any, log_ns: Any) -> None:
+        table = decode_bulk(msgtype, data, raw_ros1)
+        if topic in streams.tf_topics:
+            streams.store.add_bulk(topic, table, log_ns)
+        for d in streams.decoders.get(topic, ()):
+            d.add_bulk(table, log_ns)
+
+    ranks = rec.stream(bulk, sink) if bulk else {}
+    for topic, rank in ranks.items():
+        for d in streams.decoders.get(topic, ()):
+            d.arrival = rank
+        if topic in streams.tf_topics:
+            streams.store.ranks[topic] = rank
+    errors: dict[str, str] = {}
+    rest = streams.topics - bulk
+    if rest:  # message by message: a second pass, over these topics only
+        src = open_source(p, fmt)
+        try:
+            warnings += [w for w in src.warnings if w not in warnings]
+            _feed(p, src, streams, rest)
+            errors = dict(src.errors)
+        finally:
+            src.close()
+    series, counts = streams.finish(p, warnings, errors)
+    return ReadResult(series, counts, warnings, recording_info(p, rec.message_count))

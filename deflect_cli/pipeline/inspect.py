@@ -20,9 +20,23 @@ __all__ = ["format_topics", "config_skeleton"]
 _TODO_FRAME = "TODO: URDF frame of this IMU"
 
 
+def _notes(t: TopicInfo) -> str:
+    """What a topic's messages hold that its roles do not say."""
+    notes = []
+    if t.undecodable:
+        notes.append(f"{t.undecodable} undecodable")
+    if t.orientation in ("zeros", "constant"):
+        notes.append(f"orientation {'all zeros' if t.orientation == 'zeros' else 'constant'} "
+                     "(read as none)")
+    elif t.orientation == "real" and t.with_orientation < t.count - t.undecodable:
+        notes.append(f"orientation in {t.with_orientation} of {t.count - t.undecodable}")
+    return "; ".join(notes)
+
+
 def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
-    """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, roles."""
-    head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "roles")
+    """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, roles, notes
+    (undecodable messages, an IMU orientation that is a placeholder)."""
+    head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "roles", "notes")
     rows = [
         (
             t.topic,
@@ -32,6 +46,7 @@ def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
             f"{(t.end_ns - t.start_ns) / 1e9:.2f}",
             f"{t.max_gap_s:.3f}",
             ", ".join(t.roles) or "-",
+            _notes(t),
         )
         for t in topics
     ]
@@ -85,8 +100,9 @@ def config_skeleton(
     """A starting TOML config for the recording's topics.
 
     Sections: [robot], [time] (tick = the reference topic), [filter], [reference], one [[imu]]
-    per Imu topic, one [[marker]] per pose topic, [report]. Frames that cannot be guessed from
-    the topic names are left as ``TODO`` strings for the user.
+    per Imu topic (``orientation = "message"`` where the messages carry a real orientation,
+    else ``"vqf_offline"``), one [[marker]] per pose topic, [report]. Frames that cannot be
+    guessed from the topic names are left as ``TODO`` strings for the user.
     """
     # topics under /ground_truth/ (deflect simulate writes them) are truth, never fused
     def is_truth(t: TopicInfo) -> bool:
@@ -128,7 +144,9 @@ def config_skeleton(
         # the IMU's own header frame when the URDF has it, else a guess from the topic name
         frame = (t.frame_id if t.frame_id in frames else None) or _match_frame(
             t.topic, frames) or _TODO_FRAME
-        mode = "message" if "imu-orientation" in t.roles else "madgwick"
+        # the message's own orientation only where it is a real one (list_topics judged all
+        # messages); a raw IMU goes through the offline VQF stage, the coming default
+        mode = "message" if t.orientation == "real" else "vqf_offline"
         out += [
             "",
             "[[imu]]",
