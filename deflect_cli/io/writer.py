@@ -7,7 +7,8 @@ bag directory (``mcap`` storage by default, or ``sqlite3``).
 Conventions: header stamps are ``series.stamp_ns`` (int64 ns), record/log times are
 ``OutStream.record_ns`` (default: the header stamps); quaternions xyzw. Messages of all streams
 are written interleaved in record-time order (ties: stream order, then sample order), so the same
-input always gives the same bytes.
+input always gives the same bytes. A recording is written whole: under a hidden name beside the
+target, renamed at the end (:mod:`.atomic`); a failure or Ctrl-C leaves nothing at the target.
 """
 
 from __future__ import annotations
