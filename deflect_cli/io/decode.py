@@ -113,9 +113,11 @@ class Column:
         self.typecode = typecode
         self.width = width
         self.dtype = np.dtype({"q": np.int64, "d": np.float64, "B": np.uint8}[typecode])
-        self._items = array(typecode)
+        self._items: array[Any] = array(typecode)
         self._blocks: list[np.ndarray] = []
         self._n = 0  # elements in blocks
+        #: the array one-by-one values go to (its ``append``/``extend``; hot paths bind them)
+        self.items: array[Any] = self._items
 
     def append(self, x: Any) -> None:
         self._items.append(x)
@@ -128,7 +130,7 @@ class Column:
         if len(self._items):  # keep the order of what came one by one
             self._blocks.append(np.frombuffer(self._items, dtype=self.dtype).copy())
             self._n += len(self._items)
-            self._items = array(self.typecode)
+            self._items = self.items = array(self.typecode)
         a = np.ascontiguousarray(a, dtype=self.dtype).reshape(-1)
         self._blocks.append(a)
         self._n += a.shape[0]
@@ -143,12 +145,14 @@ class Column:
                                 if len(self._items) else [])
         out = (np.concatenate(parts) if len(parts) > 1 else parts[0] if parts
                else np.zeros(0, dtype=self.dtype))
-        self._blocks, self._n, self._items = [out], out.shape[0], array(self.typecode)
+        self._blocks, self._n = [out], out.shape[0]
+        self._items = self.items = array(self.typecode)
         return out.reshape(-1, self.width) if self.width > 1 else out
 
     def clear(self) -> None:
         """Drop every value (the memory goes once the series is made)."""
-        self._items, self._blocks, self._n = array(self.typecode), [], 0
+        self._items = self.items = array(self.typecode)
+        self._blocks, self._n = [], 0
 
 
 class Decoder(ABC):
@@ -172,9 +176,9 @@ class Decoder(ABC):
 
     def _stamp(self, header: Any, log_ns: int, reason: str) -> None:
         st = header.stamp
-        self.t_header.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))
-        self.t_log.append(log_ns)
-        self.reason.append(reason_code(reason))
+        self.t_header.items.append(int(st.sec) * 1_000_000_000 + int(st.nanosec))
+        self.t_log.items.append(log_ns)
+        self.reason.items.append(_CODES[reason] if reason in _CODES else reason_code(reason))
 
     def _stamps(self, stamp_ns: np.ndarray, log_ns: np.ndarray, reason: np.ndarray) -> None:
         """Many rows' times and reason codes at once (the bulk path)."""
@@ -336,15 +340,22 @@ class JointStateDecoder(Decoder):
         return why
 
     def add(self, msgtype: str, log_ns: int, m: Any) -> None:
-        k = self._layout_id(tuple(m.name))
+        names = tuple(m.name)
+        k = self._layout_of.get(names)
+        if k is None:
+            k = self._layout_id(names)
         lay = self.layouts[k]
         vals = np.asarray(getattr(m, self.field), dtype=np.float64)
-        reason = "bad_length" if vals.shape[0] != lay.size else REASONS[int(
-            self._reasons(lay, vals[None, :])[0])]
+        if vals.shape[0] != lay.size:
+            reason = "bad_length"
+        elif lay.dups.shape[0]:
+            reason = REASONS[int(self._reasons(lay, vals[None, :])[0])]
+        else:
+            reason = "" if np.isfinite(vals).all() else "nan"
         self._stamp(m.header, log_ns, reason)
-        self.layout.append(k)
+        self.layout.items.append(k)
         if not reason:
-            self.flat.extend(vals[lay.take].tolist())
+            self.flat.items.frombytes((vals[lay.take] if lay.dups.shape[0] else vals).tobytes())
 
     def add_bulk(self, table: Any, log_ns: np.ndarray) -> None:
         ok = np.asarray(table.ok, dtype=bool)
@@ -475,21 +486,24 @@ class ImuDecoder(Decoder):
 
     def add(self, msgtype: str, log_ns: int, m: Any) -> None:
         g, a, q = m.angular_velocity, m.linear_acceleration, m.orientation
-        gv = (float(g.x), float(g.y), float(g.z))
-        av = (float(a.x), float(a.y), float(a.z))
-        qv = (float(q.x), float(q.y), float(q.z), float(q.w))
+        gx, gy, gz, ax, ay, az = g.x, g.y, g.z, a.x, a.y, a.z
+        qx, qy, qz, qw = q.x, q.y, q.z, q.w
+        fin = math.isfinite
         reason = ""  # as _imu_reason, for one message
-        if not all(math.isfinite(x) for x in gv + av):
+        if not (fin(gx) and fin(gy) and fin(gz) and fin(ax) and fin(ay) and fin(az)):
             reason = "nan"
-        elif (gv[0] * gv[0] + gv[1] * gv[1] + gv[2] * gv[2] > MAX_GYRO * MAX_GYRO
-              or av[0] * av[0] + av[1] * av[1] + av[2] * av[2] > MAX_ACCEL * MAX_ACCEL):
+        elif (gx * gx + gy * gy + gz * gz > MAX_GYRO * MAX_GYRO
+              or ax * ax + ay * ay + az * az > MAX_ACCEL * MAX_ACCEL):
             reason = "implausible"
-        elif av == (0.0, 0.0, 0.0):
+        elif ax == 0.0 and ay == 0.0 and az == 0.0:
             reason = "zero_accel"
-        has_q = (float(m.orientation_covariance[0]) != -1.0
-                 and all(math.isfinite(x) for x in qv) and any(x != 0.0 for x in qv))
+        if (m.orientation_covariance[0] != -1.0 and fin(qx) and fin(qy) and fin(qz) and fin(qw)
+                and (qx != 0.0 or qy != 0.0 or qz != 0.0 or qw != 0.0)):
+            row = (gx, gy, gz, ax, ay, az, qx, qy, qz, qw, 1.0)
+        else:
+            row = (gx, gy, gz, ax, ay, az, math.nan, math.nan, math.nan, math.nan, 0.0)
         self._stamp(m.header, log_ns, reason)
-        self.vals.extend((*gv, *av, *(qv if has_q else (math.nan,) * 4), float(has_q)))
+        self.vals.items.extend(row)
 
     def add_bulk(self, table: Any, log_ns: np.ndarray) -> None:
         rows = _ok_rows(self, table)
@@ -589,7 +603,7 @@ class PoseDecoder(Decoder):
         if not self._frames_ok(msgtype, header.frame_id, child):
             reason = "other_frame"
         self._stamp(header, log_ns, reason)
-        self.vals.extend(v)
+        self.vals.items.extend(v)
 
     def add_bulk(self, table: Any, log_ns: np.ndarray) -> None:
         rows = _ok_rows(self, table)
