@@ -1,23 +1,27 @@
 """Benchmark read_streams against rosbags' own raw iteration, per recording format.
 
-Generates (in a temp dir) a recording with joint states at 100 Hz (7 joints), two IMUs at
-200 Hz and a marker at 30 Hz, writes it as a ROS1 bag, a ROS2 mcap bag, a ROS2 sqlite3 bag and a
-bare MCAP, then prints messages/s of ``read_streams``, of ``AnyReader.messages`` +
-``deserialize`` and of the bulk path (``rawsource.read_raw`` + ``bulk.decode_bulk`` into the
-accumulators' numeric tables) on the same file, and the peak resident memory (``ru_maxrss``) of
-each, every measurement in a fresh child process so the figures do not mix; each figure is the
-median of ``--repeat`` children. The bulk path is timed twice: ``bulk`` with numba's runtime
-initialised before the clock starts (a ``deflect run`` pays that once for the filter's kernels
-anyway), ``cold`` including it (about a second: numba loads its targets and scipy.linalg on
-the first compiled call of a process).
+Generates (in a temp dir, or ``--dir`` to keep them) a recording with joint states at 100 Hz
+(7 joints), two IMUs at 200 Hz and a marker at 30 Hz, writes it as a ROS1 bag, a ROS2 mcap bag,
+a ROS2 sqlite3 bag and a bare MCAP, then prints messages/s and the peak resident memory
+(``ru_maxrss``) of each mode on the same file, every measurement in a fresh child process so
+the figures do not mix; each figure is the median of ``--repeat`` children, and the load
+average is printed with each row (the machines are shared: a loaded one gives less).
 
-Usage: python benchmarks/bench_reader.py [--minutes 10] [--repeat 3]
+Modes: ``read`` is ``read_streams`` (its fast path) with numba's runtime initialised before the
+clock starts (a ``deflect run`` pays that once for the filter's kernels anyway), ``readcold``
+the same including it (about a second: numba loads its targets and scipy.linalg on the first
+compiled call of a process), ``rosbags`` is ``read_streams`` forced onto rosbags (the path of
+before the fast one), ``raw`` is rosbags' own ``AnyReader.messages`` + ``deserialize``; ``bulk``
+and ``cold`` are ``rawsource.read_raw`` + ``bulk.decode_bulk`` alone, into numeric tables.
+
+Usage: python benchmarks/bench_reader.py [--minutes 10] [--repeat 3] [--dir DIR] [--modes ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -117,26 +121,31 @@ def child(mode: str, path: Path) -> None:
     """Run one measurement and print ``{"s": seconds, "n": messages, "rss_mb": peak}``."""
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     fn: Callable[[], int]
-    if mode == "bulk":  # numba's runtime up before the clock (one tiny compiled call)
-        from deflect_cli.io.bulk import decode_bulk
+    if mode in ("bulk", "read"):  # numba's runtime up before the clock (one tiny compiled
+        from deflect_cli.io.bulk import decode_bulk  # call): a deflect run pays it anyway
 
         decode_bulk("sensor_msgs/msg/Imu", [], False)
     if mode in ("bulk", "cold"):
         def fn() -> int:
             return bulk_tables(path)
-    elif mode == "read":
+    elif mode in ("read", "readcold", "rosbags"):
+        fast = mode != "rosbags"
+
         def fn() -> int:
-            res = read_streams(path, REQUESTS)
+            res = read_streams(path, REQUESTS, fast=fast)
             return sum(c.kept for c in res.counts.values())
     else:
         def fn() -> int:
             return raw_iteration(path)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     n = fn()
     dt = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     growth = (peak - base) / 1024
-    print(json.dumps({"s": dt, "n": n, "rss_mb": peak / 1024, "rss_growth_mb": growth}))
+    print(json.dumps({"s": dt, "cpu_s": cpu, "n": n, "rss_mb": peak / 1024,
+                      "rss_growth_mb": growth}))
 
 
 def measure(mode: str, path: Path, repeat: int) -> dict[str, float]:
@@ -153,7 +162,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--repeat", type=int, default=3, help="children per figure (median)")
-    ap.add_argument("--modes", default="read,raw,bulk,cold", help=argparse.SUPPRESS)
+    ap.add_argument("--modes", default="read,readcold,rosbags,raw",
+                    help="comma-separated: read (read_streams, numba's runtime loaded before "
+                         "the clock), readcold (in a fresh process), rosbags (read_streams "
+                         "forced onto rosbags), raw (AnyReader + deserialise), bulk, cold "
+                         "(read_raw + decode_bulk alone)")
+    ap.add_argument("--dir", type=Path, help="keep the recordings here (written once, reused)")
     ap.add_argument("--child", nargs=2, metavar=("MODE", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -164,22 +178,29 @@ def main() -> None:
     print(f"recording: {args.minutes:g} min, {n_msgs} messages "
           "(joint states 100 Hz x7 joints, 2 IMUs 200 Hz, marker 30 Hz)")
     modes = args.modes.split(",")
-    label = {"read": "read_streams", "raw": "raw AnyReader", "bulk": "bulk", "cold": "bulk cold"}
+    label = {"read": "read_streams", "readcold": "read cold", "rosbags": "read rosbags",
+             "raw": "raw AnyReader", "bulk": "bulk", "cold": "bulk cold"}
+    print(f"load average before: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"{'format':<13}{'size MB':>9}{'write s':>9}"
-          + "".join(f"{label[m] + ' msg/s':>20}{'rss MB':>8}" for m in modes)
-          + "   (rss = peak of the process)")
+          + "".join(f"{label[m] + ' msg/s':>20}{'(cpu)':>10}{'rss MB':>8}" for m in modes)
+          + "   (msg/s by wall time, and by the child's CPU time; rss = peak of the process)")
     with tempfile.TemporaryDirectory() as tmp:
+        folder = args.dir or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
         for fmt, name, storage in [("ros1", "r.bag", None), ("ros2-mcap", "r_mcap", "mcap"),
                                    ("ros2-sqlite3", "r_sql", "sqlite3"), ("mcap", "r.mcap", None)]:
             t0 = time.perf_counter()
-            p = write_recording(Path(tmp) / name, streams, storage=storage)
+            p = folder / f"{args.minutes:g}min_{name}"
+            if not p.exists():
+                write_recording(p, streams, storage=storage)
             wt = time.perf_counter() - t0
             size = sum(f.stat().st_size for f in ([p] if p.is_file() else p.rglob("*")))
             res = {m: measure(m, p, args.repeat) for m in modes}
             assert all(r["n"] == n_msgs for r in res.values()), (res, n_msgs)
             print(f"{fmt:<13}{size / 2**20:>9.1f}{wt:>9.1f}"
-                  + "".join(f"{n_msgs / res[m]['s']:>20,.0f}{res[m]['rss_mb']:>8.0f}"
-                            for m in modes), flush=True)
+                  + "".join(f"{n_msgs / res[m]['s']:>20,.0f}{n_msgs / res[m]['cpu_s']:>10,.0f}"
+                            f"{res[m]['rss_mb']:>8.0f}" for m in modes)
+                  + f"   (load {os.getloadavg()[0]:.2f})", flush=True)
 
 
 if __name__ == "__main__":
