@@ -653,3 +653,17 @@ def test_fast_path_equals_rosbags_on_the_synthetic_recordings(
     reqs = [*REQUESTS, *_requests_for(path)]
     _same_result(_fast_only(monkeypatch, path, reqs), read_streams(path, reqs, fast=False))
     assert list_topics(path, fast=True)[1] == list_topics(path, fast=False)[1]
+
+
+def test_a_damaged_compressed_chunk_is_a_one_line_error(tmp_path: Path) -> None:
+    # the fast path gives up on it (RawSourceError), rosbags reports it: never an internal error
+    from .io_fixtures import synthetic_streams
+
+    path = write_recording(tmp_path / "z.mcap", synthetic_streams(6.0))  # zstd chunks
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 3
+    data[mid:mid + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError) as e:
+        read_streams(path, [JS])
+    assert "z.mcap" in str(e.value) and "\n" not in str(e.value)

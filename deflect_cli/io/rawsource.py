@@ -434,12 +434,15 @@ def _decompress_bag(kind: bytes, data: U8) -> U8:
     """A chunk's records (a view of ``data`` when it is not compressed)."""
     if kind == b"none":
         return data
-    if kind == b"lz4":
-        import lz4.frame
+    try:
+        if kind == b"lz4":
+            import lz4.frame
 
-        return np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
-    if kind == b"bz2":
-        return np.frombuffer(bz2.decompress(data.data), dtype=np.uint8)
+            return np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
+        if kind == b"bz2":
+            return np.frombuffer(bz2.decompress(data.data), dtype=np.uint8)
+    except Exception as err:  # the decompressors' own error classes: a damaged chunk
+        raise RawSourceError(f"chunk does not decompress ({type(err).__name__}: {err})") from err
     raise RawSourceError(f"chunk compression {kind.decode(errors='replace')!r} unsupported")
 
 
@@ -623,19 +626,24 @@ def _mcap_str(b: U8, p: int) -> tuple[str, int]:
 def _mcap_decompress(kind: str, data: U8, size: int, crc: int) -> U8:
     """A chunk's records (a view of ``data`` when it is not compressed), checked against its
     size and CRC."""
-    if kind == "":
-        raw = data
-    elif kind == "zstd":
-        import zstandard
+    try:
+        if kind == "":
+            raw = data
+        elif kind == "zstd":
+            import zstandard
 
-        raw = np.frombuffer(zstandard.ZstdDecompressor().decompress(
-            data.data, max_output_size=size), dtype=np.uint8)
-    elif kind == "lz4":
-        import lz4.frame
+            raw = np.frombuffer(zstandard.ZstdDecompressor().decompress(
+                data.data, max_output_size=size), dtype=np.uint8)
+        elif kind == "lz4":
+            import lz4.frame
 
-        raw = np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
-    else:
-        raise RawSourceError(f"chunk compression {kind!r} unsupported")
+            raw = np.frombuffer(lz4.frame.decompress(data.data), dtype=np.uint8)
+        else:
+            raise RawSourceError(f"chunk compression {kind!r} unsupported")
+    except RawSourceError:
+        raise
+    except Exception as err:  # the decompressors' own error classes: a damaged chunk
+        raise RawSourceError(f"chunk does not decompress ({type(err).__name__}: {err})") from err
     if raw.shape[0] != size:
         raise RawSourceError("chunk size mismatch")
     if crc and zlib.crc32(raw.data) != crc:
