@@ -667,3 +667,33 @@ def test_a_damaged_compressed_chunk_is_a_one_line_error(tmp_path: Path) -> None:
     with pytest.raises(RecordingError) as e:
         read_streams(path, [JS])
     assert "z.mcap" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_standard_definitions_match_rosbags_stores() -> None:
+    """The reader's fingerprints of the standard types are rosbags' (ROS1 Noetic, ROS2 Humble),
+    and a changed definition is not taken for the standard one."""
+    from deflect_cli.io.bulk import BULK_TYPES
+    from deflect_cli.io.reader import (
+        STANDARD_FIELDS,
+        STANDARD_HEADER,
+        STANDARD_MD5,
+        fields_fingerprint,
+        standard_definition,
+    )
+
+    for ros1 in (True, False):
+        ts = typestore_for(ros1)
+        for name, fp in STANDARD_FIELDS.items():
+            assert fields_fingerprint(ts.fielddefs[name][1]) == fp, name
+        assert fields_fingerprint(ts.fielddefs["std_msgs/msg/Header"][1]) == STANDARD_HEADER[ros1]
+        for mt in BULK_TYPES:
+            text = ts.generate_msgdef(mt, ros_version=1 if ros1 else 2)[0]
+            assert standard_definition(mt, ros1, "ros1msg" if ros1 else "ros2msg", text)
+            if ros1:
+                assert ts.generate_msgdef(mt)[1] == STANDARD_MD5[mt]
+                assert standard_definition(mt, True, "ros1msg", text, STANDARD_MD5[mt])
+    imu = typestore_for(False).generate_msgdef("sensor_msgs/msg/Imu", ros_version=2)[0]
+    changed = imu.replace("float64[9] orientation_covariance", "float32[9] orientation_covariance")
+    assert changed != imu
+    assert not standard_definition("sensor_msgs/msg/Imu", False, "ros2msg", changed)
+    assert not standard_definition("sensor_msgs/msg/Imu", True, "ros1msg", "", "0" * 32)

@@ -472,6 +472,7 @@ class _BagPlan:
         p = index_pos
         self.conns: list[tuple[int, str, str]] = []  # id, topic, type
         self.definitions: dict[str, tuple[str, str]] = {}
+        self.md5: dict[str, str] = {}
         for _ in range(conn_count):
             f, ds, dl, p = _bag_record(buf, p, end)
             if f.get(b"op") != b"\x07":
@@ -481,6 +482,7 @@ class _BagPlan:
             self.conns.append((_u32(f[b"conn"]), topic, _norm_type(inner[b"type"].decode())))
             self.definitions.setdefault(topic, (
                 "ros1msg", inner.get(b"message_definition", b"").decode(errors="replace")))
+            self.md5.setdefault(topic, inner.get(b"md5sum", b"").decode(errors="replace"))
         self.chunk_pos: list[int] = []
         self.chunk_conns: list[int] = []
         self.message_count = 0
@@ -1295,6 +1297,8 @@ class RawRecording:
         self._plan = plan
         self.topics: dict[str, str] = dict(plan.topics)
         self.definitions: dict[str, tuple[str, str]] = dict(plan.definitions)
+        #: ROS1 bags: per topic, the md5sum of its connection's definition
+        self.md5: dict[str, str] = dict(getattr(plan, "md5", {}))
         self.message_count = int(plan.message_count)
 
     def read(self, topics: Collection[str] | None = None) -> dict[str, RawTopic]:

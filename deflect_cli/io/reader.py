@@ -34,7 +34,8 @@ from .msgtypes import TFMESSAGE
 from .sources import RecordingInfo, detect_format, one_line, open_source, recording_info
 from .tf import TfStore, tf_chain
 
-__all__ = ["READER_ENV", "ReadResult", "StreamRequest", "read_streams", "standard_definition"]
+__all__ = ["READER_ENV", "STANDARD_FIELDS", "STANDARD_HEADER", "STANDARD_MD5", "ReadResult",
+           "StreamRequest", "fields_fingerprint", "read_streams", "standard_definition"]
 
 #: environment variable: ``rosbags`` forces the message-by-message path
 READER_ENV = "DEFLECT_READER"
@@ -95,28 +96,80 @@ def _check_requests(
             )
 
 
+#: fingerprints (:func:`fields_fingerprint`) of the fields of the standard types the bulk
+#: decoder reads and of what they contain, ROS1 Noetic's and ROS2 Humble's (they differ in
+#: Header alone); tests check them against rosbags' stores
+STANDARD_FIELDS = {
+    "builtin_interfaces/msg/Time": "cc10b8a8c45c918b",
+    "geometry_msgs/msg/Point": "8fe7915479d7c0f7",
+    "geometry_msgs/msg/Pose": "6db474808182d7f0",
+    "geometry_msgs/msg/PoseStamped": "7cedaa4a0a7eb7d6",
+    "geometry_msgs/msg/PoseWithCovariance": "8d4b029f789cb7bc",
+    "geometry_msgs/msg/PoseWithCovarianceStamped": "6a91747ed2b3f39f",
+    "geometry_msgs/msg/Quaternion": "c77ac95b43264c04",
+    "geometry_msgs/msg/Transform": "2c64b8e5c7ef4bcf",
+    "geometry_msgs/msg/TransformStamped": "98f41cb49fc75348",
+    "geometry_msgs/msg/Twist": "bb7258a98a4cd9e0",
+    "geometry_msgs/msg/TwistWithCovariance": "9f14b51e7d10ca71",
+    "geometry_msgs/msg/Vector3": "8fe7915479d7c0f7",
+    "nav_msgs/msg/Odometry": "d73dbafd21367c85",
+    "sensor_msgs/msg/Imu": "9648f6f884538e3e",
+    "sensor_msgs/msg/JointState": "0de98dfd0f820d74",
+    "tf2_msgs/msg/TFMessage": "16bce664843b4f5c",
+}
+STANDARD_HEADER = {True: "56b8ff386c4cc30b", False: "50c87f1606f572c5"}  # ROS1: with seq
+#: the md5sums ROS1 gives the standard types (a ROS1 bag's connections carry them)
+STANDARD_MD5 = {
+    "sensor_msgs/msg/Imu": "6a62c6daae103f4ff57a132d6f95cec2",
+    "sensor_msgs/msg/JointState": "3066dcd76a6cfaef579bd0f34173e9fd",
+    "geometry_msgs/msg/PoseStamped": "d3812c3cbc69362b77dc0b19b345f8f5",
+    "geometry_msgs/msg/PoseWithCovarianceStamped": "953b798c0f514ff060a53a3498ce6246",
+    "geometry_msgs/msg/TransformStamped": "b5764a33bfeb3588febc2682852579b0",
+    "nav_msgs/msg/Odometry": "cd5e73d190d741a2f92e81eda573aca7",
+    "tf2_msgs/msg/TFMessage": "94810edda583a504dfda3829e70d7eec",
+}
+
+
+def fields_fingerprint(fields: Any) -> str:
+    """A short hash of a type's fields as rosbags' parsers give them (names, kinds, types)."""
+    import enum
+    import hashlib
+
+    def canon(x: Any) -> Any:
+        if isinstance(x, enum.Enum):
+            return x.name
+        if isinstance(x, tuple | list):
+            return tuple(canon(y) for y in x)
+        return x
+
+    return hashlib.sha1(repr(canon(fields)).encode()).hexdigest()[:16]
+
+
 @cache
-def standard_definition(msgtype: str, ros1: bool, encoding: str, text: str) -> bool:
+def standard_definition(msgtype: str, ros1: bool, encoding: str, text: str,
+                        md5: str = "") -> bool:
     """Whether a recorded message definition has the standard layout of ``msgtype`` (the
-    fields the bulk decoder reads, ROS1 Noetic's or ROS2 Humble's): every type it defines that
-    the standard store knows has the same fields. An empty text (none recorded) counts as the
-    standard one; one that does not parse, or differs, does not."""
+    fields the bulk decoder reads, ROS1 Noetic's or ROS2 Humble's): a ROS1 connection's md5sum,
+    else every type the text defines that the standard ones include has the same fields. An
+    empty text (none recorded) counts as the standard one; one that does not parse, or
+    differs, does not."""
+    if ros1 and md5:
+        return STANDARD_MD5.get(msgtype) == md5
     if not text.strip():
         return True
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
-
-    from .writer import typestore_for
 
     try:
         types = (get_types_from_idl(text) if encoding in ("ros2idl", "omgidl")
                  else get_types_from_msg(text, msgtype))
     except Exception:  # rosbags' parsers raise several classes
         return False
-    store = typestore_for(ros1).fielddefs
     if msgtype not in types:
         return False
     for name, (_consts, fields) in types.items():
-        if name in store and list(store[name][1]) != list(fields):
+        want = STANDARD_HEADER[ros1] if name == "std_msgs/msg/Header" else STANDARD_FIELDS.get(
+            name)
+        if want is not None and fields_fingerprint(fields) != want:
             return False
     return True
 
@@ -285,7 +338,8 @@ def _read_fast(p: Path, fmt: str, rec: Any, requests: Sequence[StreamRequest]) -
     def standard(topic: str) -> bool:
         mt = rec.topics[topic]
         enc, text = rec.definitions.get(topic, ("", ""))
-        return mt in BULK_TYPES and standard_definition(mt, ros1 or enc == "ros1msg", enc, text)
+        return mt in BULK_TYPES and standard_definition(mt, ros1 or enc == "ros1msg", enc, text,
+                                                        rec.md5.get(topic, ""))
 
     bulk = {t for t in streams.decoders
             if standard(t) and all(type(d).takes_bulk(rec.topics[t])

@@ -135,7 +135,8 @@ def _fast(p: Path, fmt: str, sums: dict[str, _Summary]) -> tuple[Any, set[str]] 
     def bulk_ok(t: str) -> bool:
         mt = rec.topics[t]
         enc, text = rec.definitions.get(t, ("", ""))
-        return mt in BULK_TYPES and standard_definition(mt, ros1 or enc == "ros1msg", enc, text)
+        return mt in BULK_TYPES and standard_definition(mt, ros1 or enc == "ros1msg", enc, text,
+                                                        rec.md5.get(t, ""))
 
     decode = {t for t, mt in rec.topics.items() if _decoded_types(mt) and bulk_ok(t)}
     delivered: dict[str, int] = {}
