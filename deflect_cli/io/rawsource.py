@@ -111,6 +111,16 @@ def _is_view_of(a: U8, buf: U8) -> bool:
     return False
 
 
+def _root(a: U8) -> tuple[U8, int]:
+    """(the mapped file's array ``a`` is a view of, offset of ``a`` in it), or (a, 0)."""
+    base: Any = a
+    while isinstance(base.base, np.ndarray):
+        base = base.base
+    if base is not a and _mapping(base) is not None:
+        return base, int(a.ctypes.data - base.ctypes.data)
+    return a, 0
+
+
 def _release_view(a: U8) -> None:
     """:func:`_release` for a view into a mapped file (anything else: nothing to do)."""
     base: Any = a
@@ -244,19 +254,22 @@ class _Collector:
         if len(q) == 1:
             buf, starts, sizes, key, time = q[0]
         else:  # one buffer for the batch
-            offs = np.cumsum([0] + [x[0].shape[0] for x in q[:-1]])
-            buf = np.concatenate([x[0] for x in q])
-            starts = np.concatenate([x[1] + o for x, o in zip(q, offs.tolist(), strict=True)])
+            roots = [_root(x[0]) for x in q]
+            if all(r[0] is roots[0][0] for r in roots):  # views of one mapped file: no copy
+                buf = roots[0][0]
+                offs = [r[1] for r in roots]
+            else:
+                offs = np.cumsum([0] + [x[0].shape[0] for x in q[:-1]]).tolist()
+                buf = np.concatenate([x[0] for x in q])
+            starts = np.concatenate([x[1] + o for x, o in zip(q, offs, strict=True)])
             sizes, key, time = (np.concatenate([x[i] for x in q]) for i in (2, 3, 4))
-            for x in q:  # pages of the file these blocks were views of: read, let them go
-                _release_view(x[0])
         counts = np.bincount(key)
         one = int(np.count_nonzero(counts)) == 1
         for k in np.flatnonzero(counts).tolist():
             sel = slice(None) if one else key == k
             self.sink(*self.topics[k], Packed(buf, starts[sel], sizes[sel]), time[sel])
-        if len(q) == 1:
-            _release_view(buf)
+        for x in q:  # pages of the file these blocks were views of: read, let them go
+            _release_view(x[0])
 
     def _order(self, by_time: bool) -> tuple[I64, I64, list[I64]]:
         """(topic key, the final order of all rows, the columns) over every block so far."""
