@@ -677,8 +677,10 @@ def test_standard_definitions_match_rosbags_stores() -> None:
         STANDARD_FIELDS,
         STANDARD_HEADER,
         STANDARD_MD5,
+        STANDARD_TEXTS,
         fields_fingerprint,
         standard_definition,
+        text_fingerprint,
     )
 
     for ros1 in (True, False):
@@ -688,7 +690,14 @@ def test_standard_definitions_match_rosbags_stores() -> None:
         assert fields_fingerprint(ts.fielddefs["std_msgs/msg/Header"][1]) == STANDARD_HEADER[ros1]
         for mt in BULK_TYPES:
             text = ts.generate_msgdef(mt, ros_version=1 if ros1 else 2)[0]
+            assert text_fingerprint(text) == STANDARD_TEXTS[(ros1, mt)]
             assert standard_definition(mt, ros1, "ros1msg" if ros1 else "ros2msg", text)
+            # the same, as another tool writes it (comments, spaces): parsed, and standard
+            other = "# the standard type\n" + text.replace(" ", "  ")
+            assert text_fingerprint(other) == text_fingerprint(text)
+            # a field more (in the last type of the text): not the standard layout
+            assert not standard_definition(mt, ros1, "ros1msg" if ros1 else "ros2msg",
+                                           "# a comment\n" + text + "\nfloat64 extra_field\n")
             if ros1:
                 assert ts.generate_msgdef(mt)[1] == STANDARD_MD5[mt]
                 assert standard_definition(mt, True, "ros1msg", text, STANDARD_MD5[mt])

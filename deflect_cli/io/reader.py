@@ -34,8 +34,9 @@ from .msgtypes import TFMESSAGE
 from .sources import RecordingInfo, detect_format, one_line, open_source, recording_info
 from .tf import TfStore, tf_chain
 
-__all__ = ["READER_ENV", "STANDARD_FIELDS", "STANDARD_HEADER", "STANDARD_MD5", "ReadResult",
-           "StreamRequest", "fields_fingerprint", "read_streams", "standard_definition"]
+__all__ = ["READER_ENV", "STANDARD_FIELDS", "STANDARD_HEADER", "STANDARD_MD5", "STANDARD_TEXTS",
+           "ReadResult", "StreamRequest", "fields_fingerprint", "read_streams",
+           "standard_definition", "text_fingerprint"]
 
 #: environment variable: ``rosbags`` forces the message-by-message path
 READER_ENV = "DEFLECT_READER"
@@ -130,6 +131,35 @@ STANDARD_MD5 = {
 }
 
 
+#: hashes (:func:`text_fingerprint`) of the definitions rosbags writes for the standard types
+#: (ROS1, ROS2 text): a recording whose text is one of these needs no parsing
+STANDARD_TEXTS = {
+    (True, "sensor_msgs/msg/Imu"): "e6d1e6d7e2e84d9a",
+    (True, "sensor_msgs/msg/JointState"): "4689ed5ec887bb83",
+    (True, "geometry_msgs/msg/PoseStamped"): "90c3a743e4354ff7",
+    (True, "geometry_msgs/msg/PoseWithCovarianceStamped"): "4978dda4fae37851",
+    (True, "geometry_msgs/msg/TransformStamped"): "963e4e693682c46f",
+    (True, "nav_msgs/msg/Odometry"): "38c65c50f8bdc804",
+    (True, "tf2_msgs/msg/TFMessage"): "b9a9b850ab19cc8e",
+    (False, "sensor_msgs/msg/Imu"): "52decd2cbf297a7e",
+    (False, "sensor_msgs/msg/JointState"): "3874088e4ed4eaa3",
+    (False, "geometry_msgs/msg/PoseStamped"): "e35ad5eaada32974",
+    (False, "geometry_msgs/msg/PoseWithCovarianceStamped"): "29a2ec1108d37a5c",
+    (False, "geometry_msgs/msg/TransformStamped"): "e91ffa2879462ab1",
+    (False, "nav_msgs/msg/Odometry"): "1a42a878b9eef14d",
+    (False, "tf2_msgs/msg/TFMessage"): "945e81ce72b061d3",
+}
+
+
+def text_fingerprint(text: str) -> str:
+    """A short hash of a message definition's text without comments, blank lines and extra
+    spaces (texts equal but for those define the same fields)."""
+    import hashlib
+
+    lines = (" ".join(line.split("#", 1)[0].split()) for line in text.splitlines())
+    return hashlib.sha1("\n".join(x for x in lines if x).encode()).hexdigest()[:16]
+
+
 def fields_fingerprint(fields: Any) -> str:
     """A short hash of a type's fields as rosbags' parsers give them (names, kinds, types)."""
     import enum
@@ -156,6 +186,9 @@ def standard_definition(msgtype: str, ros1: bool, encoding: str, text: str,
     if ros1 and md5:
         return STANDARD_MD5.get(msgtype) == md5
     if not text.strip():
+        return True
+    if encoding in ("ros1msg", "ros2msg") and STANDARD_TEXTS.get(
+            (ros1, msgtype)) == text_fingerprint(text):
         return True
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
