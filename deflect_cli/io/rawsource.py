@@ -112,11 +112,12 @@ def _is_view_of(a: U8, buf: U8) -> bool:
 
 
 def _root(a: U8) -> tuple[U8, int]:
-    """(the mapped file's array ``a`` is a view of, offset of ``a`` in it), or (a, 0)."""
+    """(the array ``a`` is a view of, offset of ``a`` in it): a mapped file, an arena of
+    chunks; or (a, 0)."""
     base: Any = a
     while isinstance(base.base, np.ndarray):
         base = base.base
-    if base is not a and _mapping(base) is not None:
+    if base is not a:
         return base, int(a.ctypes.data - base.ctypes.data)
     return a, 0
 
@@ -255,7 +256,7 @@ class _Collector:
             buf, starts, sizes, key, time = q[0]
         else:  # one buffer for the batch
             roots = [_root(x[0]) for x in q]
-            if all(r[0] is roots[0][0] for r in roots):  # views of one mapped file: no copy
+            if all(r[0] is roots[0][0] for r in roots):  # views of one buffer: no copy
                 buf = roots[0][0]
                 offs = [r[1] for r in roots]
             else:
@@ -638,12 +639,53 @@ def _mcap_str(b: U8, p: int) -> tuple[str, int]:
     return b[p + 4:p + 4 + n].tobytes().decode(), p + 4 + n
 
 
-def _mcap_decompress(kind: str, data: U8, size: int, crc: int) -> U8:
-    """A chunk's records (a view of ``data`` when it is not compressed), checked against its
-    size and CRC."""
+class _Arena:
+    """Decompressed chunks laid one after the other in shared buffers, so that a batch of them
+    is spans of one buffer (no copy to join them); a full buffer is left to its views."""
+
+    def __init__(self, size: int = 1 << 24) -> None:
+        self.size = size
+        self.buf: U8 | None = None
+        self.at = 0
+
+    def take(self, n: int) -> U8:
+        if self.buf is None or self.at + n > self.buf.shape[0]:
+            self.buf = np.empty(max(self.size, n), dtype=np.uint8)
+            self.at = 0
+        view = self.buf[self.at:self.at + n]
+        self.at += n
+        return view
+
+
+def _zstd_into(data: U8, out: U8) -> int:
+    """Decompress a zstd frame into ``out``; the bytes written."""
+    import io
+
+    import zstandard
+
+    reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data.data))
+    view, done = out.data, 0
+    while done < out.shape[0]:
+        k = reader.readinto(view[done:])
+        if not k:
+            break
+        done += k
+    if reader.read(1):
+        return out.shape[0] + 1  # more than announced
+    return done
+
+
+def _mcap_decompress(kind: str, data: U8, size: int, crc: int, arena: _Arena | None = None
+                     ) -> U8:
+    """A chunk's records (a view of ``data`` when it is not compressed; with an ``arena``, a
+    zstd chunk is decompressed into it), checked against its size and CRC."""
     try:
         if kind == "":
             raw = data
+        elif kind == "zstd" and arena is not None:
+            raw = arena.take(size)
+            if _zstd_into(data, raw) != size:
+                raise RawSourceError("chunk size mismatch")
         elif kind == "zstd":
             import zstandard
 
@@ -748,10 +790,11 @@ class _McapFile:
         buf, end = self.buf, self.buf.shape[0]
         wanted = _mcap_channels(self.meta, want, topic_list, topic_of)
         lut = _lut(wanted)
+        arena = _Arena()
         for cstart, t0, t1, counts in sorted(self.chunks):
             if not any(counts.get(c, 0) for c in wanted):
                 continue
-            c, span = _mcap_chunk(buf, cstart, end)
+            c, span = _mcap_chunk(buf, cstart, end, arena)
             recs, _stop = _mcap_scan(c, 0, c.shape[0])
             msgs = _mcap_msgs(c, recs)
             keep = (lut[msgs[:, 0]] >= 0) & (msgs[:, 1] >= t0) & (msgs[:, 1] <= t1)
@@ -828,7 +871,7 @@ def _mcap_channels(meta: _McapMeta, want: Collection[str] | None,
     return out
 
 
-def _mcap_chunk(buf: U8, p: int, end: int) -> tuple[U8, int]:
+def _mcap_chunk(buf: U8, p: int, end: int, arena: _Arena | None = None) -> tuple[U8, int]:
     """The decompressed records of the chunk record at ``p``, and the record's size."""
     if p + 9 + 40 > end or buf[p] != 0x06:
         raise RawSourceError("chunk index points at no chunk")
@@ -841,7 +884,7 @@ def _mcap_chunk(buf: U8, p: int, end: int) -> tuple[U8, int]:
     (csize,) = _unpack("<Q", buf, q)
     if q + 8 + csize > s + ln:
         raise RawSourceError("compressed data exceeds its chunk record")
-    return _mcap_decompress(kind, buf[q + 8:q + 8 + csize], usize, crc), 9 + ln
+    return _mcap_decompress(kind, buf[q + 8:q + 8 + csize], usize, crc, arena), 9 + ln
 
 
 class _McapPlan:
