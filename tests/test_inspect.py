@@ -27,7 +27,7 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     assert cfg["reference"] == {"topic": "/joint_states", "kappa": 1e5}
     imus = {i["topic"]: i for i in cfg["imu"]}
     assert set(imus) == {"/imu/link2", "/imu/link3"}
-    assert imus["/imu/link2"]["orientation"] == "madgwick"
+    assert imus["/imu/link2"]["orientation"] == "vqf_offline"  # raw: no orientation given
     assert imus["/imu/link3"]["frame"].startswith("TODO")
     assert imus["/imu/link2"]["bingham"] == [-3000.0, -3000.0, 0.0, 0.0]
     assert len({i["name"] for i in cfg["imu"]}) == 2
