@@ -70,6 +70,14 @@ class TimeConfig:
     tick: str | None = key(optional(string()), None)
     rate_hz: float | None = key(optional(number(0.0, lo_open=True)), None)
     max_age: float = key(number(0.0, lo_open=True), 0.1)
+    # the time window filtered: s from the first reference message, or an absolute stamp (s
+    # since the epoch: any value >= WINDOW_ABSOLUTE_S); None: the whole recording
+    start: float | None = key(optional(number()), None)
+    end: float | None = key(optional(number()), None)
+
+
+#: time.start/time.end at or above this (s) are absolute stamps (2001-09-09 and later)
+WINDOW_ABSOLUTE_S = 1e9
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -158,6 +158,22 @@ def urdf_frames(urdf: str | Path) -> list[str]:
     return [f.name for f in _load(urdf).frames][1:]
 
 
+#: Pinocchio's joint model short names (without "JointModel") in words
+_JOINT_WORDS = {"PX": "a prismatic (along x)", "PY": "a prismatic (along y)",
+                "PZ": "a prismatic (along z)", "PrismaticUnaligned": "a prismatic",
+                "Spherical": "a spherical", "SphericalZYX": "a spherical",
+                "FreeFlyer": "a floating (free-flyer)", "Planar": "a planar",
+                "Translation": "a translation", "Helical": "a helical",
+                "HelicalUnaligned": "a helical", "Universal": "a universal",
+                "Composite": "a composite", "Mimic": "a mimic"}
+
+
+def joint_type_words(shortname: str) -> str:
+    """'JointModelPY' → 'a prismatic (along y)' (an unknown kind: its Pinocchio name)."""
+    k = shortname.removeprefix("JointModel")
+    return _JOINT_WORDS.get(k, f"a {k}")
+
+
 class RobotModel:
     """A Pinocchio model with a chosen ordered state of revolute joints.
 
@@ -214,8 +230,8 @@ class RobotModel:
                 axis, cont = (float(a[0]), float(a[1]), float(a[2])), "Unbounded" in kind
             else:
                 raise ModelError(
-                    f"robot.joints: '{name}' is a {kind.removeprefix('JointModel')} joint; "
-                    "deflect's state holds revolute and continuous joints only (hold it instead)"
+                    f"robot.joints: '{name}' is {joint_type_words(kind)} joint; deflect's state "
+                    "holds revolute and continuous joints only (hold it with robot.hold instead)"
                 )
             self._jid.append(jid)
             self._axis.append(axis)

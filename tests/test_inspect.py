@@ -35,3 +35,16 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     assert set(markers) == {"/marker/ee", "/tf"}
     assert markers["/marker/ee"]["frame"] == "ee" and markers["/marker/ee"]["role"] == "observe"
     assert cfg["report"]["frames"] == ["ee"]  # the tracked frames, not every frame
+
+
+def test_the_skeleton_gives_a_urdf_file_by_its_absolute_path(tmp_path, monkeypatch):
+    # typed relative to the shell's folder, the path would be resolved against the config's
+    # own folder (a different one) when the config is read
+    urdf = tmp_path / "robots" / "my.urdf"
+    urdf.parent.mkdir()
+    urdf.write_text("<robot name='r'/>")
+    monkeypatch.chdir(tmp_path)
+    text = config_skeleton([], "robots/my.urdf", ["j"], [])
+    assert tomllib.loads(text)["robot"]["urdf"] == str(urdf.resolve())
+    # a shipped robot's name stays a name
+    assert tomllib.loads(config_skeleton([], "arm4", ["j"], []))["robot"]["urdf"] == "arm4"

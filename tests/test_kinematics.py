@@ -132,3 +132,7 @@ def test_errors_name_the_joint():
     path = _erd_urdf("panda_description/urdf/panda.urdf")
     with pytest.raises(ModelError, match="revolute and continuous joints only"):
         RobotModel(path, ["panda_joint1", "panda_finger_joint1"])
+    # the joint's type in words, not Pinocchio's short name ("a PY joint")
+    with pytest.raises(ModelError, match=r"'panda_finger_joint1' is a prismatic \(along y\) "
+                                         r"joint.*robot\.hold"):
+        RobotModel(path, ["panda_finger_joint1"])

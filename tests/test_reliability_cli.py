@@ -173,8 +173,9 @@ def test_run_report_is_complete_when_not_interrupted(tmp_path: Path, recording: 
     out = tmp_path / "run"
     code, _, err = deflect("run", str(CONFIG), str(recording), "-o", str(out), *FAST)
     assert code == 0, err
-    assert _everything(out) == ["config.toml", "estimate.csv", "plots", "plots/ess.png",
-                                "plots/frames.png", "plots/joints.png", "summary.json"]
+    assert _everything(out) == ["config.toml", "estimate.csv", "estimate.mcap", "plots",
+                                "plots/ess.png", "plots/frames.png", "plots/joints.png",
+                                "summary.json"]
 
 
 # ---------------------------------------------------------------- 12: the environment

@@ -7,7 +7,15 @@ from pathlib import Path
 
 import click
 
-from deflect_cli.commands.common import common, existing_file, guarded, log_path, say, set_option
+from deflect_cli.commands.common import (
+    common,
+    existing_file,
+    guarded,
+    log_path,
+    say,
+    set_option,
+    window_option,
+)
 
 
 @click.command(short_help="Fit IMU mounts, compliance, time offsets and noise from recordings.")
@@ -19,6 +27,7 @@ from deflect_cli.commands.common import common, existing_file, guarded, log_path
               help="A calibration fragment to start from (its values are the priors).")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")
 @set_option
+@window_option
 @common
 @guarded
 def calibrate(config: Path, logs: tuple[Path, ...], out: Path, calibration: Path | None,

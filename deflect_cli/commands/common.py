@@ -99,6 +99,27 @@ def set_option(fn: F) -> F:
     )(fn)
 
 
+def window_option(fn: F) -> F:
+    """--start/--end S: the time window, passed on as time.start/time.end overrides (after
+    the --set ones, so they win)."""
+    @functools.wraps(fn)
+    def with_window(*args: Any, start: float | None = None, end: float | None = None,
+                    **kwargs: Any) -> Any:
+        extra = [f"time.{k}={v!r}" for k, v in (("start", start), ("end", end))
+                 if v is not None]
+        kwargs["overrides"] = tuple(kwargs.get("overrides", ())) + tuple(extra)
+        return fn(*args, **kwargs)
+
+    out: Any = click.option(
+        "--end", type=float, metavar="S",
+        help="End of the time window: s from the first reference message, or an absolute "
+             "stamp in s (time.end).")(with_window)
+    return click.option(  # type: ignore[no-any-return]
+        "--start", type=float, metavar="S",
+        help="Start of the time window: s from the first reference message, or an absolute "
+             "stamp in s (time.start).")(out)
+
+
 existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 log_path = click.Path(path_type=Path)
 
@@ -117,6 +138,7 @@ def config_log_out(fn: F) -> F:
     fn = click.option("--seed", type=int, help="Filter seed (filter.seed).")(fn)
     fn = calibration_option(fn)
     fn = set_option(fn)
+    fn = window_option(fn)
     fn = click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
                       help="Output directory.")(fn)
     fn = click.argument("log", type=log_path)(fn)
@@ -131,9 +153,34 @@ def with_seed(overrides: tuple[str, ...], seed: int | None) -> list[str]:
     return out
 
 
+def kernels_cached() -> bool:
+    """Whether numba's on-disk cache holds the filter's compiled kernels (a heuristic: their
+    index files exist; numba itself recompiles what is stale)."""
+    import deflect_cli
+
+    env = os.environ.get("NUMBA_CACHE_DIR")
+    roots = [Path(env)] if env else [Path(deflect_cli.__file__).parent / "__pycache__",
+                                     Path.home() / ".cache" / "numba"]
+    for root in roots:
+        try:
+            if any(root.rglob("filterloop.*.nbi")) or any(root.rglob("filter.*.nbi")):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+#: said once, before a first run compiles the kernels
+COMPILING = ("compiling the filter's kernels (the first run only: about 20-60 s; numba "
+             "caches them on disk)")
+
+
 @contextmanager
 def progress_bar(label: str, quiet: bool) -> Iterator[Callable[[int, int], None] | None]:
-    """A progress bar on stderr when it is a terminal; silent otherwise or with --quiet."""
+    """A progress bar on stderr when it is a terminal; silent otherwise or with --quiet. A line
+    first when the kernels are not compiled yet (that silence would look like a hang)."""
+    if not quiet and not kernels_cached():
+        click.echo(f"deflect: {COMPILING}", err=True)
     if quiet or not sys.stderr.isatty():
         yield None
         return

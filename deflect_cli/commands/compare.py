@@ -36,9 +36,12 @@ def _largest_particles(cfg: Any) -> int:
 
 @click.command(short_help="Score naive FK, direct fusion and the filter against truth.")
 @config_log_out
+@click.option("--ablate", is_flag=True,
+              help="Also run the filter without each fused sensor in turn (methods "
+                   "without_NAME): which sensor helped.")
 @common
 @guarded
-def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...],
+def compare(config: Path, log: Path, out: Path, ablate: bool, overrides: tuple[str, ...],
             calibration: Path | None, seed: int | None,
             force: bool, quiet: bool, debug: bool) -> None:
     """Naive FK, direct fusion and filter variants against the truth: metrics.csv, plots/."""
@@ -53,7 +56,7 @@ def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...],
         stage = stage_dir(out_dir)
         try:
             with progress_bar("filtering", quiet) as bar:
-                result = pipeline.compare(cfg, log, progress=bar)
+                result = pipeline.compare(cfg, log, progress=bar, ablate=ablate)
         except KeyboardInterrupt:
             discard(stage)
             click.echo(f"deflect: interrupted before the metrics were computed: nothing "
@@ -77,4 +80,7 @@ def compare(config: Path, log: Path, out: Path, overrides: tuple[str, ...],
         cols = [c for c in ("method", "frame", "position_mean_mm", "position_p95_mm",
                             "orientation_mean_deg") if c in m.columns]
         click.echo(m[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+        click.echo(f"{len(result.methods)} methods, {result.run_time_s:.1f} s")
         click.echo(f"report: {out_dir}")
+    for note in result.notes:
+        click.echo(f"deflect: {note}", err=True)

@@ -16,6 +16,7 @@ from deflect_cli.commands.common import (
     guarded,
     log_path,
     set_option,
+    window_option,
 )
 from deflect_cli.errors import DeflectError, UsageError
 
@@ -59,6 +60,7 @@ def _sweep_row(row: dict[str, Any], done: int, total: int) -> None:
               "sweep_cells.csv, its plots) and start anew, even over other keys.")
 @calibration_option
 @set_option
+@window_option
 @common
 @guarded
 def sweep(config: Path, logs: tuple[Path, ...], out: Path, grids: tuple[str, ...],

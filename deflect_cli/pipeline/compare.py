@@ -4,8 +4,9 @@ variants on one recording, scored against its truth. Nothing here prints or writ
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +18,9 @@ from deflect_cli.angles import wrap
 from deflect_cli.baselines import direct_fusion
 from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, UsageError
+from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS, Inputs, prepare
-from deflect_cli.pipeline.run import Progress, run_filter
+from deflect_cli.pipeline.run import Progress, build_terms, run_filter
 
 
 def variant_configs(config: Config) -> list[tuple[str, Config]]:
@@ -113,9 +115,29 @@ def _reading(cfg: Config) -> Any:
     return out
 
 
+def fused_sensors(config: Config, robot: RobotModel) -> list[str]:
+    """The sensors an ablation leaves out one at a time: every fused IMU and observed marker
+    (not the encoders, which define the model's expectation)."""
+    return list(dict.fromkeys(t.name for t in build_terms(config, robot)
+                              if not t.encodes_reference))
+
+
+def direct_fusion_note(config: Config) -> str | None:
+    """Why direct fusion is not among the methods, or None when it is."""
+    if config.direct_fusion.joints:
+        return None
+    if len(config.imu) < 1:
+        return "direct fusion skipped: it needs IMUs (the config fuses none)"
+    return ("direct fusion skipped: direct_fusion.joints is empty (give joint = [parent IMU or "
+            "\"base\", child IMU] for the joints an IMU pair straddles; `deflect inspect "
+            "--config-skeleton` proposes them)")
+
+
 def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = None,
-                    progress: Progress | None = None) -> list[MethodResult]:
-    """Naive FK, direct fusion in both Euler orders, the filter and its variants.
+                    progress: Progress | None = None,
+                    ablate: bool = False) -> list[MethodResult]:
+    """Naive FK, direct fusion in both Euler orders, the filter and its variants; with
+    ``ablate``, the filter once more without each fused sensor (methods ``without_NAME``).
 
     A variant that changes what is read (an IMU's Madgwick gain, a marker's role, ...) reads
     the recording again; one that changes only likelihoods reuses ``inputs``. Variants cannot
@@ -144,6 +166,11 @@ def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = Non
         res = run_filter(cfg, own, progress)
         methods.append(MethodResult(name, res.mean.copy(), res.log_evidence, res.lo.copy(),
                                     res.hi.copy(), cfg.filter.level))
+    if ablate:
+        for sensor in fused_sensors(config, inputs.robot):
+            res = run_filter(config, inputs, progress, without=(sensor,))
+            methods.append(MethodResult(f"without_{sensor}", res.mean.copy(), res.log_evidence,
+                                        res.lo.copy(), res.hi.copy(), config.filter.level))
     return methods
 
 
@@ -155,6 +182,9 @@ class CompareResult:
     inputs: Inputs
     methods: list[MethodResult]
     metrics: pd.DataFrame
+    # what the user should know about the methods (a baseline skipped, and why)
+    notes: list[str] = field(default_factory=list)
+    run_time_s: float = 0.0
 
     def position_errors(self) -> tuple[str | None, dict[str, np.ndarray]]:
         """The first truth frame and each method's position error there (mm) per tick."""
@@ -169,13 +199,18 @@ class CompareResult:
         return frame, errors
 
 
-def compare(config: Config, log: str | Path, progress: Progress | None = None) -> CompareResult:
-    """Naive FK, direct fusion and the filter variants on ``log``, scored against its truth."""
+def compare(config: Config, log: str | Path, progress: Progress | None = None,
+            ablate: bool = False) -> CompareResult:
+    """Naive FK, direct fusion and the filter variants on ``log``, scored against its truth
+    (``ablate``: see :func:`compare_methods`)."""
+    t0 = time.perf_counter()
     inputs = prepare(config, log, truth=True)
     if not inputs.truth_position and inputs.truth_joints is None:
         raise UsageError(
             f"{log}: no truth to score against: add a [[marker]] with role = \"truth\" "
             f"or record {GROUND_TRUTH_JOINTS}"
         )
-    methods = compare_methods(config, inputs, log, progress)
-    return CompareResult(config, inputs, methods, score(inputs, methods))
+    methods = compare_methods(config, inputs, log, progress, ablate)
+    note = direct_fusion_note(config)
+    return CompareResult(config, inputs, methods, score(inputs, methods),
+                         [note] if note else [], time.perf_counter() - t0)

@@ -16,6 +16,7 @@ Nothing here prints or writes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,13 +25,13 @@ import numpy as np
 import pandas as pd
 
 from deflect_cli.config import Config
-from deflect_cli.errors import ConfigError, TopicError
+from deflect_cli.errors import ConfigError, ModelError, TopicError
 from deflect_cli.io.align import AlignedTable, align, tick_stamps
 from deflect_cli.io.reader import ReadResult, StreamRequest, read_streams
 from deflect_cli.io.sources import RecordingInfo
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors.base import PrepareContext
-from deflect_cli.series import ObservationSeries, PoseSeries
+from deflect_cli.series import JointStateSeries, ObservationSeries, PoseSeries
 
 GROUND_TRUTH_JOINTS = "/ground_truth/joint_states"
 
@@ -63,6 +64,49 @@ def load_robot(config: Config) -> RobotModel:
     for f in config.report.frames:
         robot._check_frame(f, "report.frames")
     return robot
+
+
+#: a left-out joint whose recorded value spans more than this (rad) moved: said so
+MOVED_RAD = math.radians(1.0)
+
+
+def hold_recorded(config: Config, robot: RobotModel, read: ReadResult) -> RobotModel:
+    """The model's movable joints that are not state joints and have no ``robot.hold`` value
+    but that the reference JointState carries are held at their recorded median (instead of
+    the URDF's neutral value, which would put the robot where it never was), with a warning
+    that names them (and those that moved during the recording)."""
+    ref = read.series.get("reference")
+    if not isinstance(ref, JointStateSeries):
+        return robot
+    names = set(robot.model.names[1:])
+    skip = set(robot.joints) | set(config.robot.hold)
+    recorded: dict[str, float] = {}
+    moved: list[str] = []
+    for k, n in enumerate(ref.names):
+        if n in skip or n not in names or robot.model.joints[robot.model.getJointId(n)].nq != 1:
+            continue
+        v = ref.position[:, k]
+        v = v[np.isfinite(v)]
+        if v.size == 0:
+            continue
+        recorded[n] = float(np.median(v))
+        if float(np.ptp(v)) > MOVED_RAD:
+            moved.append(f"{n} ({math.degrees(float(np.ptp(v))):.1f}°)")
+    if not recorded:
+        return robot
+    try:
+        held = RobotModel(config.robot.urdf, config.robot.joints,
+                          {**config.robot.hold, **recorded}, config.robot.base_frame)
+    except ModelError:  # e.g. a mimic joint, which follows its master: keep the neutral
+        return robot
+    text = ", ".join(f"{n} = {v:.4g}" for n, v in recorded.items())
+    line = (f"robot.joints leaves out {', '.join(recorded)}, which {config.reference.topic} "
+            f"carries: held at their recorded median ({text}); set robot.hold to choose")
+    if moved:
+        line += f"; these moved during the recording (add them to robot.joints): " \
+                f"{', '.join(moved)}"
+    read.warnings.append(line)
+    return held
 
 
 def _summary_name(request: str) -> str:
@@ -127,7 +171,34 @@ def tick_clock(config: Config, ctx: PrepareContext, info: RecordingInfo) -> tupl
     ticks = ticks[ticks >= start]
     if ticks.size == 0:
         raise TopicError(f"{info.path}: no tick after the first complete reference message")
-    return ticks, before
+    return window(config, ticks, int(ref.stamp_ns[0]), info), before
+
+
+def window(config: Config, ticks: np.ndarray, origin_ns: int, info: RecordingInfo) -> np.ndarray:
+    """The ticks inside ``time.start``/``time.end`` (relative to ``origin_ns``, the first
+    reference message, or absolute stamps; see :data:`~deflect_cli.config.WINDOW_ABSOLUTE_S`).
+    The attitude stages still see the whole recording (their start-up stays outside)."""
+    from deflect_cli.config import WINDOW_ABSOLUTE_S
+
+    t = config.time
+    if t.start is None and t.end is None:
+        return ticks
+
+    def stamp(v: float) -> int:
+        return int(round(v * 1e9)) if v >= WINDOW_ABSOLUTE_S else origin_ns + int(round(v * 1e9))
+
+    lo = stamp(t.start) if t.start is not None else np.iinfo(np.int64).min
+    hi = stamp(t.end) if t.end is not None else np.iinfo(np.int64).max
+    if lo >= hi:
+        raise ConfigError(f"time.start = {t.start} is not before time.end = {t.end}")
+    out = ticks[(ticks >= lo) & (ticks <= hi)]
+    if out.size < 2:
+        span = (int(ticks[-1]) - origin_ns) * 1e-9
+        raise ConfigError(
+            f"time.start/time.end: [{t.start}, {t.end}] holds {out.size} tick(s) of {info.path} "
+            f"(its ticks run from {(int(ticks[0]) - origin_ns) * 1e-9:.2f} to {span:.2f} s after "
+            f"the first reference message, {origin_ns * 1e-9:.3f} s since the epoch)")
+    return out
 
 
 def _held(reference: np.ndarray) -> np.ndarray:
@@ -142,6 +213,7 @@ def prepare(config: Config, log: str | Path, truth: bool = False,
     (``truth_optional``: where the recording has them)."""
     robot = load_robot(config)
     read = read_recording(config, log, truth, truth_optional)
+    robot = hold_recorded(config, robot, read)
     ctx = observe(config, robot, read, truth)
     ticks, before = tick_clock(config, ctx, read.info)
     table = align(ticks, robot.joints, ctx.observations)

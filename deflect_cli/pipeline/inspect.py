@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from pathlib import Path
 
 from deflect_cli.configkeys import default_of
 from deflect_cli.io.sources import RecordingInfo
@@ -95,6 +96,14 @@ def _match_frame(topic: str, frames: Sequence[str]) -> str | None:
     return None
 
 
+def _urdf_path(urdf: str) -> str:
+    """A URDF file's absolute path (the skeleton is printed, so the config's folder is
+    unknown, and a config resolves relative paths against its own folder); a shipped robot's
+    name as it is."""
+    p = Path(urdf)
+    return str(p.resolve()) if p.is_file() else urdf
+
+
 def config_skeleton(
     topics: Sequence[TopicInfo], urdf: str, joints: list[str], frames: list[str]
 ) -> str:
@@ -117,7 +126,7 @@ def config_skeleton(
     out = [
         "# deflect config generated from the recording's topics; check every TODO.",
         "[robot]",
-        f"urdf = {_q(urdf)}",
+        f"urdf = {_q(_urdf_path(urdf))}",
         f"joints = {_qlist(joints)}",
         "",
         "[time]",

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 import platform
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -110,14 +110,15 @@ def _first_rows(arrays: list[np.ndarray]) -> list[np.ndarray | None]:
 
 
 def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
-               keep_on_interrupt: bool = False) -> FilterResult:
+               keep_on_interrupt: bool = False, without: Sequence[str] = ()) -> FilterResult:
     """The particle filter over an aligned recording (see ParticleFilter.run): each term reads
     the observation aligned under its name; the offset state's centre is μ (:func:`model_mean`)
-    and joints no term resolves are held there."""
+    and joints no term resolves are held there. ``without``: sensors (term names) left out, as
+    if the config did not fuse them (``compare --ablate``)."""
     from deflect_cli.filter import resolved_joints
 
     robot = inputs.robot
-    terms = build_terms(config, robot)
+    terms = [t for t in build_terms(config, robot) if t.name not in without]
     table = inputs.table
     temper_reused(terms, inputs)
     settings = filter_settings(config)

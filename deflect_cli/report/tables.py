@@ -154,6 +154,8 @@ def compare_summary(result: CompareResult) -> dict[str, Any]:
         "truth_joints": inputs.truth_joints is not None,
         "streams": inputs.streams,
         "warnings": inputs.warnings,
+        "notes": result.notes,
+        "run_time_s": round(result.run_time_s, 3),
         "config_file": None if cfg.source is None else str(cfg.source),
         "config": cfg.raw,
     })

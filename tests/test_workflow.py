@@ -1,0 +1,149 @@
+"""The daily workflow's options on a simulated recording of the sample arm: which sensor helped
+(`compare --ablate`), a time window (`--start`/`--end`, time.start/time.end), and compare saying
+why a baseline is missing."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from click.testing import CliRunner
+
+from deflect_cli import pipeline
+from deflect_cli.cli import main
+from deflect_cli.config import load_config
+
+from .conftest import ROOT
+
+IMUS = ROOT / "configs" / "arm4_imus.toml"
+
+
+def deflect(*args: str) -> tuple[int, str, str]:
+    res = CliRunner().invoke(main, list(args), catch_exceptions=False)
+    return res.exit_code, res.stdout, res.stderr
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """20 s of the sample arm (the simulator's realistic defaults), IMUs and a marker."""
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+
+    cfg = load_config(IMUS)
+    sim = simulate(cfg, duration=20.0, seed=2)
+    return write_simulation(sim, tmp_path_factory.mktemp("workflow") / "sim.mcap")
+
+
+@pytest.mark.slow
+def test_ablation_shows_what_each_imu_is_worth(recording, tmp_path):
+    out = tmp_path / "cmp"
+    code, stdout, err = deflect("compare", str(IMUS), str(recording), "-o", str(out),
+                                "--ablate", "--set", "filter.particles=512")
+    assert code == 0, err
+    m = pd.read_csv(out / "metrics.csv")
+    pos = m.set_index("method")["position_mean_mm"]
+    assert {"without_link2", "without_link3"} <= set(pos.index)
+    # the encoders are not ablated: they define the model's expectation
+    assert "without_reference" not in pos.index
+    # each IMU's removal costs end-effector accuracy (a few mm: link2 carries the 5° bend)
+    assert pos["without_link2"] > 1.5 * pos["filter"], pos.to_dict()
+    assert pos["without_link3"] > 1.05 * pos["filter"], pos.to_dict()
+    # the same figures in summary.json, with the run time
+    summary = json.loads((out / "summary.json").read_text())
+    assert "without_link2" in json.dumps(summary["methods"])
+    assert summary["run_time_s"] > 0
+    assert "methods," in stdout and " s" in stdout
+
+
+def test_compare_says_why_direct_fusion_is_missing(recording, tmp_path):
+    code, _, err = deflect("compare", str(IMUS), str(recording), "-o", str(tmp_path / "c"),
+                           "--set", "filter.particles=64", "--set", "direct_fusion.joints={}")
+    assert code == 0, err
+    assert "direct fusion skipped: direct_fusion.joints is empty" in err
+    summary = json.loads((tmp_path / "c" / "summary.json").read_text())
+    assert any("direct fusion skipped" in n for n in summary["notes"])
+    m = pd.read_csv(tmp_path / "c" / "metrics.csv")
+    assert not m["method"].str.startswith("direct_fusion").any()
+
+
+def test_a_time_window_cuts_the_ticks(recording, tmp_path):
+    cfg = load_config(IMUS, ["filter.particles=64"])
+    whole = pipeline.prepare(cfg, recording)
+    t0 = int(whole.table.stamp_ns[0])
+    part = pipeline.prepare(cfg.with_overrides([("time.start", 5.0), ("time.end", 12.5)]),
+                            recording)
+    st = part.table.stamp_ns
+    # s from the first reference message (the first tick here: the encoders clock the filter)
+    assert st[0] >= t0 + 5_000_000_000 and st[-1] <= t0 + 12_500_000_000
+    assert st[0] - (t0 + 5_000_000_000) < 25_000_000  # the next tick at 50 Hz
+    ws = whole.table.stamp_ns
+    inside = ws[(ws >= st[0]) & (ws <= st[-1])]
+    np.testing.assert_array_equal(st, inside)
+    # the same window by absolute stamps (s since the epoch)
+    absolute = pipeline.prepare(cfg.with_overrides([("time.start", (t0 + 5e9) * 1e-9),
+                                                    ("time.end", (t0 + 12.5e9) * 1e-9)]),
+                                recording)
+    assert abs(len(absolute.table.stamp_ns) - len(st)) <= 1
+    # the attitude stage saw the whole recording: the observations inside equal the whole run's
+    i = np.searchsorted(whole.table.stamp_ns, st)
+    np.testing.assert_allclose(part.table.obs["link2"], whole.table.obs["link2"][i], atol=1e-12)
+
+    # on the command line: --start/--end, and estimate.csv covers only the window
+    out = tmp_path / "r"
+    code, _, err = deflect("run", str(IMUS), str(recording), "-o", str(out), "-q",
+                           "--set", "filter.particles=64", "--start", "5", "--end", "12.5")
+    assert code == 0, err
+    est = pd.read_csv(out / "estimate.csv")
+    assert len(est) == len(st) and est["stamp_ns"].iloc[0] == st[0]
+
+
+def test_an_empty_or_reversed_window_is_a_config_error(recording, tmp_path):
+    for args, words in ((["--start", "10", "--end", "5"], "is not before time.end"),
+                        (["--start", "500"], "holds 0 tick(s)")):
+        code, _, err = deflect("run", str(IMUS), str(recording), "-o", str(tmp_path / "x"),
+                               "--set", "filter.particles=64", *args)
+        assert code == 2, err
+        assert words in err and "time.start" in err and "Traceback" not in err
+        assert not (tmp_path / "x").exists()  # no empty output folder
+
+
+def test_a_left_out_joint_the_encoders_carry_is_held_at_its_recorded_value(recording):
+    from deflect_cli.io.reader import StreamRequest, read_streams
+
+    cfg = load_config(IMUS, ["filter.particles=64", "direct_fusion.joints={}",
+                             "robot.joints=[\"link1_yaw_joint\", \"link2_pitch_joint\"]"])
+    inputs = pipeline.prepare(cfg, recording)
+    js = read_streams(recording, [StreamRequest("r", "/joint_states", "joint_states")]).series["r"]
+    robot = inputs.robot
+    for j in ("link3_pitch_joint", "link4_pitch_joint"):
+        q_id = robot.model.joints[robot.model.getJointId(j)].idx_q
+        median = float(np.median(js.position[:, js.names.index(j)]))
+        assert robot.q_hold[q_id] == pytest.approx(median, abs=1e-12), j
+    line = next(w for w in inputs.warnings if "leaves out link3_pitch_joint" in w)
+    assert "held at their recorded median" in line and "link4_pitch_joint = " in line
+    # link3 moves between the waypoints (link4 does not): said so
+    assert "moved during the recording (add them to robot.joints): link3_pitch_joint (" in line
+    assert "link4_pitch_joint (" not in line
+    # robot.hold still wins for the joints it names
+    held = pipeline.prepare(cfg.with_overrides([("robot.hold", {"link3_pitch_joint": 0.1,
+                                                                 "link4_pitch_joint": 0.0})]),
+                            recording)
+    q3 = robot.model.joints[robot.model.getJointId("link3_pitch_joint")].idx_q
+    assert held.robot.q_hold[q3] == 0.1
+    assert not any("leaves out" in w for w in held.warnings)
+
+
+def test_a_first_run_says_the_kernels_are_compiling(recording, tmp_path, monkeypatch):
+    from deflect_cli.commands.common import COMPILING, kernels_cached
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "empty_cache"))
+    assert not kernels_cached()
+    # (the kernels this process already compiled stay in memory: the run is fast anyway)
+    code, _, err = deflect("run", str(IMUS), str(recording), "-o", str(tmp_path / "r"),
+                           "--set", "filter.particles=64", "--end", "2")
+    assert code == 0, err
+    assert COMPILING in err
+    code, _, err = deflect("run", str(IMUS), str(recording), "-o", str(tmp_path / "q"), "-q",
+                           "--set", "filter.particles=64", "--end", "2")
+    assert code == 0 and COMPILING not in err  # --quiet says nothing
