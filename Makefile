@@ -38,8 +38,9 @@ lint: $(STAMP)
 	$(BIN)/ruff check deflect_cli tests benchmarks
 	$(BIN)/mypy
 
+# both cores: the suite's slow tests are whole simulations and filter runs
 test: $(STAMP) lint
-	$(BIN)/pytest
+	$(BIN)/pytest -n 2
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_filter.py

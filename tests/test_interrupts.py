@@ -1,0 +1,104 @@
+"""Ctrl-C at random moments: `deflect run` and `deflect compare` as real processes, each sent
+SIGINT at 20 moments drawn over its own uninterrupted duration. Every interrupted command
+leaves either nothing in OUT or complete files (summary.json says ``interrupted`` with the
+ticks done, estimate.csv holds exactly those ticks), exits 130 (0 if it had finished), and
+never reports an internal error or a traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from .conftest import ROOT
+
+CONFIG = ROOT / "configs" / "arm4_imu_ee.toml"
+DEFLECT = str(Path(sys.executable).parent / "deflect")
+MOMENTS = 20
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("sigint") / "arm4.mcap"
+    subprocess.run([DEFLECT, "simulate", str(CONFIG), "-o", str(path), "--duration", "20",
+                    "--seed", "5", "-q"], check=True, capture_output=True)
+    return path
+
+
+def _start(command: str, log: Path, out: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [DEFLECT, command, str(CONFIG), str(log), "-o", str(out), "--set",
+         "filter.particles=1024", "--set", "report.plots=false"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONFAULTHANDLER": "0"})
+
+
+def _check_run(out: Path, code: int, err: str) -> str:
+    if not out.exists() or not any(out.iterdir()):
+        assert code == 130, err
+        return "nothing"
+    names = sorted(p.name for p in out.iterdir())
+    assert not [n for n in names if n.startswith(".")], names  # no staged leftovers
+    assert {"summary.json", "estimate.csv", "config.toml"} <= set(names), names
+    summary = json.loads((out / "summary.json").read_text())
+    est = pd.read_csv(out / "estimate.csv")
+    assert len(est) == summary["ticks_done"]
+    assert np.isfinite(est.select_dtypes("number").to_numpy()).all()
+    if summary["interrupted"]:
+        # (a Ctrl-C just after the last tick still counts: all ticks done, said so)
+        assert code == 130 and 0 < summary["ticks_done"] <= summary["ticks"], err
+        assert f"interrupted after {summary['ticks_done']} of {summary['ticks']} ticks" in err
+        return "partial"
+    assert summary["ticks_done"] == summary["ticks"]
+    return "complete"
+
+
+def _check_compare(out: Path, code: int, err: str) -> str:
+    if not out.exists() or not any(out.iterdir()):
+        assert code == 130, err
+        return "nothing"
+    names = sorted(p.name for p in out.iterdir())
+    assert not [n for n in names if n.startswith(".")], names
+    assert {"metrics.csv", "summary.json", "errors.csv"} <= set(names), names
+    m = pd.read_csv(out / "metrics.csv")
+    assert "filter" in set(m["method"])
+    json.loads((out / "summary.json").read_text())
+    return "complete"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["run", "compare"])
+def test_interrupted_at_random_moments(command: str, recording: Path, tmp_path: Path) -> None:
+    check = _check_run if command == "run" else _check_compare
+    t0 = time.perf_counter()
+    p = _start(command, recording, tmp_path / "whole")
+    _, err = p.communicate(timeout=300)
+    whole = time.perf_counter() - t0
+    assert p.returncode == 0, err
+    assert check(tmp_path / "whole", 0, err) == "complete"
+
+    rng = np.random.default_rng(11)
+    seen = []
+    for k, at in enumerate(rng.uniform(0.1, 1.05 * whole, MOMENTS)):
+        out = tmp_path / f"cut{k}"
+        p = _start(command, recording, out)
+        time.sleep(at)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=300)
+        assert "internal error" not in err and "Traceback" not in err, (at, err)
+        # -SIGINT: the signal came while Python was shutting down after the command (which
+        # restores the default handler); a shell shows that as 130 too, and the files are done
+        assert p.returncode in (0, 130, -signal.SIGINT), (at, p.returncode, err)
+        seen.append(check(out, 130 if p.returncode < 0 else p.returncode, err))
+    # the moments fell before, during and after the filtering
+    assert "nothing" in seen, seen
+    if command == "run":
+        assert "partial" in seen, seen
