@@ -1,6 +1,9 @@
 """Filter steps per second on the sample arm: 2 orientation sensors, 1 position sensor, the
-reference term; N = 256, 2048, 16384. In the same run, the same work done the straightforward
-way (a per-particle loop over pinocchio.framesForwardKinematics, numpy for the rest) at N = 2048.
+reference term; N = 256, 2048, 16384. Two ways: ``ParticleFilter.run`` over a recording (the
+compiled tick loop, what ``deflect run`` uses; one thread, and two at N = 16384) and
+``ParticleFilter.step`` tick by tick (the Python step loop a term without a compiled kernel
+gets). In the same run, the same work done the straightforward way (a per-particle loop over
+pinocchio.framesForwardKinematics, numpy for the rest) at N = 2048.
 
 Run by hand (never a test): ``make bench`` or ``.venv/bin/python benchmarks/bench_filter.py``.
 Prints figures; single-threaded BLAS so that the numbers are one core's.
@@ -12,7 +15,7 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", str(min(2, os.cpu_count() or 1)))
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
@@ -48,9 +51,7 @@ def observations(robot: RobotModel) -> list[np.ndarray]:
 
 
 def bench_deflect(robot: RobotModel, N: int, seconds: float) -> tuple[float, float, float]:
-    terms = [ReferenceAngles(4, 15.0), FrameOrientation("imu2", FRAMES[0], LAM),
-             FrameOrientation("imu3", FRAMES[1], LAM), FramePose("ee", FRAMES[2], [1e-4] * 3)]
-    pf = ParticleFilter(robot, terms, FilterSettings(particles=N, seed=0))
+    pf = ParticleFilter(robot, _terms(), FilterSettings(particles=N, seed=0))
     obs = observations(robot)
     for _ in range(20):  # warm-up (JIT from the on-disk cache, buffers)
         pf.step(obs[0], obs)
@@ -71,6 +72,29 @@ def bench_deflect(robot: RobotModel, N: int, seconds: float) -> tuple[float, flo
     b = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
     return float(np.max(chunk_rates)), float(np.median(chunk_rates)), (b - a) / 500
+
+
+def _terms() -> list:
+    return [ReferenceAngles(4, 15.0), FrameOrientation("imu2", FRAMES[0], LAM),
+            FrameOrientation("imu3", FRAMES[1], LAM), FramePose("ee", FRAMES[2], [1e-4] * 3)]
+
+
+def bench_compiled(robot: RobotModel, N: int, threads: int, ticks: int,
+                   repeats: int) -> tuple[float, float]:
+    """Ticks per second of ParticleFilter.run over ``ticks`` ticks (best, median of
+    ``repeats``; the first, tempered tick included)."""
+    obs = observations(robot)
+    reference = np.tile(obs[0], (ticks, 1))
+    rows = [np.tile(o, (ticks, 1)) for o in obs]
+    settings = FilterSettings(particles=N, seed=0, threads=threads)
+    ParticleFilter(robot, _terms(), settings).run(reference[:50], [r[:50] for r in rows])
+    rates = []
+    for _ in range(repeats):
+        pf = ParticleFilter(robot, _terms(), settings)
+        t0 = time.perf_counter()
+        pf.run(reference, rows)
+        rates.append(ticks / (time.perf_counter() - t0))
+    return float(np.max(rates)), float(np.median(rates))
 
 
 class LoopFilter:
@@ -125,11 +149,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="time per N")
     ap.add_argument("--loop-steps", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=5, help="runs per compiled figure")
     args = ap.parse_args()
     robot = RobotModel("arm4", JOINTS)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}, numpy {np.__version__}")
-    print("deflect ParticleFilter.step, arm4, 2 Bingham + 1 Gaussian + reference terms")
+    print("deflect ParticleFilter.run (compiled tick loop), arm4, 2 Bingham + 1 Gaussian + "
+          "reference terms")
+    compiled = {}
+    for N, threads, ticks in ((256, 1, 4000), (2048, 1, 2000), (16384, 1, 400),
+                              (16384, 2, 400)):
+        if threads > (os.cpu_count() or 1):
+            continue
+        best, median = bench_compiled(robot, N, threads, ticks, args.repeats)
+        compiled[N, threads] = median
+        print(f"  N = {N:6d}, {threads} thread{'s' if threads > 1 else ' '}: {median:9.0f} "
+              f"steps/s median, {best:9.0f} best ({1e6 / median:8.1f} µs/step)")
+    if (16384, 2) in compiled:
+        print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one")
+    print("deflect ParticleFilter.step (Python step loop), same terms")
     rates = {}
     for N in (256, 2048, 16384):
         best, median, growth = bench_deflect(robot, N, args.seconds)
@@ -139,7 +177,8 @@ def main() -> None:
     loop = bench_loop(robot, 2048, args.loop_steps)
     print("per-particle loop over pinocchio.framesForwardKinematics (same work, numpy rest)")
     print(f"  N =   2048: {loop:9.1f} steps/s  ({1e6 / loop:8.1f} µs/step)")
-    print(f"speed-up at N = 2048 (median): {rates[2048] / loop:.0f}x")
+    print(f"speed-up at N = 2048 (median): compiled loop {compiled[2048, 1] / loop:.0f}x, "
+          f"step loop {rates[2048] / loop:.0f}x")
 
 
 if __name__ == "__main__":
