@@ -158,6 +158,20 @@ def urdf_frames(urdf: str | Path) -> list[str]:
     return [f.name for f in _load(urdf).frames][1:]
 
 
+def joint_chains(urdf: str | Path) -> dict[str, list[str]]:
+    """Per frame (but the universe), the joints from the frame's own up to the root, nearest
+    first (Pinocchio's joint tree; fixed joints are not joints there)."""
+    model = _load(urdf)
+    out: dict[str, list[str]] = {}
+    for f in list(model.frames)[1:]:
+        chain, j = [], int(f.parentJoint)
+        while j > 0:
+            chain.append(str(model.names[j]))
+            j = int(model.parents[j])
+        out[f.name] = chain
+    return out
+
+
 #: Pinocchio's joint model short names (without "JointModel") in words
 _JOINT_WORDS = {"PX": "a prismatic (along x)", "PY": "a prismatic (along y)",
                 "PZ": "a prismatic (along z)", "PrismaticUnaligned": "a prismatic",

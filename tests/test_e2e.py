@@ -273,6 +273,14 @@ def test_inspect_config_skeleton_is_a_valid_config(recording, tmp_path):
     assert {m.topic: m.role for m in cfg.marker} == {"/marker/ee": "observe",
                                                     "/ground_truth/ee": "truth"}
     pipeline.load_robot(cfg)  # every frame it names exists in the URDF
+    # direct fusion proposed where the IMUs straddle the joints: the shipped config's pairs
+    def by_frame(c):
+        frame = {i.name: i.frame for i in c.imu} | {"base": "base"}
+        return {j: tuple(frame[n] for n in v) for j, v in c.direct_fusion.joints.items()}
+
+    shipped = load_config(CONFIGS / "arm4_imus.toml")
+    assert by_frame(cfg) == by_frame(shipped) == {
+        "link2_pitch_joint": ("base", "link2_imu"), "link3_pitch_joint": ("link2_imu", "link3_imu")}
 
 
 def test_debug_shows_the_traceback(tmp_path):

@@ -29,6 +29,7 @@ def inspect(log: Path, config_skeleton: bool, urdf: str | None, quiet: bool,
         return
     if urdf is None:
         raise UsageError("--config-skeleton needs --urdf PATH (or a shipped robot name)")
-    from deflect_cli.kinematics import revolute_joints, urdf_frames
+    from deflect_cli.kinematics import joint_chains, revolute_joints, urdf_frames
 
-    click.echo(skeleton(topics, urdf, revolute_joints(urdf), urdf_frames(urdf)))
+    click.echo(skeleton(topics, urdf, revolute_joints(urdf), urdf_frames(urdf),
+                        joint_chains(urdf)))

@@ -7,7 +7,7 @@ config's defaults are the sensor kinds' own.
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from deflect_cli.configkeys import default_of
@@ -104,15 +104,51 @@ def _urdf_path(urdf: str) -> str:
     return str(p.resolve()) if p.is_file() else urdf
 
 
+def direct_fusion_pairs(imu_frames: Mapping[str, str], joints: Sequence[str],
+                        chains: Mapping[str, Sequence[str]]) -> dict[str, list[str]]:
+    """The paper's direct fusion pairs for IMUs (name → frame) on a joint tree: each IMU's
+    nearest state joint upstream, with the IMU whose nearest state joint is the next one up
+    as its parent, or "base" when no state joint lies further up (the Euler decomposition
+    separates a base yaw). A joint two IMUs claim, or whose parent link has no IMU while a
+    state joint lies above it, gets no pair."""
+    state = set(joints)
+    nearest: dict[str, list[str]] = {}
+    for name, frame in imu_frames.items():
+        up = [j for j in chains.get(frame, ()) if j in state]
+        if up:
+            nearest[name] = up
+    by_joint: dict[str, list[str]] = {}
+    for name, up in nearest.items():
+        by_joint.setdefault(up[0], []).append(name)
+    pairs: dict[str, list[str]] = {}
+    for joint in joints:
+        child = by_joint.get(joint, [])
+        if len(child) != 1:
+            continue
+        up = nearest[child[0]]
+        if len(up) == 1:
+            pairs[joint] = ["base", child[0]]
+            continue
+        parent = by_joint.get(up[1], [])
+        if len(parent) == 1:
+            pairs[joint] = [parent[0], child[0]]
+        elif all(j not in by_joint for j in up[1:]):
+            pairs[joint] = ["base", child[0]]
+    return pairs
+
+
 def config_skeleton(
-    topics: Sequence[TopicInfo], urdf: str, joints: list[str], frames: list[str]
+    topics: Sequence[TopicInfo], urdf: str, joints: list[str], frames: list[str],
+    chains: Mapping[str, Sequence[str]] | None = None,
 ) -> str:
     """A starting TOML config for the recording's topics.
 
     Sections: [robot], [time] (tick = the reference topic), [filter], [reference], one [[imu]]
     per Imu topic (``orientation = "message"`` where the messages carry a real orientation,
-    else ``"vqf_offline"``), one [[marker]] per pose topic, [report]. Frames that cannot be
-    guessed from the topic names are left as ``TODO`` strings for the user.
+    else ``"vqf_offline"``), one [[marker]] per pose topic, [direct_fusion] where IMUs straddle
+    state joints (``chains``: each frame's joints up to the root,
+    :func:`~deflect_cli.kinematics.joint_chains`), [report]. Frames that cannot be guessed
+    from the topic names are left as ``TODO`` strings for the user.
     """
     # topics under /ground_truth/ (deflect simulate writes them) are truth, never fused
     def is_truth(t: TopicInfo) -> bool:
@@ -150,6 +186,7 @@ def config_skeleton(
         used.add(name)
         return name
 
+    imu_frames: dict[str, str] = {}
     for t in imus:
         # the IMU's own header frame when the URDF has it, else a guess from the topic name
         frame = (t.frame_id if t.frame_id in frames else None) or _match_frame(
@@ -157,10 +194,13 @@ def config_skeleton(
         # the message's own orientation only where it is a real one (list_topics judged all
         # messages); a raw IMU goes through the offline VQF stage, the coming default
         mode = "message" if t.orientation == "real" else "vqf_offline"
+        name = unique(_name_of(t.topic))
+        if frame != _TODO_FRAME:
+            imu_frames[name] = frame
         out += [
             "",
             "[[imu]]",
-            f"name = {_q(unique(_name_of(t.topic)))}",
+            f"name = {_q(name)}",
             f"topic = {_q(t.topic)}",
             f"frame = {_q(frame)}",
             f"orientation = {_q(mode)}",
@@ -181,6 +221,11 @@ def config_skeleton(
             f"covariance = {_floats(default_of(MarkerSettings, 'covariance'))}",
             f"role = {_q('truth' if truth else 'observe')}",
         ]
+    pairs = direct_fusion_pairs(imu_frames, joints, chains or {})
+    if pairs:
+        body = ", ".join(f"{j} = {_qlist(v)}" for j, v in pairs.items())
+        out += ["", "# the paper's baseline in `deflect compare`: a joint from the IMUs around it",
+                "[direct_fusion]", 'euler = "yxz"', f"joints = {{ {body} }}"]
     if not report and frames:
         report = [frames[-1]]
     out += ["", "[report]", f"frames = {_qlist(report)}", ""]
