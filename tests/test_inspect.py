@@ -20,6 +20,10 @@ def test_table_and_skeleton(tmp_path: Path) -> None:
     assert lines[1].split()[:3] == ["topic", "type", "count"]
     row = next(x for x in lines if x.startswith("/imu/link2"))
     assert "sensor_msgs/msg/Imu" in row and "200.0" in row and "imu-raw" in row
+    # the IMU's header frame id, in its own column
+    assert "frame" in lines[1].split()
+    imu = next(t for t in topics if t.topic == "/imu/link2")
+    assert imu.frame_id and f" {imu.frame_id} " in row
     cfg = tomllib.loads(config_skeleton(topics, "robot.urdf", ["joint_a"], ["link2_imu", "ee"]))
     assert cfg["robot"] == {"urdf": "robot.urdf", "joints": ["joint_a"]}
     assert cfg["time"] == {"source": "header", "tick": "/joint_states", "max_age": 0.1}

@@ -36,9 +36,11 @@ def _notes(t: TopicInfo) -> str:
 
 
 def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
-    """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, roles, notes
-    (undecodable messages, an IMU orientation that is a placeholder)."""
-    head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "roles", "notes")
+    """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, frame (an IMU's
+    header frame, a transform's child frame), roles, notes (undecodable messages, an IMU
+    orientation that is a placeholder)."""
+    head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "frame", "roles",
+            "notes")
     rows = [
         (
             t.topic,
@@ -47,6 +49,7 @@ def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
             f"{t.rate_hz:.1f}",
             f"{(t.end_ns - t.start_ns) / 1e9:.2f}",
             f"{t.max_gap_s:.3f}",
+            t.frame_id or "-",
             ", ".join(t.roles) or "-",
             _notes(t),
         )
