@@ -52,3 +52,13 @@ def test_the_skeleton_gives_a_urdf_file_by_its_absolute_path(tmp_path, monkeypat
     assert tomllib.loads(text)["robot"]["urdf"] == str(urdf.resolve())
     # a shipped robot's name stays a name
     assert tomllib.loads(config_skeleton([], "arm4", ["j"], []))["robot"]["urdf"] == "arm4"
+
+
+def test_truth_topics_are_guessed_by_name():
+    from deflect_cli.pipeline.inspect import _is_truth_topic
+
+    for t in ("/ground_truth/ee", "/groundtruth", "/mocap/groundtruth_pose", "/gt/pose",
+              "/vicon/ee_gt"):
+        assert _is_truth_topic(t), t
+    for t in ("/marker/ee", "/vicon/gripper", "/tf", "/aruco/pose", "/gtx"):
+        assert not _is_truth_topic(t), t

@@ -99,6 +99,18 @@ def _match_frame(topic: str, frames: Sequence[str]) -> str | None:
     return None
 
 
+#: topic name parts that say "ground truth" (deflect simulate's /ground_truth/..., evo's and the
+#: TUM/EuRoC datasets' groundtruth, gt): scored by compare, never fused
+_TRUTH_WORDS = ("ground_truth", "groundtruth", "gt")
+
+
+def _is_truth_topic(topic: str) -> bool:
+    parts = [p.lower() for p in re.split(r"[/_\-.]+", topic.strip("/")) if p]
+    joined = topic.lower()
+    return ("ground_truth" in joined or "groundtruth" in joined
+            or any(p in _TRUTH_WORDS for p in parts))
+
+
 def _urdf_path(urdf: str) -> str:
     """A URDF file's absolute path (the skeleton is printed, so the config's folder is
     unknown, and a config resolves relative paths against its own folder); a shipped robot's
@@ -153,9 +165,8 @@ def config_skeleton(
     :func:`~deflect_cli.kinematics.joint_chains`), [report]. Frames that cannot be guessed
     from the topic names are left as ``TODO`` strings for the user.
     """
-    # topics under /ground_truth/ (deflect simulate writes them) are truth, never fused
     def is_truth(t: TopicInfo) -> bool:
-        return t.topic.startswith("/ground_truth/")
+        return _is_truth_topic(t.topic)
 
     refs = [t for t in topics if "reference" in t.roles and not is_truth(t)]
     imus = [t for t in topics if "imu-raw" in t.roles or "imu-orientation" in t.roles]
