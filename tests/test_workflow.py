@@ -147,3 +147,13 @@ def test_a_first_run_says_the_kernels_are_compiling(recording, tmp_path, monkeyp
     code, _, err = deflect("run", str(IMUS), str(recording), "-o", str(tmp_path / "q"), "-q",
                            "--set", "filter.particles=64", "--end", "2")
     assert code == 0 and COMPILING not in err  # --quiet says nothing
+
+
+def test_compare_refuses_a_truth_that_overlaps_no_tick(recording, tmp_path):
+    # a truth marker looked up within 0.1 µs of the ticks finds nothing: blank metrics would be
+    # a silent success, so it is an error that names the marker (and nothing is written)
+    code, _, err = deflect("compare", str(IMUS), str(recording), "-o", str(tmp_path / "c"),
+                           "--set", "filter.particles=64", "--set", "time.max_age=1e-7")
+    assert code == 2, err
+    assert "marker.ee (role truth, topic /marker/ee): no sample within max_age of any tick" in err
+    assert "Traceback" not in err and not (tmp_path / "c").exists()

@@ -17,7 +17,7 @@ from deflect_cli import sensors
 from deflect_cli.angles import wrap
 from deflect_cli.baselines import direct_fusion
 from deflect_cli.config import Config
-from deflect_cli.errors import ConfigError, UsageError
+from deflect_cli.errors import ConfigError, TopicError, UsageError
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS, Inputs, prepare
 from deflect_cli.pipeline.run import Progress, build_terms, run_filter
@@ -199,6 +199,22 @@ class CompareResult:
         return frame, errors
 
 
+def _check_truth_overlaps(config: Config, inputs: Inputs, log: str | Path) -> None:
+    """A truth with no sample near any tick would score nothing (blank metrics): an error that
+    names it, instead of a silent success."""
+    frames = {m.frame: m for m in config.marker if m.role == "truth"}
+    for frame, pos in inputs.truth_position.items():
+        if not np.isfinite(pos).all(axis=1).any():
+            m = frames.get(frame)
+            what = (f"marker.{m.name} (role truth, topic {m.topic})" if m is not None
+                    else f"the truth of frame {frame}")
+            raise TopicError(
+                f"{log}: {what}: no sample within max_age of any tick (do its stamps overlap "
+                f"the ticks'? time.max_age = {config.time.max_age} s; per marker: max_age)")
+    if inputs.truth_joints is not None and not np.isfinite(inputs.truth_joints).any():
+        raise TopicError(f"{log}: {GROUND_TRUTH_JOINTS}: no sample within max_age of any tick")
+
+
 def compare(config: Config, log: str | Path, progress: Progress | None = None,
             ablate: bool = False) -> CompareResult:
     """Naive FK, direct fusion and the filter variants on ``log``, scored against its truth
@@ -210,6 +226,7 @@ def compare(config: Config, log: str | Path, progress: Progress | None = None,
             f"{log}: no truth to score against: add a [[marker]] with role = \"truth\" "
             f"or record {GROUND_TRUTH_JOINTS}"
         )
+    _check_truth_overlaps(config, inputs, log)
     methods = compare_methods(config, inputs, log, progress, ablate)
     note = direct_fusion_note(config)
     return CompareResult(config, inputs, methods, score(inputs, methods),
