@@ -291,3 +291,17 @@ def test_particle_estimate_against_the_filter() -> None:
 
     with pytest.raises(ConfigError, match=r"at most about \d+ fit"):
         check_particles_fit(10**7, m, frames, terms, available=2**30)
+
+
+def test_force_without_plots_removes_the_earlier_plots(tmp_path: Path, recording: Path) -> None:
+    # the new report replaces the old one whole: no plot of the earlier run is left behind
+    out = tmp_path / "run"
+    code, _, err = deflect("run", str(CONFIG), str(recording), "-o", str(out), *FAST)
+    assert code == 0 and (out / "plots" / "joints.png").is_file(), err
+    (out / "notes.txt").write_text("mine")  # a user's file stays
+    code, _, err = deflect("run", str(CONFIG), str(recording), "-o", str(out), "--force",
+                           *FAST, "--set", "report.plots=false")
+    assert code == 0, err
+    assert not (out / "plots").exists()
+    assert (out / "notes.txt").read_text() == "mine"
+    assert (out / "estimate.csv").is_file() and (out / "summary.json").is_file()
