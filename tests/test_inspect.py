@@ -62,3 +62,25 @@ def test_truth_topics_are_guessed_by_name():
         assert _is_truth_topic(t), t
     for t in ("/marker/ee", "/vicon/gripper", "/tf", "/aruco/pose", "/gtx"):
         assert not _is_truth_topic(t), t
+
+
+def test_inspect_lists_joint_names_and_tf_pairs_on_both_paths(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    log = write_recording(tmp_path / "r.bag", synthetic_streams(1.0))
+    for fast in (True, False):  # the bulk fast path and rosbags'
+        info, topics = list_topics(log, fast=fast)
+        by = {t.topic: t for t in topics}
+        assert by["/joint_states"].joint_names == ("joint_a", "joint_b", "joint_c")
+        assert by["/tf"].tf_pairs == (("odom", "base"),)
+        text = format_topics(info, topics)
+        assert "/joint_states: 3 joints: joint_a, joint_b, joint_c" in text
+        assert "/tf: 1 transforms (parent -> child):\n  odom -> base" in text
+    # the skeleton: a /tf transform whose child is a URDF frame is a marker with both frames
+    tf = replace(by["/tf"], tf_pairs=(("odom", "base"), ("camera", "ee")))
+    static = replace(by["/tf"], topic="/tf_static", tf_pairs=(("base", "camera"),))
+    cfg = tomllib.loads(config_skeleton([tf, static], "robot.urdf", ["joint_a"], ["ee"]))
+    (m,) = cfg["marker"]
+    assert (m["topic"], m["frame"], m["parent_frame"], m["child_frame"]) == (
+        "/tf", "ee", "camera", "ee")
+    assert "static transforms, not markers" in config_skeleton([static], "r.urdf", ["j"], [])

@@ -50,10 +50,14 @@ class TopicInfo:
     undecodable: int = 0
     #: Imu topics: messages with a real orientation, of those that decode
     with_orientation: int = 0
+    #: JointState topics: every joint name its messages carry, in order of first appearance
+    joint_names: tuple[str, ...] = ()
+    #: TFMessage topics (/tf, /tf_static): every (parent, child) frame pair it carries
+    tf_pairs: tuple[tuple[str, str], ...] = ()
 
 
 def _decoded_types(msgtype: str) -> bool:
-    return msgtype in (IMU, JOINT_STATE) or (msgtype in POSE_TYPES and msgtype != TFMESSAGE)
+    return msgtype in (IMU, JOINT_STATE) or msgtype in POSE_TYPES
 
 
 @dataclass
@@ -69,6 +73,8 @@ class _Summary:
     varies: bool = False
     frames: list[str] = field(default_factory=list)  # per decoded row, in delivery order
     rows: list[int] = field(default_factory=list)  # delivered row index of each frame entry
+    joint_names: dict[str, None] = field(default_factory=dict)  # an ordered set
+    tf_pairs: dict[tuple[str, str], None] = field(default_factory=dict)
 
     def orientations(self, cov0: np.ndarray, q: np.ndarray) -> None:
         claimed = cov0 != -1.0
@@ -87,6 +93,15 @@ class _Summary:
         if not self.varies and self.real >= 2:
             return "constant"
         return "real"
+
+
+def _add_pairs(s: _Summary, frames: Any, parent: Any, child: Any) -> None:
+    """The distinct (parent, child) pairs of a TFTable's transforms into ``s.tf_pairs``."""
+    if len(parent) == 0:
+        return
+    codes = np.unique(np.stack([parent, child], axis=1), axis=0)
+    for a, b in codes.tolist():
+        s.tf_pairs[(frames[a].lstrip("/"), frames[b].lstrip("/"))] = None
 
 
 def _frame_of(msgtype: str, m: Any) -> str:
@@ -155,6 +170,13 @@ def _fast(p: Path, fmt: str, sums: dict[str, _Summary]) -> tuple[Any, set[str]] 
         if msgtype == IMU:
             s.orientations(np.asarray(table.orientation_covariance)[ok, 0],
                            np.asarray(table.orientation)[ok])
+        elif msgtype == JOINT_STATE:
+            for lay in np.unique(np.asarray(table.layout)[ok]).tolist():
+                s.joint_names.update(dict.fromkeys(table.layouts[lay]))
+        elif msgtype == TFMESSAGE:
+            _add_pairs(s, table.frames, np.asarray(table.frame_id),
+                       np.asarray(table.child_frame_id))
+            return  # a TFMessage has no one frame of its own
         rows = (base + np.flatnonzero(ok)).tolist()
         s.frames += _table_frames(msgtype, table)
         s.rows += rows
@@ -229,7 +251,8 @@ def list_topics(path: str | Path, *, fast: bool | None = None) -> tuple[Recordin
         frame = s.frames[0] if s.frames else ""
         out.append(TopicInfo(topic, mt, n, start, end, rate, gap, _roles(mt, orient),
                              frame.lstrip("/"), orient, s.undecodable,
-                             s.real if mt == IMU else 0))
+                             s.real if mt == IMU else 0, tuple(s.joint_names),
+                             tuple(s.tf_pairs)))
     return recording_info(p, count), out
 
 
@@ -248,6 +271,13 @@ def _decode_slow(p: Path, src: Any, topics: set[str], sums: dict[str, _Summary])
                 q = m.orientation
                 s.orientations(np.array([float(m.orientation_covariance[0])]),
                                np.array([[q.x, q.y, q.z, q.w]], dtype=np.float64))
+            elif mt == JOINT_STATE:
+                s.joint_names.update(dict.fromkeys(str(n) for n in m.name))
+            elif mt == TFMESSAGE:
+                for tr in m.transforms:
+                    s.tf_pairs[(str(tr.header.frame_id).lstrip("/"),
+                                str(tr.child_frame_id).lstrip("/"))] = None
+                continue
             if not s.frames:
                 s.frames.append(_frame_of(mt, m))
     except RecordingError:

@@ -11,6 +11,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from deflect_cli.configkeys import default_of
+from deflect_cli.io.msgtypes import TFMESSAGE
 from deflect_cli.io.sources import RecordingInfo
 from deflect_cli.io.topics import TopicInfo
 from deflect_cli.sensors.imu import ImuSettings
@@ -38,7 +39,8 @@ def _notes(t: TopicInfo) -> str:
 def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
     """A plain-text table: topic, type, count, rate Hz, span s, largest gap s, frame (an IMU's
     header frame, a transform's child frame), roles, notes (undecodable messages, an IMU
-    orientation that is a placeholder)."""
+    orientation that is a placeholder); then each JointState topic's joint names and each
+    /tf topic's parent -> child pairs."""
     head = ("topic", "type", "count", "rate Hz", "span s", "largest gap s", "frame", "roles",
             "notes")
     rows = [
@@ -68,7 +70,16 @@ def format_topics(info: RecordingInfo, topics: Sequence[TopicInfo]) -> str:
         f"sha256 {info.sha256[:12]})"
     )
     sep = "  ".join("-" * w for w in widths)
-    return "\n".join([title, line(head), sep, *(line(r) for r in rows)]) + "\n"
+    extra: list[str] = []
+    for t in topics:
+        if t.joint_names:
+            extra.append(f"{t.topic}: {len(t.joint_names)} joints: {', '.join(t.joint_names)}")
+    for t in topics:
+        if t.tf_pairs:
+            extra.append(f"{t.topic}: {len(t.tf_pairs)} transforms (parent -> child):")
+            extra += [f"  {a} -> {b}" for a, b in t.tf_pairs]
+    return "\n".join([title, line(head), sep, *(line(r) for r in rows),
+                      *([""] + extra if extra else [])]) + "\n"
 
 
 def _q(s: str) -> str:
@@ -221,19 +232,37 @@ def config_skeleton(
             f"bingham = {_floats(default_of(ImuSettings, 'bingham'))}",
         ]
     report: list[str] = []
+    cov = _floats(default_of(MarkerSettings, 'covariance'))
     for t in markers:
+        truth = is_truth(t)
+        role = _q('truth' if truth else 'observe')
+        if t.msgtype == TFMESSAGE:
+            # static transforms are the robot's own (or the camera's mount), not a marker;
+            # on /tf, each transform whose child is a URDF frame is a marker candidate
+            if t.topic.rstrip("/").endswith("tf_static"):
+                out += ["", f"# {t.topic}: {len(t.tf_pairs)} static transforms, not markers"]
+                continue
+            found = [(a, b) for a, b in t.tf_pairs if b in frames]
+            for a, b in found or [("TODO: parent frame on /tf", "TODO: child frame on /tf")]:
+                frame = b if found else "TODO: URDF frame of this marker"
+                if found and b not in report:
+                    report.append(b)
+                out += ["", "[[marker]]", f"name = {_q(unique(_name_of(b if found else t.topic)))}",
+                        f"topic = {_q(t.topic)}", f"frame = {_q(frame)}",
+                        f"parent_frame = {_q(a)}", f"child_frame = {_q(b)}",
+                        f"covariance = {cov}", f"role = {role}"]
+            continue
         mframe = (t.frame_id if t.frame_id in frames else None) or _match_frame(t.topic, frames)
         if mframe is not None and mframe not in report:
             report.append(mframe)
-        truth = is_truth(t)
         out += [
             "",
             "[[marker]]",
             f"name = {_q(unique(_name_of(t.topic)))}",
             f"topic = {_q(t.topic)}",
             f"frame = {_q(mframe or 'TODO: URDF frame of this marker')}",
-            f"covariance = {_floats(default_of(MarkerSettings, 'covariance'))}",
-            f"role = {_q('truth' if truth else 'observe')}",
+            f"covariance = {cov}",
+            f"role = {role}",
         ]
     pairs = direct_fusion_pairs(imu_frames, joints, chains or {})
     if pairs:
