@@ -157,3 +157,25 @@ def test_compare_refuses_a_truth_that_overlaps_no_tick(recording, tmp_path):
     assert code == 2, err
     assert "marker.ee (role truth, topic /marker/ee): no sample within max_age of any tick" in err
     assert "Traceback" not in err and not (tmp_path / "c").exists()
+
+
+def test_run_takes_several_recordings_one_folder_each(recording, tmp_path):
+    short = tmp_path / "short.mcap"
+    code, _, err = deflect("simulate", str(IMUS), "-o", str(short), "--duration", "3",
+                           "--seed", "4", "-q")
+    assert code == 0, err
+    out = tmp_path / "runs"
+    code, stdout, err = deflect("run", str(IMUS), str(recording), str(short), str(recording),
+                                "-o", str(out), "--set", "filter.particles=64",
+                                "--set", "report.plots=false")
+    assert code == 0, err
+    assert sorted(p.name for p in out.iterdir()) == ["short", "sim", "sim_2"]
+    assert "[1/3]" in stdout and "[3/3]" in stdout
+    a = pd.read_csv(out / "sim" / "estimate.csv")
+    b = pd.read_csv(out / "sim_2" / "estimate.csv")
+    pd.testing.assert_frame_equal(a, b)  # the same recording, config and seed
+    assert len(pd.read_csv(out / "short" / "estimate.csv")) < len(a)
+    # one recording: OUT itself, as before
+    code, _, err = deflect("run", str(IMUS), str(short), "-o", str(tmp_path / "one"), "-q",
+                           "--set", "filter.particles=64", "--set", "report.plots=false")
+    assert code == 0 and (tmp_path / "one" / "estimate.csv").is_file(), err

@@ -14,7 +14,7 @@ import os
 import shutil
 import sys
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
@@ -132,8 +132,9 @@ def calibration_option(fn: F) -> F:
     )(fn)
 
 
-def config_log_out(fn: F) -> F:
-    """CONFIG LOG -o OUT, --set, --seed, --force, --calibration: what run and compare share."""
+def config_log_out(fn: F, many: bool = False) -> F:
+    """CONFIG LOG -o OUT, --set, --seed, --force, --calibration: what run and compare share
+    (``many``: LOG... , one or more recordings, as ``logs``)."""
     fn = click.option("--force", is_flag=True, help="Overwrite a non-empty output directory.")(fn)
     fn = click.option("--seed", type=int, help="Filter seed (filter.seed).")(fn)
     fn = calibration_option(fn)
@@ -141,8 +142,35 @@ def config_log_out(fn: F) -> F:
     fn = window_option(fn)
     fn = click.option("-o", "--out", required=True, type=click.Path(path_type=Path),
                       help="Output directory.")(fn)
-    fn = click.argument("log", type=log_path)(fn)
+    if many:
+        fn = click.argument("logs", nargs=-1, required=True, type=log_path)(fn)
+    else:
+        fn = click.argument("log", type=log_path)(fn)
     return click.argument("config", type=existing_file)(fn)
+
+
+def config_logs_out(fn: F) -> F:
+    """:func:`config_log_out` with one or more recordings."""
+    return config_log_out(fn, many=True)
+
+
+def out_folders(out: Path, logs: Sequence[Path]) -> list[Path]:
+    """OUT for one recording; OUT/NAME for each of several (NAME the recording's file name
+    without its extension, made unique with _2, _3, ...)."""
+    if len(logs) == 1:
+        return [out]
+    seen: set[str] = set()
+    folders = []
+    for log in logs:
+        name = Path(log).name
+        for ext in (".bag", ".mcap", ".db3"):
+            name = name.removesuffix(ext)
+        base, k = name or "log", 2
+        while name in seen:
+            name, k = f"{base}_{k}", k + 1
+        seen.add(name)
+        folders.append(out / name)
+    return folders
 
 
 def with_seed(overrides: tuple[str, ...], seed: int | None) -> list[str]:
