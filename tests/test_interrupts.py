@@ -102,3 +102,23 @@ def test_interrupted_at_random_moments(command: str, recording: Path, tmp_path: 
     assert "nothing" in seen, seen
     if command == "run":
         assert "partial" in seen, seen
+
+
+def test_finalizer_errors_after_a_ctrl_c_stay_quiet(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Ctrl-C inside numba's code generation leaves a half-built llvmlite object whose __del__
+    # fails later ("Exception ignored in ..." with a traceback on stderr): after an interrupt
+    # the console script keeps that quiet; before one, such errors are printed as Python does
+    import types
+
+    from deflect_cli import entry
+
+    printed: list[object] = []
+    monkeypatch.setattr(sys, "__unraisablehook__", printed.append)
+    monkeypatch.setattr(entry, "_interrupted", False)
+    failure = types.SimpleNamespace(exc_value=AttributeError("_as_parameter_"))
+    entry._unraisable(failure)
+    assert printed == [failure]
+    with pytest.raises(KeyboardInterrupt):
+        entry._on_sigint(signal.SIGINT, None)
+    entry._unraisable(failure)
+    assert printed == [failure]  # quiet now
