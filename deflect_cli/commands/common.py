@@ -162,10 +162,8 @@ def out_folders(out: Path, logs: Sequence[Path]) -> list[Path]:
     seen: set[str] = set()
     folders = []
     for log in logs:
-        name = Path(log).name
-        for ext in (".bag", ".mcap", ".db3"):
-            name = name.removesuffix(ext)
-        base, k = name or "log", 2
+        name = Path(log).stem if Path(log).suffix in (".bag", ".mcap", ".db3") else Path(log).name
+        base, k = name, 2
         while name in seen:
             name, k = f"{base}_{k}", k + 1
         seen.add(name)
@@ -283,6 +281,27 @@ def stage_dir(out_dir: Path) -> Path:
 
 def discard(stage: Path) -> None:
     shutil.rmtree(stage, ignore_errors=True)
+
+
+@contextmanager
+def computing_into(out_dir: Path, interrupted: str, particles: int) -> Iterator[Path]:
+    """OUT made and a stage in it (:func:`stage_dir`) for the block that computes a report;
+    if the block fails the stage goes: Ctrl-C prints ``interrupted`` and exits 130, a
+    MemoryError becomes one line naming ``filter.particles``, anything else propagates."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stage = stage_dir(out_dir)
+    try:
+        yield stage
+    except KeyboardInterrupt:
+        discard(stage)
+        click.echo(f"deflect: {interrupted}", err=True)
+        sys.exit(130)
+    except MemoryError as err:
+        discard(stage)
+        raise DeflectError(f"{OUT_OF_MEMORY} (filter.particles = {particles})") from err
+    except BaseException:
+        discard(stage)
+        raise
 
 
 def publish(stage: Path, out_dir: Path, files: list[Path]) -> list[Path]:

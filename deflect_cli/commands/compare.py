@@ -10,18 +10,15 @@ from typing import Any
 import click
 
 from deflect_cli.commands.common import (
-    OUT_OF_MEMORY,
     check_memory,
     common,
+    computing_into,
     config_log_out,
-    discard,
     guarded,
     progress_bar,
-    stage_dir,
     with_seed,
     write_report,
 )
-from deflect_cli.errors import DeflectError
 
 
 def _largest_particles(cfg: Any) -> int:
@@ -52,23 +49,10 @@ def compare(config: Path, log: Path, out: Path, ablate: bool, overrides: tuple[s
     check_memory(cfg, _largest_particles(cfg))
     # OUT created only here, removed again if empty when this fails; the report staged
     with report.output_dir(out, force) as out_dir:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        stage = stage_dir(out_dir)
-        try:
-            with progress_bar("filtering", quiet) as bar:
-                result = pipeline.compare(cfg, log, progress=bar, ablate=ablate)
-        except KeyboardInterrupt:
-            discard(stage)
-            click.echo(f"deflect: interrupted before the metrics were computed: nothing "
-                       f"written to {out}", err=True)
-            sys.exit(130)
-        except MemoryError as err:
-            discard(stage)
-            raise DeflectError(f"{OUT_OF_MEMORY} (filter.particles = "
-                               f"{_largest_particles(cfg)})") from err
-        except BaseException:
-            discard(stage)
-            raise
+        with computing_into(out_dir, f"interrupted before the metrics were computed: nothing "
+                            f"written to {out}", _largest_particles(cfg)) as stage, \
+                progress_bar("filtering", quiet) as bar:
+            result = pipeline.compare(cfg, log, progress=bar, ablate=ablate)
         try:
             write_report(report.write_compare, result, out_dir, stage)
         except KeyboardInterrupt:

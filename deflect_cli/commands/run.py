@@ -13,21 +13,18 @@ from typing import Any
 import click
 
 from deflect_cli.commands.common import (
-    OUT_OF_MEMORY,
     check_memory,
     common,
+    computing_into,
     config_logs_out,
-    discard,
     guarded,
     out_folders,
     progress_bar,
     report_losses,
     say,
-    stage_dir,
     with_seed,
     write_report,
 )
-from deflect_cli.errors import DeflectError
 
 
 @click.command(short_help="Run the filter on one or more recordings.")
@@ -60,23 +57,10 @@ def _run_one(cfg: Any, log: Path, out: Path, force: bool, quiet: bool,
     # OUT is checked now and created only here; if anything below fails, the directories made
     # for it are removed again (report.output_dir), and the report is staged (all or nothing)
     with report.output_dir(out, force) as out_dir:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        stage = stage_dir(out_dir)
-        try:
-            with progress_bar("filtering", quiet) as bar:
-                result = pipeline.run(cfg, log, progress=bar)
-        except KeyboardInterrupt:
-            discard(stage)
-            click.echo(f"deflect: interrupted before the first tick: nothing written to "
-                       f"{out}{before}", err=True)
-            sys.exit(130)
-        except MemoryError as err:
-            discard(stage)
-            raise DeflectError(f"{OUT_OF_MEMORY} (filter.particles = {cfg.filter.particles})"
-                               ) from err
-        except BaseException:
-            discard(stage)
-            raise
+        with computing_into(out_dir, f"interrupted before the first tick: nothing written to "
+                            f"{out}{before}", cfg.filter.particles) as stage, \
+                progress_bar("filtering", quiet) as bar:
+            result = pipeline.run(cfg, log, progress=bar)
         s = result.summary
         try:
             files = write_report(report.write_run, result, out_dir, stage)
