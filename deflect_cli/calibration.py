@@ -29,13 +29,26 @@ The model
 ---------
 Per tick t (the reference stamps; θref(t) the encoders)::
 
-    θeff(t) = θref(t) + c ⊙ g(θref(t))                    c: compliance, rad/(N·m)
+    θeff(t) = θref(t) + c ⊙ g(θref(t)) + b ⊙ s(t)         c: compliance, rad/(N·m)
+                                                          b: play, rad; s: its side
     IMU i on frame F:  u = R(q_m)ᵀ R_WF(θeff)ᵀ e_z         the world's up in IMU axes
                        ũ = (u + β_i)/|u + β_i|              β_i = b_i/g: accelerometer bias
                        v = R_obs,i(t − τ_i) · ũ              = R(r) e_z, r = q_obs ⊙ q_pred⁻¹
                        residual = (v_x, v_y)                 tilt only: |·| = sin(tilt)
     marker k on F:     residual = p_obs − Pos(F; θeff)       base frame, m
                        [Log(q_obs ⊙ Rot(F; θeff)⁻¹) as well when orientations are given]
+
+The play (backlash, lost motion) b_j: the joint's output sits ±b_j off its encoder on the side
+it last moved towards, s ∈ [−1, 1] from the encoder by the play operator of
+:mod:`deflect_cli.play`; before a joint's first move its side is unknown, and that stretch's
+offset is a nuisance with the prior N(0, σ²), σ = ``backlash_scale_deg``, marginalised like
+the accelerometer biases. Without the play the fit explains it by the parameters it has: on
+UR5 (the simulator's play ±0.05°, 5° mounts, 40 s, seed 1) all three mounts came out
+0.21–0.24° off about the parallel pitch axes, together, and the shoulder's compliance +5 %, a
+weak direction of the data (the shoulder's torque never changes sign) that the play pushed
+several standard errors along (0.24° with noise-free IMUs too, 0.02–0.06° without the play);
+with b_j fitted, 0.03–0.08° and −1 %. Fitted plays come out 10–25 % low (the joints with the
+most reversals; the rest undetermined).
 
 Tilt only: the attitude stage's yaw is arbitrary and drifts; a yaw multiplies r from the left
 and only turns (v_x, v_y) about z, so the norm the fit minimises does not see it, exactly as
@@ -48,8 +61,9 @@ and the compliances, leaving them up to 14 standard errors off the truth (measur
 arm4 recordings); with it, what the data cannot separate shows up in the standard errors.
 The Jacobian is analytic: with a_j joint j's axis and p_j its origin, for F downstream of j,
 ∂u/∂θ_j = −R_mᵀ R_WFᵀ (a_j × e_z), ∂Pos/∂θ_j = a_j × (Pos − p_j), ∂Log/∂θ_j ≈ −a_j and
-∂θeff_j/∂c_j = g_j; ∂u/∂δ = [u]_× J_r(δ); ∂ũ/∂β = (I − ũũᵀ)/|u + β|; ∂v/∂τ = −ω × v, ω the
-observed world rate over 0.1 s (the rate between two samples is mostly their noise).
+∂θeff_j/∂c_j = g_j, ∂θeff_j/∂b_j = s_j; ∂u/∂δ = [u]_× J_r(δ); ∂ũ/∂β = (I − ũũᵀ)/|u + β|;
+∂v/∂τ = −ω × v, ω the observed world rate over 0.1 s (the rate between two samples is mostly
+their noise).
 
 Fit
 ---
@@ -142,7 +156,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import brentq, least_squares
 from scipy.special import chdtrc, chdtri  # χ² quantile and tail (scipy.stats costs 4 s)
 
-from deflect_cli import quat
+from deflect_cli import play, quat
 from deflect_cli.distributions import bingham_moments
 from deflect_cli.kinematics import RobotModel
 
@@ -257,24 +271,28 @@ class Parameters:
     mounts : IMU name → (4,) xyzw
     time_offsets_s : IMU name → s
     compliance : joint → rad/(N·m)
+    backlash : joint → rad (the play b of :mod:`deflect_cli.play`)
     """
 
     mounts: Mapping[str, ArrayLike] = field(default_factory=dict)
     time_offsets_s: Mapping[str, float] = field(default_factory=dict)
     compliance: Mapping[str, float] = field(default_factory=dict)
+    backlash: Mapping[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
 class CalibrationSettings:
     """What :func:`calibrate` fits and how (units in the names).
 
-    fit_mounts, fit_compliance, fit_time_offsets : which parameter groups are free
+    fit_mounts, fit_compliance, fit_time_offsets, fit_backlash : which parameter groups are
+        free
     loss : ``least_squares`` robust loss (``"soft_l1"``, ``"huber"``, ``"cauchy"``,
         ``"arctan"``) or ``"linear"``
     robust_scale : the loss' knee in noise standard deviations of each sensor
     noise_iterations : refits after re-estimating the noise from the residuals (0: one fit
         weighted by the priors)
-    mount_scale_deg, bend_scale_deg, time_offset_scale_s : the physical scales of the
+    mount_scale_deg, bend_scale_deg, time_offset_scale_s, backlash_scale_deg : the physical
+        scales of the
         undetermined rule (module docstring): a direction whose standard error exceeds its
         scale is undetermined
     max_gap_s : a tick whose IMU samples around it are further apart than this is missing
@@ -291,12 +309,14 @@ class CalibrationSettings:
     fit_mounts: bool = True
     fit_compliance: bool = True
     fit_time_offsets: bool = True
+    fit_backlash: bool = True
     loss: str = "soft_l1"
     robust_scale: float = 3.0
     noise_iterations: int = 2
     mount_scale_deg: float = 1.0
     bend_scale_deg: float = 1.0
     time_offset_scale_s: float = 0.01
+    backlash_scale_deg: float = 0.25
     max_gap_s: float = 0.1
     edge_margin_s: float = 0.1
     jackknife_block_s: float | None = 8.0
@@ -308,7 +328,7 @@ class CalibrationSettings:
             raise ValueError(f"loss: unknown robust loss {self.loss!r} (soft_l1, huber, cauchy, "
                              "arctan, linear)")
         for name in ("robust_scale", "mount_scale_deg", "bend_scale_deg", "time_offset_scale_s",
-                     "max_gap_s"):
+                     "backlash_scale_deg", "max_gap_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {v!r}")
@@ -335,11 +355,11 @@ class Undetermined:
     """A parameter (or one axis of a mount) the data cannot determine, left at its prior.
 
     parameter : config key, ``imu.NAME.mount``, ``imu.NAME.time_offset``,
-        ``robot.compliance.JOINT``
+        ``robot.compliance.JOINT``, ``robot.backlash.JOINT``
     reason : why, in words, with the numbers
     direction : for a mount, the unit rotation axis (IMU axes) that is undetermined; else None
     standard_error : the standard error it would have had (mount: deg, time offset: s,
-        compliance: rad/(N·m)); inf when no residual depends on it at all
+        compliance: rad/(N·m), backlash: rad); inf when no residual depends on it at all
     confounded_with : the other parameters in the data's weak direction (a share of at least
         10 % of its variance): the data determine a combination, and with this one at its
         prior, those take its part (their values are conditional on it)
@@ -396,6 +416,7 @@ class CalibrationResult:
     mount_se_deg : IMU → (3,) standard errors of the mount about the IMU's x, y, z (deg)
     time_offset_s, time_offset_se_s : IMU → fitted offset and its standard error (s)
     compliance, compliance_se : joint → c_j and its standard error (rad/(N·m))
+    backlash, backlash_se : joint → the play b_j and its standard error (rad)
     bingham : IMU → (4,) λ = (l, l, 0, 0) from the tilt residuals after the fit
     tilt_sigma_deg : IMU → per-component std of the tilt residual (deg)
     marker_covariance : marker → (3, 3) position covariance from the residuals (m²)
@@ -424,6 +445,8 @@ class CalibrationResult:
     time_offset_se_s: dict[str, float]
     compliance: dict[str, float]
     compliance_se: dict[str, float]
+    backlash: dict[str, float]
+    backlash_se: dict[str, float]
     bingham: dict[str, FloatArray]
     tilt_sigma_deg: dict[str, float]
     marker_covariance: dict[str, FloatArray]
@@ -450,15 +473,15 @@ class CalibrationResult:
     def parameters(self) -> Parameters:
         """The fitted values as a :class:`Parameters` (for :func:`imu_residual_statistics`)."""
         return Parameters(mounts=dict(self.mount), time_offsets_s=dict(self.time_offset_s),
-                          compliance=dict(self.compliance))
+                          compliance=dict(self.compliance), backlash=dict(self.backlash))
 
     def config_fragment(self, include_undetermined: bool = True) -> dict[str, Any]:
         """Dotted config keys → values (plain floats and lists, TOML/JSON-ready).
 
         ``imu.NAME.mount`` [x, y, z, w], ``imu.NAME.time_offset`` s, ``imu.NAME.bingham``
         [l, l, 0, 0], ``marker.NAME.covariance`` 3×3 m², ``robot.compliance.JOINT``
-        rad/(N·m). ``include_undetermined=False`` leaves out wholly undetermined parameters
-        (they hold their priors).
+        rad/(N·m), ``robot.backlash.JOINT`` rad. ``include_undetermined=False`` leaves out
+        wholly undetermined parameters (they hold their priors).
         """
         out: dict[str, Any] = {}
 
@@ -475,6 +498,9 @@ class CalibrationResult:
         for joint, c in self.compliance.items():
             if keep(f"robot.compliance.{joint}"):
                 out[f"robot.compliance.{joint}"] = float(c)
+        for joint, b in self.backlash.items():
+            if keep(f"robot.backlash.{joint}"):
+                out[f"robot.backlash.{joint}"] = float(b)
         return out
 
 
@@ -686,6 +712,8 @@ class _RecData:
     t: FloatArray  # (T,) s since t0
     theta_ref: FloatArray
     g: FloatArray  # (T, m)
+    s: FloatArray  # (T, m) the side of each joint's play (deflect_cli.play.side)
+    u: FloatArray  # (T, m) 1 where that side is not known yet (before the joint's first move)
     imus: list[_ImuObs]
     markers: list[_MarkerObs]
 
@@ -778,6 +806,14 @@ class _Problem:
             if not math.isfinite(float(c)):
                 raise ValueError(f"compliance[{jname!r}]: must be finite, got {c!r}")
             self.c0[self.joints.index(jname)] = float(c)
+        self.b0 = np.zeros(m)
+        for jname, b in ov.backlash.items():
+            if jname not in self.joints:
+                raise ValueError(f"backlash: {jname!r} is not a state joint "
+                                 f"({', '.join(self.joints)})")
+            if not math.isfinite(float(b)):
+                raise ValueError(f"backlash[{jname!r}]: must be finite, got {b!r}")
+            self.b0[self.joints.index(jname)] = float(b)
         self.cov0 = [_checked_covariance(mk_info[n].covariance, f"markers[{n!r}].covariance")
                      for n in mk_names]
         self.covr0 = [_checked_covariance(mk_info[n].rotation_covariance,
@@ -830,8 +866,13 @@ class _Problem:
         # accelerometer-bias nuisance (3 per IMU, in g) when its prior is given
         self.bias_sigma = settings.accel_bias_sigma_g
         nb = 3 * ni if self.bias_sigma is not None else 0
-        self.n_par = 3 * ni + m + ni + nb
+        self.n_par = 3 * ni + m + ni + nb + 2 * m
         self.ix_bias = 3 * ni + m + ni + np.arange(nb)
+        self.ix_b = 3 * ni + m + ni + nb + np.arange(m)  # the joints' play
+        # nuisance: each joint's offset before its side is known (±b, or 0: which side it was
+        # left on before the recording), with the prior N(0, σ_o²), σ_o the play's scale
+        self.ix_o = 3 * ni + m + ni + nb + m + np.arange(m)
+        self.o_sigma = settings.backlash_scale_deg * _DEG
         self.sl_mount = [slice(3 * i, 3 * i + 3) for i in range(ni)]
         self.ix_c = 3 * ni + np.arange(m)
         self.ix_tau = 3 * ni + m + np.arange(ni)
@@ -843,6 +884,8 @@ class _Problem:
         if nb:
             for n in imu_names:
                 names += [f"imu.{n}.accel_bias.{a}" for a in "xyz"]
+        names += [f"robot.backlash.{j}" for j in self.joints]
+        names += [f"robot.backlash.{j}.initial_offset" for j in self.joints]
         self.par_names = tuple(names)
         # blocks for the undetermined rule: (key, indices)
         self.blocks: list[tuple[str, NDArray[np.int64]]] = []
@@ -852,6 +895,8 @@ class _Problem:
             self.blocks.append((f"robot.compliance.{name}", np.array([self.ix_c[j]])))
         for i, n in enumerate(imu_names):
             self.blocks.append((f"imu.{n}.time_offset", np.array([self.ix_tau[i]])))
+        for j, name in enumerate(self.joints):
+            self.blocks.append((f"robot.backlash.{name}", np.array([self.ix_b[j]])))
 
         # Recordings: θref, g once per tick, IMU series, markers
         self.recs: list[_RecData] = []
@@ -871,9 +916,10 @@ class _Problem:
         self.scale = np.concatenate([np.full(3 * ni, settings.mount_scale_deg * _DEG),
                                      np.full(m, self.c_scale),
                                      np.full(ni, settings.time_offset_scale_s),
-                                     np.full(len(self.ix_bias), self.bias_sigma or 1.0)])
+                                     np.full(len(self.ix_bias), self.bias_sigma or 1.0),
+                                     np.full(2 * m, settings.backlash_scale_deg * _DEG)])
         self.x0 = np.concatenate([np.zeros(3 * ni), self.c0, self.tau0,
-                                  np.zeros(len(self.ix_bias))])
+                                  np.zeros(len(self.ix_bias)), self.b0, np.zeros(m)])
         self.set_valid(self.x0)
 
     # ----------------------------------------------------------------------- preparation
@@ -898,6 +944,7 @@ class _Problem:
         t0 = int(st[0])
         t = (st - np.int64(t0)).astype(np.float64) / _NS
         g = np.array([self.robot.gravity(row) for row in th]).reshape(T, self.m)
+        side, known = play.side(th)
         imus: list[_ImuObs] = []
         for imu in rec.imus:
             key = f"{rname}.imus[{imu.name!r}]"
@@ -944,7 +991,7 @@ class _Problem:
                 vr = np.isfinite(nq) & (nq > 1e-6)
                 qm = np.where(vr[:, None], qm / np.where(vr, nq, 1.0)[:, None], 0.0)
             markers.append(_MarkerObs(self.marker_names.index(mk.name), p, qm, valid, vr))
-        return _RecData(t0, st, t, th, g, imus, markers)
+        return _RecData(t0, st, t, th, g, side, (~known).astype(float), imus, markers)
 
     def set_valid(self, x: FloatArray) -> None:
         """Ticks where each IMU has data, for the time offsets in x (fixed during one fit)."""
@@ -963,6 +1010,8 @@ class _Problem:
         """Raw residual blocks at x, and (if asked) their Jacobians (rows, n_par)."""
         P = self.n_par
         c = x[self.ix_c]
+        b = x[self.ix_b]
+        o = x[self.ix_o]
         deltas = [x[sl] for sl in self.sl_mount]
         R_m = [quat.to_matrix(quat.mul(self.mount0[i], _exp_quat(d)))
                for i, d in enumerate(deltas)]
@@ -972,7 +1021,7 @@ class _Problem:
                                 FloatArray | None]]] = []
         up = self.up_base
         for rd in self.recs:
-            theta = rd.theta_ref + c * rd.g
+            theta = rd.theta_ref + c * rd.g + b * rd.s + o * rd.u
             pos, qf = self.fk(theta)
             R = quat.to_matrix(qf)  # (T, F, 3, 3)
             if jacobian:
@@ -1007,9 +1056,12 @@ class _Problem:
                     # compliance: −P_xy R_obs R_mᵀ R_Fᵀ (a_j × up) g_j
                     axu = np.cross(a[ok], up)  # (n, m, 3)
                     dgp = -(axu @ RF) @ R_m[i]  # (n, m, 3): rows R_mᵀ R_Fᵀ (a_j × up)
-                    dv = RP @ dgp.transpose(0, 2, 1)  # (n, 2, m)
-                    dv *= (rd.g[ok] * self.imu_down[i])[:, None, :]
-                    Jb[:, :, self.ix_c] = dv
+                    dv = RP @ dgp.transpose(0, 2, 1)  # (n, 2, m): ∂v/∂θeff
+                    dv *= self.imu_down[i][None, None, :]
+                    Jb[:, :, self.ix_c] = dv * rd.g[ok][:, None, :]
+                    # backlash: the same with the side s_j for g_j
+                    Jb[:, :, self.ix_b] = dv * rd.s[ok][:, None, :]
+                    Jb[:, :, self.ix_o] = dv * rd.u[ok][:, None, :]
                     # time offset: ∂v/∂τ = −ω × v
                     Jb[:, :, self.ix_tau[i]] = -np.cross(io.rate[kk], v)[:, :2]
                     if len(self.ix_bias):
@@ -1027,16 +1079,23 @@ class _Problem:
                     Je = np.zeros((len(e), 3, P))
                     lever = pos[ok, f][:, None, :] - pj[ok]  # (n, m, 3)
                     dp = np.cross(a[ok], lever)  # (n, m, 3) ∂Pos/∂θ_j
-                    dp *= (rd.g[ok] * self.mk_down[k])[:, :, None]
-                    Je[:, :, self.ix_c] = -np.transpose(dp, (0, 2, 1))
+                    dp *= self.mk_down[k][None, :, None]
+                    Je[:, :, self.ix_c] = -np.transpose(dp * rd.g[ok][:, :, None], (0, 2, 1))
+                    Je[:, :, self.ix_b] = -np.transpose(dp * rd.s[ok][:, :, None], (0, 2, 1))
+                    Je[:, :, self.ix_o] = -np.transpose(dp * rd.u[ok][:, :, None], (0, 2, 1))
                 er = Jer = None
                 if mo.quat is not None:
                     okr = mo.valid_rot
                     er = _log_quat(quat.mul(mo.quat[okr], quat.conj(qf[okr, f])))
                     if jacobian:
                         Jer = np.zeros((len(er), 3, P))
-                        da = -a[okr] * (rd.g[okr] * self.mk_down[k])[:, :, None]
-                        Jer[:, :, self.ix_c] = np.transpose(da, (0, 2, 1))
+                        da = -a[okr] * self.mk_down[k][None, :, None]
+                        Jer[:, :, self.ix_c] = np.transpose(da * rd.g[okr][:, :, None],
+                                                            (0, 2, 1))
+                        Jer[:, :, self.ix_b] = np.transpose(da * rd.s[okr][:, :, None],
+                                                            (0, 2, 1))
+                        Jer[:, :, self.ix_o] = np.transpose(da * rd.u[okr][:, :, None],
+                                                            (0, 2, 1))
                 rec_mk.append((e, Je, er, Jer))
             out_mk.append(rec_mk)
         return _Eval(x.copy(), out_imu, out_mk)
@@ -1086,6 +1145,14 @@ class _Problem:
                 Jp[np.arange(nb), self.ix_bias] = 1.0 / self.bias_sigma
                 Js.append(Jp)
             Cs.append(np.full(nb, 1e12))
+        # the initial-side offsets' prior N(0, σ_o²), likewise
+        no = len(self.ix_o)
+        rs.append(ev.x[self.ix_o] / self.o_sigma)
+        if jacobian:
+            Jo = np.zeros((no, self.n_par))
+            Jo[np.arange(no), self.ix_o] = 1.0 / self.o_sigma
+            Js.append(Jo)
+        Cs.append(np.full(no, 1e12))
         r = np.concatenate(rs) if rs else np.zeros(0)
         J = (np.concatenate(Js) if Js else np.zeros((0, self.n_par))) if jacobian else None
         return r, J, np.concatenate(Cs) if Cs else np.zeros(0)
@@ -1117,6 +1184,7 @@ class _Problem:
                     ids.append(blk(r, rd.t[mo.valid_rot], 3))
         # the bias prior's rows belong to no block (never deleted)
         ids.append(np.full(len(self.ix_bias), -1, dtype=np.int64))
+        ids.append(np.full(len(self.ix_o), -1, dtype=np.int64))
         return (np.concatenate(ids) if ids else np.zeros(0, dtype=np.int64)), total
 
     # ------------------------------------------------------------------------ noise
@@ -1197,10 +1265,27 @@ class _Problem:
 
     # ----------------------------------------------------------------- undetermined rule
     def structural(self) -> list[_Fixed]:
-        """Compliances no residual can depend on: a joint no sensor is downstream of, a joint
-        whose gravity torque is zero over the data."""
+        """Compliances and plays no residual can depend on: a joint no sensor is downstream
+        of; a joint whose gravity torque is zero over the data (its compliance); a joint that
+        never moves through its play, whose side stays constant (its play: a constant offset,
+        which the mounts take)."""
         out = []
         seen_by = np.asarray(self.imu_down.any(axis=0) | self.mk_down.any(axis=0))
+        ni = len(self.imu_names)
+        s_all = np.concatenate([rd.s for rd in self.recs]) if self.recs else np.zeros((0, self.m))
+        for j, name in enumerate(self.joints):
+            b = 2 * ni + self.m + j
+            d = np.zeros(self.n_par)
+            d[self.ix_b[j]] = 1.0
+            if not seen_by[j]:
+                out.append(_Fixed(b, d, reason=f"no IMU or marker is downstream of {name}: no "
+                                               "sensor sees its play"))
+            elif s_all.size == 0 or not (s_all[:, j].min() < -0.99 < 0.99
+                                         < s_all[:, j].max()):
+                out.append(_Fixed(b, d, reason=(
+                    f"{name} never reverses its direction of motion over the data (by "
+                    f"{2 * math.degrees(play.TRAVEL_RAD):g}° at least), so its play is a "
+                    "constant offset that the mounts take")))
         for j, name in enumerate(self.joints):
             b = len(self.imu_names) + j
             d = np.zeros(self.n_par)
@@ -1415,7 +1500,7 @@ def _determine(prob: _Problem, sys_: _System, off: Sequence[FloatArray],
     covariance (with its jackknife) recomputed without it.
     """
     out = list(fixed)
-    nuis = [np.eye(prob.n_par)[k] for k in prob.ix_bias]
+    nuis = [np.eye(prob.n_par)[k] for k in (*prob.ix_bias, *prob.ix_o)]
     while True:
         B = _basis(prob.n_par, [*off, *(e.direction for e in out)])
         BE = _basis(prob.n_par, [*off, *nuis, *(e.direction for e in out)])
@@ -1465,6 +1550,12 @@ def _reason(prob: _Problem, fx: _Fixed) -> Undetermined:
                f"{se * prob.gmax[j] / _DEG:.2g}° only; its torque is too small or varies too "
                "little over the data to tell its bend from a mount or another joint's" + also)
         return Undetermined(key, txt, None, se, others)
+    if b >= 2 * ni + prob.m:
+        se = se_units * prob.settings.backlash_scale_deg * _DEG
+        txt = (f"its play would have a standard error of {math.degrees(se):.2g}° > "
+               f"{prob.settings.backlash_scale_deg:g}°: the sensors downstream of it see too "
+               "little of its reversals to tell its play from their noise" + also)
+        return Undetermined(key, txt, None, se, others)
     i = b - ni - prob.m
     se = se_units * prob.settings.time_offset_scale_s
     rates = [np.linalg.norm(io.rate, axis=1) for rd in prob.recs for io in rd.imus
@@ -1506,7 +1597,8 @@ def calibrate(robot: RobotModel, recordings: Sequence[Recording] | Recording,
     off: list[FloatArray] = []
     for flag, idx in ((settings.fit_mounts, np.arange(3 * len(prob.imu_names))),
                       (settings.fit_compliance, prob.ix_c),
-                      (settings.fit_time_offsets, prob.ix_tau)):
+                      (settings.fit_time_offsets, prob.ix_tau),
+                      (settings.fit_backlash, prob.ix_b)):
         if not flag:
             for k in idx:
                 e = np.zeros(P)
@@ -1612,6 +1704,12 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
         comp[name] = float(x[prob.ix_c[j]])
         k = f"robot.compliance.{name}"
         comp_se[name] = math.nan if k in whole else float(se_all[prob.ix_c[j]])
+    back: dict[str, float] = {}
+    back_se: dict[str, float] = {}
+    for j, name in enumerate(prob.joints):
+        back[name] = float(x[prob.ix_b[j]])
+        k = f"robot.backlash.{name}"
+        back_se[name] = math.nan if k in whole else float(se_all[prob.ix_b[j]])
     stats: dict[str, SensorStatistics] = {}
     series: dict[str, tuple[TiltSeries, ...]] = {}
     for n in prob.imu_names:
@@ -1648,7 +1746,8 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
             bias_se[n] = np.asarray(se_all[ix], dtype=float)
     return CalibrationResult(
         joints=prob.joints, mount=mount, mount_se_deg=mount_se, time_offset_s=tau,
-        time_offset_se_s=tau_se, compliance=comp, compliance_se=comp_se, bingham=bingham,
+        time_offset_se_s=tau_se, compliance=comp, compliance_se=comp_se, backlash=back,
+        backlash_se=back_se, bingham=bingham,
         tilt_sigma_deg=sig, marker_covariance=mcov, marker_rotation_covariance=mrot,
         autocorrelation_ticks=dict(info["kappa"]), accel_bias_g=bias, accel_bias_se_g=bias_se,
         undetermined=tuple(und), statistics=stats,

@@ -62,6 +62,8 @@ class RobotConfig:
     hold: Mapping[str, float] = key(table_of_numbers, {})
     # rad per N·m: θeff ≈ θref + c·g(θref) per state joint (deflect calibrate fits it)
     compliance: Mapping[str, float] = key(table_of_numbers, {})
+    # rad: each joint's play, θeff += b·s with s its side (deflect_cli.play; calibrate fits it)
+    backlash: Mapping[str, float] = key(table_of_numbers, {})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -308,7 +310,8 @@ def apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
 
 
 #: keys whose value is a table of joint = value, addressed further: robot.compliance.JOINT
-_TABLE_KEYS = {("direct_fusion", "joints"), ("robot", "hold"), ("robot", "compliance")}
+_TABLE_KEYS = {("direct_fusion", "joints"), ("robot", "hold"), ("robot", "compliance"),
+               ("robot", "backlash")}
 
 
 def _check_table(keys: Mapping[str, Key], table: Any, where: str, base: Path | None,
@@ -359,12 +362,13 @@ def _check_array(section: str, keys: Mapping[str, Key], items: Any, where: str,
 def _check_cross(sec: dict[str, Any], raw: dict[str, Any]) -> None:
     """Checks across sections: direct fusion, unique stream names, variants."""
     joints = sec["robot"]["joints"]
-    for j in sec["robot"]["compliance"]:
-        if j not in joints:
-            raise ConfigError(
-                f"robot.compliance.{j}: not a state joint{did_you_mean(j, joints)} "
-                f"(robot.joints: {', '.join(joints)})"
-            )
+    for table in ("compliance", "backlash"):
+        for j in sec["robot"][table]:
+            if j not in joints:
+                raise ConfigError(
+                    f"robot.{table}.{j}: not a state joint{did_you_mean(j, joints)} "
+                    f"(robot.joints: {', '.join(joints)})"
+                )
     for j in sec["direct_fusion"]["joints"]:
         if j not in joints:
             raise ConfigError(

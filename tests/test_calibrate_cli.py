@@ -99,7 +99,7 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
         fitted = Rotation.from_quat(cal["imus"][imu]["mount_xyzw"])
         err_deg = math.degrees((Rotation.from_quat(t["mount_quat_xyzw"]).inv() * fitted)
                                .magnitude())
-        assert err_deg < 0.5, (imu, err_deg)
+        assert err_deg < 0.25, (imu, err_deg)  # the issue asks 0.5°; measured 0.03–0.2°
         mount_err[imu] = err_deg
         assert abs(cal["imus"][imu]["time_offset_s"] - OFFSET_S) < 0.005, imu
         # the IMUs looked mis-mounted before (the same test run warns with)
@@ -113,6 +113,11 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
             continue
         ratio = c["value"] / truth["compliance"][j]
         assert abs(ratio - 1.0) < (0.10 if j == top else 0.20), (j, ratio)
+    # the most loaded joint's play (the simulator's ±0.05°) within 30 %: measured 3–25 % low
+    # (arm4 link2 0.043°, UR5 shoulder 0.038°, Panda joint2 0.049°)
+    play = cal["backlash_rad"][top]
+    assert play["se"] is not None and play["se"] == play["se"], play
+    assert abs(play["value"] / truth["backlash_rad"][top] - 1.0) < 0.3, (top, play)
 
     # run: without the calibration it warns; with it, as good as the clean recording
     code, _, err = deflect("run", str(cfg), str(bad), "-o", str(tmp_path / "r0"), "-q")
@@ -127,10 +132,9 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     uncalibrated = _joint_rms(tmp_path / "r0", bad, r["joints"])
     # joint RMSE within 1.5× of the clean recording's (a floor of 0.05°: the encoders' noise),
     # or within the clean one's plus the calibration's own mount error: a mount off by δ about
-    # a joint's axis moves that joint's estimate by δ, 1:1. Measured on UR5 (seed 1): every
-    # mount 0.21–0.24° off about the pitch axes, together (the fit trades the shoulder's
-    # compliance, +5 %, against a common pitch of the mounts, 2–3 standard errors) and the
-    # shoulder 0.21° RMS where the clean recording gives 0.06°: the 1.5× target is not met there.
+    # a joint's axis moves that joint's estimate by δ, 1:1. Measured: arm4 and UR5 meet 1.5×
+    # (UR5 elbow 0.12° against 0.09°, 1.4×); on the Panda joint6 does not (0.19° against
+    # 0.11°: its IMU's mount comes out 0.2° off, mostly about the IMU's z axis).
     slack = max(mount_err.values())
     for j in r["joints"]:
         assert (calibrated[j] <= 1.5 * max(reference[j], 0.05)

@@ -210,7 +210,9 @@ def test_arm4_recovers_mounts_offsets_and_compliance(
     assert "downstream" in und["robot.compliance.link4_pitch_joint"][0].reason
     for j in ("link1_yaw_joint", "link4_pitch_joint"):
         assert res.compliance[j] == 0.0 and math.isnan(res.compliance_se[j])
-    assert set(und) == {"robot.compliance.link1_yaw_joint", "robot.compliance.link4_pitch_joint"}
+    # their plays too: a yaw no tilt sees, a joint no sensor is downstream of
+    assert set(und) == {"robot.compliance.link1_yaw_joint", "robot.compliance.link4_pitch_joint",
+                        "robot.backlash.link1_yaw_joint", "robot.backlash.link4_pitch_joint"}
     # the tilt residual drops from the mounting error to the attitude stage's noise
     for name in ("imu_link2_imu", "imu_link3_imu"):
         st = res.statistics[f"imu.{name}"]
@@ -447,7 +449,8 @@ def test_result_as_a_config_fragment(
     assert set(frag) == {
         *(f"imu.{n}.{k}" for n in ("base", "upper", "elbow")
           for k in ("mount", "time_offset", "bingham")),
-        *(f"robot.compliance.{j}" for j in ARM4_JOINTS)}
+        *(f"robot.compliance.{j}" for j in ARM4_JOINTS),
+        *(f"robot.backlash.{j}" for j in ARM4_JOINTS)}
     assert frag["imu.elbow.mount"] == [float(v) for v in res.mount["elbow"]]
     assert frag["robot.compliance.link1_yaw_joint"] == 0.0  # undetermined: the prior
     assert "robot.compliance.link1_yaw_joint" not in res.config_fragment(

@@ -3,6 +3,7 @@ sensor noise fitted from the recordings, as a config fragment to overlay."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -55,6 +56,10 @@ def calibrate(config: Path, logs: tuple[Path, ...], out: Path, calibration: Path
     for j, c in r.compliance.items():
         if r.is_determined(f"robot.compliance.{j}"):
             click.echo(f"robot.compliance.{j} = {c:.4g} ± {r.compliance_se[j]:.2g} rad/N·m")
+    for j, b in r.backlash.items():
+        if r.is_determined(f"robot.backlash.{j}"):
+            click.echo(f"robot.backlash.{j} = {math.degrees(b):.3f} ± "
+                       f"{math.degrees(r.backlash_se[j]):.3f}°")
     for u in r.undetermined:
         click.echo(f"undetermined: {u.parameter}: {u.reason}", err=True)
     for key, s in r.statistics.items():

@@ -117,12 +117,14 @@ class CalibrateResult:
 
 
 def _parameters(config: Config, applied: bool) -> Parameters:
-    """The config's mounts, offsets and compliances (identity where ``applied`` already)."""
+    """The config's mounts, offsets, compliances and plays (identity where ``applied``
+    already)."""
+    joint = {"compliance": dict(config.robot.compliance),
+             "backlash": dict(config.robot.backlash)}
     if applied:
-        return Parameters(compliance=dict(config.robot.compliance))
+        return Parameters(**joint)
     return Parameters(mounts={i.name: i.mount for i in config.imu},
-                      time_offsets_s={i.name: i.time_offset for i in config.imu},
-                      compliance=dict(config.robot.compliance))
+                      time_offsets_s={i.name: i.time_offset for i in config.imu}, **joint)
 
 
 def calibrate_logs(config: Config, logs: Sequence[str | Path],

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from deflect_cli import __version__
+from deflect_cli import __version__, play
 from deflect_cli.angles import wrap
 from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, DeflectError
@@ -53,13 +53,20 @@ def _gravity(inputs: Inputs) -> np.ndarray:
 
 def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> np.ndarray:
     """μ per tick (T, m): θref, plus c·g(θref) where ``robot.compliance`` gives a joint's
-    compliance c (rad/N·m; g the gravity torque at the held reference). NaN where θref is."""
+    compliance c (rad/N·m; g the gravity torque at the held reference), plus b·s where
+    ``robot.backlash`` gives its play b (rad; s the side, :func:`deflect_cli.play.side` of
+    θref). NaN where θref is."""
     ref = inputs.table.reference
-    c = np.array([config.robot.compliance.get(j, 0.0) for j in inputs.robot.joints])
-    if not c.any():
-        return ref
-    g = _gravity(inputs) if g is None else g
-    return np.asarray(ref + c * g)
+    joints = inputs.robot.joints
+    c = np.array([config.robot.compliance.get(j, 0.0) for j in joints])
+    b = np.array([config.robot.backlash.get(j, 0.0) for j in joints])
+    mu = ref
+    if c.any():
+        g = _gravity(inputs) if g is None else g
+        mu = mu + c * g
+    if b.any():
+        mu = mu + b * play.side(ref)[0]
+    return np.asarray(mu)
 
 
 def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> np.ndarray:

@@ -75,6 +75,8 @@ def calibration_json(res: CalibrateResult) -> dict[str, Any]:
         "imus": imus,
         "compliance": {j: {"value": r.compliance[j], "se": r.compliance_se[j]}
                        for j in r.compliance},
+        "backlash_rad": {j: {"value": r.backlash[j], "se": r.backlash_se[j]}
+                         for j in r.backlash},
         "markers": {m: {"covariance": r.marker_covariance[m],
                         "rotation_covariance": r.marker_rotation_covariance.get(m)}
                     for m in r.marker_covariance},
