@@ -315,11 +315,30 @@ class ParticleFilter:
             np.asarray(compliance_sd, dtype=float)
         self._e_joint = np.flatnonzero((sd > 0) & self.resolved).astype(np.int64)
         self._e_sd = sd[self._e_joint]
+        # then the terms' own state rows (Term.state: a sensor's slow error), AR(1) per tick
+        row = self.m + self._e_joint.shape[0]
+        state_sd, state_rho = [], []
+        for t in self.terms:
+            st = t.state()
+            if st is None:
+                continue
+            sd_t, rho_t = (np.atleast_1d(np.asarray(v, dtype=float)) for v in st)
+            t.bind_state(row)
+            row += sd_t.size
+            state_sd.append(sd_t)
+            state_rho.append(rho_t)
+        # every row after the angles: its prior (initial) sd, ρ and step per tick
+        self._x_sd = np.concatenate([self._e_sd, *state_sd])
+        rho_s = np.concatenate([np.zeros(0), *state_rho])
+        self._x_rho = np.concatenate([np.ones(self._e_sd.size), rho_s])
         self._e_noise = VonMisesNoise(1e4)
-        self._e_z = np.zeros((self._e_sd.size, N))
-        self._e_step = 100.0 * E_JITTER * self._e_sd
+        self._e_z = np.zeros((self._x_sd.size, N))
+        # the von Mises draws of κ = 1e4 are N(0, 0.01²): steps are scaled by 100
+        self._e_step = np.concatenate([
+            100.0 * E_JITTER * self._e_sd,
+            100.0 * np.sqrt(np.clip(1.0 - rho_s**2, 0.0, 1.0)) * self._x_sd[self._e_sd.size:]])
         self._g = np.zeros(self.m)  # this tick's gravity torque
-        rows = self.m + self._e_joint.shape[0]
+        rows = row
         self._x = np.zeros((rows, N))
         self._x_spare = np.empty((rows, N))
         self._started = False
@@ -395,7 +414,7 @@ class ParticleFilter:
             if not self.offset:
                 row += self._ref0[j]
         self._x[: self.m] = (self._x[: self.m] + np.pi) % (2 * np.pi) - np.pi
-        self._x[self.m:] = self._e_sd[:, None] * self.rng.standard_normal((self._e_sd.size,
+        self._x[self.m:] = self._x_sd[:, None] * self.rng.standard_normal((self._x_sd.size,
                                                                            self.N))
         self._started = True
         self._evaluate_theta()
@@ -414,17 +433,18 @@ class ParticleFilter:
         and FK."""
         m, N = self.m, self.N
         words = _random_words(self.rng, m * N).reshape(m, N)
-        E = self._e_joint.shape[0]
+        E = self._x_sd.size
         # N(0, 1) for the jitter from the von Mises table of κ = 1e4 scaled by 100: Gaussian to
         # far beyond 5σ, and a quarter of numpy's normal sampler's cost here
         e_words = (_random_words(self.rng, E * N).reshape(E, N) if E
                    else np.zeros((0, N), dtype=np.uint32))
         predict_block(self._x, m, self.offset, self._rho, words, self._noise._body,
                       self._noise._tail, self.resolved, self._e_z, e_words, self._e_noise._body,
-                      self._e_noise._tail, self._e_step, 0, N)
+                      self._e_noise._tail, self._e_step, self._x_rho, 0, N)
         self._evaluate_theta()
 
     def _term_logliks(self, observations: Sequence[FloatArray | None]) -> None:
+        self._ctx.x = self._x  # the rows this step's particles live in
         for k, (term, obs) in enumerate(zip(self.terms, observations, strict=True)):
             if obs is None or term.is_missing(obs):
                 self._active[k] = False
@@ -456,8 +476,8 @@ class ParticleFilter:
         centre = np.zeros(m) if self.offset else self._ref0
         d = x[:m] - centre[:, None]
         lp = np.sum(self._kappa0[:, None] * np.cos(d), axis=0)
-        if self._e_joint.size:
-            z = x[m:] / self._e_sd[:, None]
+        if self._x_sd.size:
+            z = x[m:] / self._x_sd[:, None]
             lp = lp - 0.5 * np.sum(z * z, axis=0)
         return np.asarray(lp)
 
@@ -492,7 +512,7 @@ class ParticleFilter:
             self._x = self._x[:, idx].copy()
             total, lp = total[idx], lp[idx]
             spread = self._spread() + 1e-9
-            fixed = np.concatenate([~self.resolved, np.zeros(self._e_sd.size, dtype=bool)])
+            fixed = np.concatenate([~self.resolved, np.zeros(self._x_sd.size, dtype=bool)])
             for _ in range(moves):
                 prop = self._x + spread[:, None] * self.rng.standard_normal(self._x.shape)
                 prop[fixed] = self._x[fixed]
@@ -697,6 +717,7 @@ class ParticleFilter:
         kid = np.array([KERNELS[s.kernel] for s in specs], dtype=np.int64)
         frames = np.array([[s.position_frame, s.orientation_frame] for s in specs],
                           dtype=np.int64).reshape(K, 2)
+        srow = np.array([s.state_row for s in specs], dtype=np.int64).reshape(K)
         kappa = np.zeros((K, m))
         vm_norm = np.zeros((K, m))
         Linv = np.zeros((K, 3, 3))
@@ -722,15 +743,15 @@ class ParticleFilter:
             work = np.zeros((nb, 1))
         has_g = gravity is not None
         grav = np.ascontiguousarray(gravity, dtype=float) if has_g else np.zeros((1, m))
-        E = self._e_joint.shape[0]
+        E = self._x_sd.size  # rows after the angles: compliance errors, terms' states
         sc = self._scratch
         return [np.ascontiguousarray(reference, dtype=float), grav, has_g, obs, active,
                 self._x, self._x_spare, self._w, self._logw, self._theta, self._pos,
                 self._quat, self._ll, self._tmp, self._ref, self._ref0, self._g,
                 m, self.offset, self._rho, self.resolved, self._prior_half, self._noise._body,
                 self._noise._tail, self._e_joint, self._e_noise._body, self._e_noise._tail,
-                self._e_step, self._e_z, self._fk is not None, fk_args, work, kid, obs_off,
-                frames, kappa, vm_norm, Linv, g_norm, A, b_norm, self._weighed,
+                self._e_step, self._x_rho, self._e_z, self._fk is not None, fk_args, work, kid,
+                obs_off, frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, self._weighed,
                 float(self.settings.level), SCHEME_IDS[self.settings.resampling],
                 float(self.settings.resample_below), 1.0 / N, float(-np.log(N)),
                 np.zeros(m * N + 1, dtype=np.uint32), np.zeros(E * N + 1, dtype=np.uint32),

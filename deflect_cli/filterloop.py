@@ -177,9 +177,11 @@ def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, e_body, e_tail,  # type: ignore[no-untyped-def]
-                  e_step, n0, n1):
+                  e_step, e_rho, n0, n1):
     """Particles n0..n1−1: x ← wrap(ρ·x + v) on the m angle rows (offset: ρ per joint, else
-    1), unresolved joints back to 0, the compliance errors (rows m..) plus their jitter."""
+    1), unresolved joints back to 0; the rows after them (the compliance errors, then the
+    terms' own state rows) x ← ρ_i·x + step_i·z (ρ_i = 1 for the compliance errors: their
+    jitter)."""
     if offset:
         for j in range(m):
             r = rho[j]
@@ -202,10 +204,11 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
         add_noise_range(e_z, e_words, e_body, e_tail, n0, n1)
         for i in range(E):
             s = e_step[i]
+            r = e_rho[i]
             xr = x[m + i, n0:n1]
             zr = e_z[i, n0:n1]
             for k in range(xr.shape[0]):
-                xr[k] += s * zr[k]
+                xr[k] = r * xr[k] + s * zr[k]
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -591,14 +594,14 @@ def _ancestors(scheme, bitgen, w, U):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2,  # type: ignore[no-untyped-def]
-                   e_body, e_tail, e_step, e_joint, ref0, g, theta, has_fk, fk_args, work,
-                   pos, quat, kid, act, obs, obs_off, frames, kappa, vm_norm, Linv, g_norm, A,
-                   b_norm, ll, tmp, check, finite):
+                   e_body, e_tail, e_step, e_rho, e_joint, ref0, g, theta, has_fk, fk_args,
+                   work, pos, quat, kid, act, obs, obs_off, frames, srow, kappa, vm_norm, Linv,
+                   g_norm, A, b_norm, ll, tmp, check, finite):
     # predict, θeff, FK and every active term for block b, and the collapse rule's scan
     n0 = b * BLOCK
     n1 = min(N, n0 + BLOCK)
     predict_block(x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2, e_body,
-                  e_tail, e_step, n0, n1)
+                  e_tail, e_step, e_rho, n0, n1)
     theta_block(x, offset, e_joint, ref0, g, theta, n0, n1)
     if has_fk:
         (parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident, need_pos,
@@ -608,8 +611,8 @@ def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e
     for k in range(kid.shape[0]):
         if act[k]:
             term_kernel(kid[k], theta, pos, quat, obs[obs_off[k]:obs_off[k + 1]], frames[k],
-                        kappa[k], vm_norm[k], Linv[k], g_norm[k], A[k], b_norm[k], ll[k],
-                        tmp, n0, n1)
+                        kappa[k], vm_norm[k], Linv[k], g_norm[k], A[k], b_norm[k], x, srow[k],
+                        ll[k], tmp, n0, n1)
     scan_block(ll, check, finite, b, n0, n1)
 
 
@@ -626,8 +629,9 @@ def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ign
 def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
               x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
-              e_step, e_z, has_fk, fk_args, work, kid, obs_off, frames, kappa, vm_norm, Linv,
-              g_norm, A, b_norm, weighed, level, scheme, resample_below, w_uniform, logw_uniform,
+              e_step, e_rho, e_z, has_fk, fk_args, work, kid, obs_off, frames, srow, kappa,
+              vm_norm, Linv, g_norm, A, b_norm, weighed, level, scheme, resample_below,
+              w_uniform, logw_uniform,
               words, e_words, U, d, bins, finite, bmax, btot, bss, tpart, cpart, dmin, dmax,
               hist, qbuf, out_mean, out_lo, out_hi, out_ess, out_inc, out_loglik, counts):
     """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call,
@@ -671,15 +675,17 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
         if parallel:
             for b in numba.prange(nb):
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
-                               has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
-                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+                               e_words2, e_body, e_tail, e_step, e_rho, e_joint, ref0, g,
+                               theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
+                               frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
+                               check, finite)
         else:
             for b in range(nb):
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
-                               has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
-                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+                               e_words2, e_body, e_tail, e_step, e_rho, e_joint, ref0, g,
+                               theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
+                               frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
+                               check, finite)
         # the collapse rule: a checked term with no finite value anywhere is dropped
         for k in range(K):
             use[k] = check[k]

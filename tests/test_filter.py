@@ -208,3 +208,26 @@ def test_settings_are_validated():
         FilterSettings(resampling="bogus")
     with pytest.raises(ValueError, match="'state'"):
         FilterSettings(state="relative")
+
+
+def test_a_terms_state_rows_follow_their_gauss_markov_prior(arm4):
+    # an IMU with a tilt error state and no observations: its two rows keep N(0, sd²) under
+    # predict, with the lag-k autocorrelation ρ^k = exp(−k·Δt/τ) of the AR(1) (no
+    # resampling: the weights stay uniform, so each particle keeps its history)
+    sd = np.radians(0.1)
+    term = FrameOrientation("imu2", "link2_imu", LAM, tilt_bias_rad=sd, tilt_bias_time_s=0.2)
+    term.ticks_at(0.02)
+    pf = ParticleFilter(arm4, [ReferenceAngles(4, 15.0), term],
+                        FilterSettings(particles=4096, seed=3, resample_below=0.5))
+    row = term._state_row
+    assert row == 4 and pf._x.shape[0] == 6  # after the 4 angles (no compliance errors here)
+    pf.step(REF, [REF, None])
+    start = pf._x[row:].copy()
+    sds = []
+    for _ in range(10):
+        pf.step(REF, [REF, None])
+        sds.append(pf._x[row:].std(axis=1))
+    np.testing.assert_allclose(np.mean(sds, axis=0), sd, rtol=0.05)
+    corr = [np.corrcoef(start[i], pf._x[row + i])[0, 1] for i in range(2)]
+    np.testing.assert_allclose(corr, np.exp(-1.0), atol=0.05)  # 10 ticks of 0.02 s, τ = 0.2 s
+    assert stats.kstest(pf._x[row] / sd, "norm").pvalue > 1e-3

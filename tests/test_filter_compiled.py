@@ -77,6 +77,8 @@ CASES = {
     "pose marker": ["filter.particles=300",
                     "marker.ee.orientation_bingham=[-400.0, -400.0, -400.0, 0.0]"],
     "odd N": ["filter.particles=301", "filter.seed=7"],
+    "imu tilt error states": ["filter.particles=300", "imu.link2.tilt_bias_deg=0.1",
+                              "imu.link3.tilt_bias_deg=0.2", "imu.link3.tilt_bias_time=0.5"],
 }
 
 

@@ -89,6 +89,44 @@ def test_orientation_kernel_is_the_bingham_of_the_residual(seed):
     np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
 
 
+def test_tilt_error_state_rotates_the_residual_back():
+    # an IMU term with a tilt error state: the Bingham of conj(b) ⊙ r, b the rotation by the
+    # world-frame vector (β_x, β_y, 0) each particle carries (first order: b = (β/2, w))
+    rng = np.random.default_rng(25)
+    ctx = _ctx(rng)
+    lam = np.array([-3000.0, -3000.0, 0.0, 0.0])
+    q_obs = _unit(rng, 1)[0]
+    term = FrameOrientation("imu", "f", lam, tilt_bias_rad=np.radians(0.1),
+                            tilt_bias_time_s=2.0)
+    term.bind({"f": 0})
+    term.ticks_at(0.02)
+    sd, rho = term.state()
+    np.testing.assert_allclose(sd, np.radians(0.1))
+    np.testing.assert_allclose(rho, np.exp(-0.01))
+    term.bind_state(3)
+    x = np.zeros((5, N))
+    x[3:] = rng.normal(0.0, 0.01, size=(2, N))  # β of 0.6°: far beyond a real one
+    ctx.x = x
+    out = np.empty(N)
+    term.loglik(ctx, q_obs, out)
+    b = np.stack([x[3] / 2, x[4] / 2, np.zeros(N), np.sqrt(1 - (x[3] ** 2 + x[4] ** 2) / 4)], 1)
+    r = quat.mul(quat.conj(b), quat.mul(q_obs, quat.conj(ctx.quat[0].T)))
+    want = bingham_logpdf(r, np.eye(4), lam)
+    np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    # b = 0: the plain term; and without particles yet (no state rows), b = 0 too
+    x[3:] = 0.0
+    term.loglik(ctx, q_obs, out)
+    plain = np.empty(N)
+    ref = FrameOrientation("p", "f", lam)
+    ref.bind({"f": 0})
+    ref.loglik(ctx, q_obs, plain)
+    np.testing.assert_allclose(out, plain, rtol=1e-12)
+    ctx.x = None
+    term.loglik(ctx, q_obs, out)
+    np.testing.assert_allclose(out, plain, rtol=1e-12)
+    assert FrameOrientation("p", "f", lam).state() is None
+
+
 def test_full_pose_term_is_gaussian_plus_bingham():
     rng = np.random.default_rng(30)
     ctx = _ctx(rng, frames=1)

@@ -128,6 +128,10 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
     terms = [t for t in build_terms(config, robot) if t.name not in without]
     table = inputs.table
     temper_reused(terms, inputs)
+    if len(table.stamp_ns) > 1:  # the tick period, for the terms' per-tick dynamics
+        period = float(np.median(np.diff(table.stamp_ns))) * 1e-9
+        for t in terms:
+            t.ticks_at(period)
     settings = filter_settings(config)
     offset = settings.state == "offset"
     g = _gravity(inputs) if offset or config.robot.compliance else None

@@ -61,11 +61,13 @@ __all__ = ["KernelSpec", "ObservationSeries", "PrepareContext", "SensorKind", "S
 
 @dataclass
 class StepContext:
-    """What a term may read at one step: effective angles and the FK of the needed frames."""
+    """What a term may read at one step: effective angles, the FK of the needed frames, and
+    the particles' state rows (a term's own nuisance rows among them, :meth:`Term.state`)."""
 
     theta: FloatArray  # (m, N)
     pos: FloatArray  # (F, 3, N)
     quat: FloatArray  # (F, 4, N)
+    x: FloatArray | None = None  # (R, N), the filter's state rows
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,9 @@ class KernelSpec:
       Linvᵀ Linv, ``gauss_log_norm``; reads the position (3,);
     * ``"bingham"``: ``orientation_frame``, ``A`` (4, 4) with density ∝ exp(rᵀ A r),
       ``bingham_log_norm``; reads the unit quaternion (4,) xyzw;
-    * ``"pose"``: both of the last two; reads the position, then the unit quaternion (7,).
+    * ``"pose"``: both of the last two; reads the position, then the unit quaternion (7,);
+    * ``"bingham_tilt"``: ``"bingham"`` with the observation's slow tilt error carried by the
+      particles, rows ``state_row`` and ``state_row + 1`` (:meth:`Term.state`).
 
     Frames are indices in the filter's FK, as :meth:`Term.bind` learns them.
     """
@@ -95,6 +99,7 @@ class KernelSpec:
     orientation_frame: int = 0
     A: FloatArray | None = None
     bingham_log_norm: float = 0.0
+    state_row: int = -1
 
 
 class Term(ABC):
@@ -112,6 +117,20 @@ class Term(ABC):
     def bind(self, frame_index: Mapping[str, int]) -> None:
         """Learn where the filter's FK puts this term's frames."""
         self._fidx = [frame_index[f] for f in self.position_frames + self.orientation_frames]
+
+    def state(self) -> tuple[FloatArray, FloatArray] | None:
+        """The particle-state rows this term owns, or None: a nuisance the particles carry
+        (a sensor's slow error), each row an AR(1) x ← ρ·x + √(1 − ρ²)·sd·z, z ~ N(0, 1),
+        started at N(0, sd²). Returns (sd (k,), ρ (k,)) per tick; the filter then calls
+        :meth:`bind_state` with the first row's index in :attr:`StepContext.x`."""
+        return None
+
+    def bind_state(self, row: int) -> None:
+        """Learn where the filter keeps this term's state rows (see :meth:`state`)."""
+        self._state_row = row
+
+    def ticks_at(self, period_s: float) -> None:  # noqa: B027
+        """Learn the filter's tick period (s), for per-tick dynamics; nothing by default."""
 
     def is_missing(self, obs: FloatArray) -> bool:
         """Whether this step's observation is missing (any NaN): the term is then skipped."""

@@ -55,7 +55,7 @@ from deflect_cli.sensors.base import (
     drops,
     unit_rows,
 )
-from deflect_cli.sensors.kernels import bingham_kernel
+from deflect_cli.sensors.kernels import bingham_kernel, bingham_tilt_kernel
 from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, StreamCounts, TimeSource
 
 #: attitude stages on raw gyro + accelerometer, by ``imu.NAME.orientation``
@@ -91,6 +91,11 @@ class ImuSettings:
     # xyzw: the IMU's axes relative to `frame` (v in IMU axes is R(mount)·v in the frame's)
     mount: tuple[float, ...] = key(unit_quaternion, (0.0, 0.0, 0.0, 1.0))
     time_offset: float = key(number(-10.0, 10.0), 0.0)  # s, added to the IMU's stamps
+    # the attitude stage's slow tilt error carried by the particles (a Gauss-Markov process
+    # about the world's x and y): its standard deviation (deg; 0: none, the error is white)
+    # and correlation time (s)
+    tilt_bias_deg: float = key(number(0.0, 10.0), 0.0)
+    tilt_bias_time: float = key(number(0.0, lo_open=True), 2.0)
 
 
 def _right_product_matrix(c: FloatArray) -> FloatArray:
@@ -108,7 +113,8 @@ class FrameOrientation(Term):
     """
 
     def __init__(self, name: str, frame: str, lam: ArrayLike, M: ArrayLike | None = None,
-                 world_from_base: ArrayLike | None = None) -> None:
+                 world_from_base: ArrayLike | None = None, tilt_bias_rad: float = 0.0,
+                 tilt_bias_time_s: float = 2.0) -> None:
         lam_arr = np.asarray(lam, dtype=float)
         if lam_arr.shape != (4,) or not np.all(np.isfinite(lam_arr)):
             raise ValueError("'lam' must be 4 finite values (xyzw order)")
@@ -127,6 +133,27 @@ class FrameOrientation(Term):
             R = _right_product_matrix(quat.conj(np.asarray(world_from_base, dtype=float)))
             self._A = R.T @ self._A @ R
         self._log_norm = float(bingham_log_normalizer(self.lam))
+        if not (np.isfinite(tilt_bias_rad) and tilt_bias_rad >= 0):
+            raise ValueError("'tilt_bias_rad' must be a finite number >= 0")
+        if not (np.isfinite(tilt_bias_time_s) and tilt_bias_time_s > 0):
+            raise ValueError("'tilt_bias_time_s' must be a finite number > 0")
+        self.tilt_bias_rad = float(tilt_bias_rad)
+        self.tilt_bias_time_s = float(tilt_bias_time_s)
+        self._tick_s = 0.02  # until ticks_at: 50 Hz
+
+    def state(self) -> tuple[FloatArray, FloatArray] | None:
+        """The tilt error b about the world's x and y (rad), when ``tilt_bias_rad`` > 0: a
+        Gauss-Markov process of that standard deviation and correlation time, ρ = exp(−Δt/τ)
+        per tick. The observation is then b ⊙ q_true ⊙ (white noise): λ describes the white
+        part only."""
+        if self.tilt_bias_rad <= 0:
+            return None
+        rho = float(np.exp(-self._tick_s / self.tilt_bias_time_s))
+        return np.full(2, self.tilt_bias_rad), np.full(2, rho)
+
+    def ticks_at(self, period_s: float) -> None:
+        if np.isfinite(period_s) and period_s > 0:
+            self._tick_s = float(period_s)
 
     def temper(self, weight: float) -> bool:
         self._A = self._A * weight  # w·(rᵀ A r − log C)
@@ -135,10 +162,17 @@ class FrameOrientation(Term):
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         q = obs / np.sqrt(obs @ obs)
+        if self.tilt_bias_rad > 0 and ctx.x is not None:  # else (no particles yet): b = 0
+            bingham_tilt_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, ctx.x,
+                                self._state_row, out, 0, out.shape[0])
+            return
         bingham_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, out, 0,
                        out.shape[0])
 
     def kernel(self) -> KernelSpec:
+        if self.tilt_bias_rad > 0:
+            return KernelSpec("bingham_tilt", orientation_frame=self._fidx[0], A=self._A,
+                              bingham_log_norm=self._log_norm, state_row=self._state_row)
         return KernelSpec("bingham", orientation_frame=self._fidx[0], A=self._A,
                           bingham_log_norm=self._log_norm)
 
@@ -229,6 +263,8 @@ class ImuKind(SensorKind):
         M = None if item.bingham_M is None else np.asarray(item.bingham_M)
         try:
             return [FrameOrientation(item.name, item.frame, item.bingham, M,
-                                     world_from_base=robot.base_rotation())]
+                                     world_from_base=robot.base_rotation(),
+                                     tilt_bias_rad=float(np.radians(item.tilt_bias_deg)),
+                                     tilt_bias_time_s=item.tilt_bias_time)]
         except ValueError as err:
             raise ConfigError(f"imu.{item.name}: {err}") from err

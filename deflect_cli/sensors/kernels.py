@@ -20,12 +20,14 @@ names one of :data:`KERNELS`; :func:`term_kernel` is that dispatch.
 from __future__ import annotations
 
 import numba
+import numpy as np
 
 from deflect_cli.fastmath import FLAGS, sincos
 
 #: the compiled loop's likelihood kernels, by id (``KernelSpec.kernel``)
-VON_MISES, GAUSSIAN3, BINGHAM, POSE = 0, 1, 2, 3
-KERNELS = {"von_mises": VON_MISES, "gaussian3": GAUSSIAN3, "bingham": BINGHAM, "pose": POSE}
+VON_MISES, GAUSSIAN3, BINGHAM, POSE, BINGHAM_TILT = 0, 1, 2, 3, 4
+KERNELS = {"von_mises": VON_MISES, "gaussian3": GAUSSIAN3, "bingham": BINGHAM, "pose": POSE,
+           "bingham_tilt": BINGHAM_TILT}
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -86,6 +88,40 @@ def bingham_kernel(quat, f, q, A, log_norm, out, n0, n1):  # type: ignore[no-unt
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
+def bingham_tilt_kernel(quat, f, q, A, log_norm, x, row, out, n0, n1):  # type: ignore[no-untyped-def]
+    """:func:`bingham_kernel` on conj(b) ⊙ r, b the observation's tilt error carried by each
+    particle: a rotation by the world-frame rotation vector (β_x, β_y, 0) (rad; rows ``row``
+    and ``row + 1`` of x), b = (β_x/2, β_y/2, 0, √(1 − |β|²/4)) (first order in β, which is a
+    fraction of a degree)."""
+    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
+    ex = quat[f, 0, n0:n1]
+    ey = quat[f, 1, n0:n1]
+    ez = quat[f, 2, n0:n1]
+    ew = quat[f, 3, n0:n1]
+    bxr = x[row, n0:n1]
+    byr = x[row + 1, n0:n1]
+    o = out[n0:n1]
+    for i in range(o.shape[0]):
+        px, py, pz, pw = -ex[i], -ey[i], -ez[i], ew[i]
+        s0 = qw * px + qx * pw + qy * pz - qz * py
+        s1 = qw * py - qx * pz + qy * pw + qz * px
+        s2 = qw * pz + qx * py - qy * px + qz * pw
+        s3 = qw * pw - qx * px - qy * py - qz * pz
+        # r = conj(b) ⊙ s, conj(b) = (−bx, −by, 0, bw)
+        bx = 0.5 * bxr[i]
+        by = 0.5 * byr[i]
+        bw = np.sqrt(1.0 - bx * bx - by * by)
+        r0 = bw * s0 - bx * s3 - by * s2
+        r1 = bw * s1 - by * s3 + bx * s2
+        r2 = bw * s2 - bx * s1 + by * s0
+        r3 = bw * s3 + bx * s0 + by * s1
+        v = (A[0, 0] * r0 * r0 + A[1, 1] * r1 * r1 + A[2, 2] * r2 * r2 + A[3, 3] * r3 * r3
+             + 2.0 * (A[0, 1] * r0 * r1 + A[0, 2] * r0 * r2 + A[0, 3] * r0 * r3
+                      + A[1, 2] * r1 * r2 + A[1, 3] * r1 * r3 + A[2, 3] * r2 * r3))
+        o[i] = v - log_norm
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
 def _add_into(out, tmp, n0, n1):  # type: ignore[no-untyped-def]
     o = out[n0:n1]
     t = tmp[n0:n1]
@@ -95,17 +131,20 @@ def _add_into(out, tmp, n0, n1):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def term_kernel(kid, theta, pos, quat, obs, frames, kappa, vm_norm, Linv, g_norm, A, b_norm,  # type: ignore[no-untyped-def]
-                out, tmp, n0, n1):
+                x, row, out, tmp, n0, n1):
     """The log-likelihood of one packed term (``KernelSpec``) for particles ``n0 .. n1 − 1``
     into ``out``: ``obs`` its packed observation (von Mises: θref (m,); Gaussian: p (3,);
     Bingham: the unit quaternion (4,); pose: p then the unit quaternion), ``frames`` its FK
-    indices (position, orientation), the rest its parameters; ``tmp`` scratch (N,)."""
+    indices (position, orientation), the rest its parameters; ``x`` the particles' state rows
+    and ``row`` its own first one (Bingham with tilt error); ``tmp`` scratch (N,)."""
     if kid == VON_MISES:
         vm_kernel(theta, obs, kappa, vm_norm, out, n0, n1)
     elif kid == GAUSSIAN3:
         gauss3_kernel(pos, frames[0], obs[:3], Linv, g_norm, out, n0, n1)
     elif kid == BINGHAM:
         bingham_kernel(quat, frames[1], obs[:4], A, b_norm, out, n0, n1)
+    elif kid == BINGHAM_TILT:
+        bingham_tilt_kernel(quat, frames[1], obs[:4], A, b_norm, x, row, out, n0, n1)
     else:  # POSE: the Gaussian, plus the Bingham on the orientation
         gauss3_kernel(pos, frames[0], obs[:3], Linv, g_norm, out, n0, n1)
         bingham_kernel(quat, frames[1], obs[3:7], A, b_norm, tmp, n0, n1)
