@@ -32,7 +32,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -88,74 +87,85 @@ def joint_positions(robot: RobotModel, estimate: pd.DataFrame,
     return names, values
 
 
-def _stamp(ts: Any, ns: int) -> Any:
-    return ts.types["builtin_interfaces/msg/Time"](sec=ns // 1_000_000_000,
-                                                  nanosec=ns % 1_000_000_000)
+def _joint_state_rows(stamps: np.ndarray, names: Sequence[str],
+                      values: np.ndarray) -> np.ndarray:
+    """``sensor_msgs/msg/JointState`` per tick (T, L) CDR bytes: header (stamp, frame ""),
+    the names, the positions ``values`` (T, n), no velocity or effort."""
+    from deflect_cli.io.mcaprows import CdrTemplate
+
+    cdr = CdrTemplate()
+    stamp = cdr.stamp()
+    cdr.string("")
+    cdr.uint32(len(names))
+    for n in names:
+        cdr.string(n)
+    cdr.uint32(len(names))
+    pos = cdr.float64s(len(names))
+    cdr.uint32(0)  # velocity
+    cdr.uint32(0)  # effort
+    return cdr.fill(len(stamps), stamps, [stamp], [(pos, values)])
+
+
+def _tf_rows(stamps: np.ndarray, parent: str,
+             poses: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """``tf2_msgs/msg/TFMessage`` per tick (T, L) CDR bytes: one transform per pose (child,
+    positions (T, 3), quaternions xyzw (T, 4)), each stamped with the tick, parent ``parent``."""
+    from deflect_cli.io.mcaprows import CdrTemplate
+
+    cdr = CdrTemplate()
+    cdr.uint32(len(poses))
+    stamp_at: list[int] = []
+    values: list[tuple[int, np.ndarray]] = []
+    for child, p, q in poses:
+        stamp_at.append(cdr.stamp())
+        cdr.string(parent)
+        cdr.string(child)
+        values.append((cdr.float64s(3), p))
+        values.append((cdr.float64s(4), q))
+    return cdr.fill(len(stamps), stamps, stamp_at, values)
 
 
 def write_estimate_mcap(path: Path, estimate: pd.DataFrame, robot: RobotModel,
                         frames: Sequence[str]) -> Path:
-    """``estimate.mcap`` from estimate.csv's table (see the module docstring)."""
-    from mcap.writer import CompressionType, Writer
+    """``estimate.mcap`` from estimate.csv's table (see the module docstring). The messages are
+    serialised in bulk (:mod:`deflect_cli.io.mcaprows`): the same bytes as rosbags' serialiser
+    and mcap's writer give, message by message."""
+    from deflect_cli.io.mcaprows import (
+        JOINT_STATE_MSGDEF,
+        TFMESSAGE_MSGDEF,
+        RowBlock,
+        write_rows,
+    )
 
-    from deflect_cli.io.writer import typestore_for
-
-    ts = typestore_for(False)
-    T_ = ts.types
-    Header = T_["std_msgs/msg/Header"]
-    JS = T_[_JOINT_STATE]
-    TFM = T_[_TFMESSAGE]
-    TS = T_["geometry_msgs/msg/TransformStamped"]
-    Transform = T_["geometry_msgs/msg/Transform"]
-    Vector3 = T_["geometry_msgs/msg/Vector3"]
-    Quaternion = T_["geometry_msgs/msg/Quaternion"]
     stamps = estimate["stamp_ns"].to_numpy(dtype=np.int64)
-    empty = np.zeros(0, dtype=np.float64)
+    T = len(stamps)
+    sequence = np.arange(1, T + 1, dtype=np.int64)
     joint_topics = [(JOINT_STATES, ""), (JOINT_STATES_LO, "_lo"), (JOINT_STATES_HI, "_hi")]
-    joints = [(topic, *joint_positions(robot, estimate, sfx)) for topic, sfx in joint_topics]
-    parent = base_frame(robot)
-    poses = []
-    for f in frames:
-        p = estimate[[f"{f}_{c}" for c in "xyz"]].to_numpy(dtype=np.float64)
-        if all(f"{f}_{c}" in estimate.columns for c in _QUAT):
-            q = estimate[[f"{f}_{c}" for c in _QUAT]].to_numpy(dtype=np.float64)
-        else:  # an estimate table without orientations: identity, not a guess
-            q = np.tile([0.0, 0.0, 0.0, 1.0], (len(estimate), 1))
-        poses.append((TF_PREFIX + f, p, q))
-
+    qos = {"offered_qos_profiles": ""}
+    schemas = [(_JOINT_STATE, "ros2msg", JOINT_STATE_MSGDEF.encode())]
+    channels: list[tuple[str, str, int, dict[str, str]]] = []
+    blocks = []
+    for topic, sfx in joint_topics:
+        names, values = joint_positions(robot, estimate, sfx)
+        channels.append((topic, "cdr", 1, qos))
+        blocks.append(RowBlock(len(channels), _joint_state_rows(stamps, names, values),
+                               sequence))
+    if frames:
+        poses = []
+        for f in frames:
+            p = estimate[[f"{f}_{c}" for c in "xyz"]].to_numpy(dtype=np.float64)
+            if all(f"{f}_{c}" in estimate.columns for c in _QUAT):
+                q = estimate[[f"{f}_{c}" for c in _QUAT]].to_numpy(dtype=np.float64)
+            else:  # an estimate table without orientations: identity, not a guess
+                q = np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
+            poses.append((TF_PREFIX + f, p, q))
+        schemas.append((_TFMESSAGE, "ros2msg", TFMESSAGE_MSGDEF.encode()))
+        channels.append((TF_TOPIC, "cdr", 2, qos))
+        blocks.append(RowBlock(len(channels), _tf_rows(stamps, base_frame(robot), poses),
+                               sequence))
     with atomic_open(path, "wb") as fh:
-        w = Writer(fh, compression=CompressionType.ZSTD, chunk_size=1024 * 1024)
-        w.start(profile="ros2", library="deflect")
-        schema: dict[str, int] = {}
-        for mt in (_JOINT_STATE, *([_TFMESSAGE] if frames else [])):
-            text = ts.generate_msgdef(mt, ros_version=2)[0]
-            schema[mt] = w.register_schema(mt, "ros2msg", text.encode())
-        qos = {"offered_qos_profiles": ""}
-        js_chans = [w.register_channel(topic, "cdr", schema[_JOINT_STATE], metadata=qos)
-                    for topic, _, _ in joints]
-        tf_chan = (w.register_channel(TF_TOPIC, "cdr", schema[_TFMESSAGE], metadata=qos)
-                   if frames else None)
-        for i, ns in enumerate(stamps.tolist()):
-            t = _stamp(ts, ns)
-            for k, (_, names, values) in enumerate(joints):
-                msg = JS(header=Header(stamp=t, frame_id=""), name=names,
-                         position=np.ascontiguousarray(values[i]), velocity=empty,
-                         effort=empty)
-                w.add_message(js_chans[k], log_time=ns, publish_time=ns, sequence=i + 1,
-                              data=bytes(ts.serialize_cdr(msg, _JOINT_STATE)))
-            if tf_chan is not None:
-                transforms = [
-                    TS(header=Header(stamp=t, frame_id=parent), child_frame_id=child,
-                       transform=Transform(
-                           translation=Vector3(x=float(p[i, 0]), y=float(p[i, 1]),
-                                               z=float(p[i, 2])),
-                           rotation=Quaternion(x=float(q[i, 0]), y=float(q[i, 1]),
-                                               z=float(q[i, 2]), w=float(q[i, 3]))))
-                    for child, p, q in poses]
-                w.add_message(tf_chan, log_time=ns, publish_time=ns, sequence=i + 1,
-                              data=bytes(ts.serialize_cdr(TFM(transforms=transforms),
-                                                          _TFMESSAGE)))
-        w.finish()
+        write_rows(fh, profile="ros2", library="deflect", schemas=schemas, channels=channels,
+                   log_time=stamps, publish_time=stamps, blocks=blocks)
     return path
 
 
