@@ -187,3 +187,25 @@ def test_a_failed_run_leaves_no_empty_out(tmp_path: Path) -> None:
                                     "--set", "imu.link2.topic=/nope"])
     assert res.exit_code == 2 and "/nope" in res.stderr
     assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.parametrize("fmt", ["%.12g", "%.6g", "%.17g"])
+def test_csv_text_equals_pandas_to_csv(fmt: str) -> None:
+    """The row formatter against pandas' own writer, on values whose text is easy to get wrong
+    (signed zero, subnormals, huge and tiny magnitudes, integers near 2**63), and tables it
+    hands to pandas (NaN, inf, a name that needs quoting, an object column)."""
+    rng = np.random.default_rng(0)
+    T = 500
+    df = pd.DataFrame({
+        "stamp_ns": rng.integers(-2**62, 2**63 - 1, size=T, dtype=np.int64),
+        "t": np.arange(T) * 0.02,
+        "wide": rng.normal(size=T) * 10.0 ** rng.integers(-320, 300, size=T),
+        "unit": rng.normal(size=T),
+    })
+    df.loc[:4, "unit"] = [-0.0, 0.0, 5e-324, 1e22, 123456789012345.0]
+    assert files.csv_text(df, fmt) == df.to_csv(index=False, float_format=fmt)
+    assert files.csv_text(df.iloc[:0], fmt) == df.iloc[:0].to_csv(index=False, float_format=fmt)
+    for odd in (df.assign(unit=np.where(np.arange(T) % 7 == 0, np.nan, df["unit"])),
+                df.assign(unit=np.inf), df.rename(columns={"unit": "a,b"}),
+                df.assign(name="x"), df.assign(f32=np.float32(0.1))):
+        assert files.csv_text(odd, fmt) == odd.to_csv(index=False, float_format=fmt)

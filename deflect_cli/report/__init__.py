@@ -23,7 +23,7 @@ from deflect_cli.config import ReportConfig
 from deflect_cli.pipeline.compare import CompareResult
 from deflect_cli.pipeline.run import RunResult
 from deflect_cli.pipeline.sweep import SweepResult
-from deflect_cli.report.files import begin, output_dir, prepare_out, write_atomic
+from deflect_cli.report.files import begin, csv_text, output_dir, prepare_out, write_atomic
 
 __all__ = ["COMPARE_WRITERS", "RUN_WRITERS", "output_dir", "plot_format", "prepare_out",
            "write_atomic", "write_compare", "write_run", "write_sweep"]
@@ -60,7 +60,7 @@ def plot_format(report: ReportConfig) -> str:
 
 def run_estimate(result: RunResult, out: Path) -> list[Path]:
     path = out / "estimate.csv"
-    write_atomic(path, result.estimate.to_csv(index=False, float_format=FLOAT_FORMAT))
+    write_atomic(path, csv_text(result.estimate, FLOAT_FORMAT))
     return [path]
 
 
@@ -147,7 +147,7 @@ def compare_errors(result: CompareResult, out: Path) -> list[Path]:
     from deflect_cli.report.tables import errors_table
 
     path = out / "errors.csv"
-    write_atomic(path, errors_table(result).to_csv(index=False, float_format=FLOAT_FORMAT))
+    write_atomic(path, csv_text(errors_table(result), FLOAT_FORMAT))
     return [path]
 
 
@@ -159,7 +159,7 @@ def compare_estimates(result: CompareResult, out: Path) -> list[Path]:
     paths = []
     for name, table in method_estimates(result).items():
         path = folder / method_filename(name)
-        write_atomic(path, table.to_csv(index=False, float_format=FLOAT_FORMAT))
+        write_atomic(path, csv_text(table, FLOAT_FORMAT))
         paths.append(path)
     return paths
 
