@@ -126,3 +126,22 @@ def test_an_empty_stream_is_missing_at_every_tick() -> None:
     marker = PoseSeries(ticks, np.zeros((3, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
     rel, dropped = relative_pose(marker, empty, 100)
     assert len(rel) == 0 and dropped == 3
+
+
+def test_held_reference_is_pandas_forward_fill() -> None:
+    """θref held over gaps (pipeline.inputs._held) against pandas' ffill: leading NaN stay NaN,
+    a gap takes the last value before it, per column."""
+    import pandas as pd
+
+    from deflect_cli.pipeline.inputs import _held
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 4))
+    a[rng.random(a.shape) < 0.3] = np.nan
+    a[:5, 2] = np.nan
+    a[:, 3] = np.nan
+    a[7, 0] = -0.0
+    want = pd.DataFrame(a).ffill().to_numpy()
+    np.testing.assert_array_equal(_held(a), want)
+    assert np.signbit(_held(a)[7, 0]) == np.signbit(want[7, 0])
+    assert _held(np.zeros((0, 3))).shape == (0, 3)

@@ -191,7 +191,8 @@ def test_write_rows_chunking_equals_the_library_writer(chunk_size: int) -> None:
     buf = io.BytesIO()
     write_rows(buf, profile="ros2", library="x", schemas=schemas, channels=channels,
                log_time=stamps, publish_time=stamps + 1,
-               blocks=[RowBlock(2, b, seq), RowBlock(1, a, seq * 2), RowBlock(2, a, seq)],
+               blocks=[RowBlock.of(2, b, seq), RowBlock.of(1, a, seq * 2),
+                       RowBlock.of(2, a, seq)],
                chunk_size=chunk_size)
     ref = io.BytesIO()
     w = Writer(ref, compression=CompressionType.ZSTD, chunk_size=chunk_size)

@@ -152,10 +152,10 @@ def test_writers_replace_an_earlier_report(tmp_path: Path) -> None:
     out = tmp_path / "out"
     _previous_report(out)
     (out / "notes.txt").write_text("mine")
-    est = pd.DataFrame({"stamp_ns": np.arange(3, dtype=np.int64), "t": [0.0, 1.0, 2.0]})
+    columns = {"stamp_ns": np.arange(3, dtype=np.int64), "t": np.array([0.0, 1.0, 2.0])}
     cfg = SimpleNamespace(report=SimpleNamespace(frames=(), plots=False, mcap=False),
                           to_toml=lambda: "", source=None)
-    result = SimpleNamespace(config=cfg, estimate=est, summary={"ticks": 3})
+    result = SimpleNamespace(config=cfg, columns=columns, summary={"ticks": 3})
     written = report.write_run(result, out)  # type: ignore[arg-type]
     assert sorted(p.name for p in written) == ["config.toml", "estimate.csv", "summary.json"]
     left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())

@@ -179,3 +179,26 @@ def test_run_takes_several_recordings_one_folder_each(recording, tmp_path):
     code, _, err = deflect("run", str(IMUS), str(short), "-o", str(tmp_path / "one"), "-q",
                            "--set", "filter.particles=64", "--set", "report.plots=false")
     assert code == 0 and (tmp_path / "one" / "estimate.csv").is_file(), err
+
+
+def test_a_run_without_plots_imports_no_plotting_or_table_library(recording, tmp_path):
+    """What `deflect run` pays at start-up: pandas, matplotlib, dask and rosbags' type stores
+    are imported only by the commands and outputs that use them (plots, compare's tables,
+    sweep's scheduler, the rosbags fallback reader), not by a run with the fast reader and no
+    plots; the report is complete all the same."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "r"
+    code = ("import sys\nfrom deflect_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "heavy = ('pandas', 'matplotlib', 'dask', 'distributed', 'rosbags.typesys.stores')\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in heavy[:4]"
+            " or m.startswith(heavy[4])))\n")
+    res = subprocess.run([sys.executable, "-c", code, "run", str(IMUS), str(recording), "-o",
+                          str(out), "-q", "--set", "filter.particles=64", "--set",
+                          "report.plots=false"], capture_output=True, text=True, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"
+    assert sorted(p.name for p in out.iterdir()) == ["config.toml", "estimate.csv",
+                                                     "estimate.mcap", "summary.json"]

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import IO
 
@@ -144,12 +144,21 @@ def _map(m: Mapping[str, str]) -> bytes:
 
 @dataclass
 class RowBlock:
-    """One message per tick on ``channel`` (1-based, in registration order): ``data[t]`` the
-    payload of tick t (T, L) uint8, sequence numbers ``sequence`` (T,)."""
+    """One message per tick on ``channel`` (1-based, in registration order), each ``length``
+    bytes: ``make(a, b)`` the payloads of ticks a..b-1 (b - a, length) uint8 (made a chunk at a
+    time, so that the file's messages are never all in memory), sequence numbers ``sequence``
+    (T,)."""
 
     channel: int
-    data: NDArray[np.uint8]
+    length: int
+    make: Callable[[int, int], NDArray[np.uint8]] = field(repr=False)
     sequence: NDArray[np.int64] = field(repr=False)
+
+    @classmethod
+    def of(cls, channel: int, data: NDArray[np.uint8], sequence: NDArray[np.int64]
+           ) -> RowBlock:
+        """A block whose payloads are the rows of ``data`` (T, L)."""
+        return cls(channel, int(data.shape[1]), lambda a, b: data[a:b], sequence)
 
 
 def write_rows(fh: IO[bytes], *, profile: str, library: str,
@@ -168,36 +177,46 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
     """
     import zstandard
 
-    T = int(np.asarray(log_time).shape[0])
+    log_time = np.asarray(log_time, dtype=np.int64)
+    publish_time = np.asarray(publish_time, dtype=np.int64)
+    T = int(log_time.shape[0])
     B = len(blocks)
-    lengths = [_MESSAGE_HEAD + b.data.shape[1] for b in blocks]
-    W = sum(lengths)
-    rows = np.empty((T, W), dtype=np.uint8)
+    for b in blocks:
+        if b.sequence.shape[0] != T:
+            raise ValueError(f"channel {b.channel}: {b.sequence.shape[0]} sequence numbers "
+                             f"for {T} ticks")
+    lengths = [_MESSAGE_HEAD + b.length for b in blocks]
+    W = sum(lengths)  # the records of one tick
     head = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"),
                      ("log", "<u8"), ("pub", "<u8")])  # packed: 31 bytes
     starts = np.cumsum([0, *lengths[:-1]]).astype(np.int64)
-    for b, at, n in zip(blocks, starts.tolist(), lengths, strict=True):
-        if b.data.shape[0] != T:
-            raise ValueError(f"channel {b.channel}: {b.data.shape[0]} rows for {T} ticks")
-        h = np.empty(T, dtype=head)
-        h["op"] = _MESSAGE
-        h["len"] = n - 9
-        h["ch"] = b.channel
-        h["seq"] = b.sequence
-        h["log"] = log_time
-        h["pub"] = publish_time
-        rows[:, at:at + _MESSAGE_HEAD] = h.view(np.uint8).reshape(T, _MESSAGE_HEAD)
-        rows[:, at + _MESSAGE_HEAD:at + n] = b.data
-    flat = rows.reshape(-1)
+
+    def rows(a: int, b: int) -> NDArray[np.uint8]:
+        """The message records of ticks a..b-1, (b - a) * W bytes."""
+        out = np.empty((b - a, W), dtype=np.uint8)
+        for blk, at, n in zip(blocks, starts.tolist(), lengths, strict=True):
+            h = np.empty(b - a, dtype=head)
+            h["op"] = _MESSAGE
+            h["len"] = n - 9
+            h["ch"] = blk.channel
+            h["seq"] = blk.sequence[a:b]
+            h["log"] = log_time[a:b]
+            h["pub"] = publish_time[a:b]
+            out[:, at:at + _MESSAGE_HEAD] = h.view(np.uint8).reshape(b - a, _MESSAGE_HEAD)
+            out[:, at + _MESSAGE_HEAD:at + n] = blk.make(a, b)
+        return out.reshape(-1)
+
     n_msg = T * B
-    # message k = (tick k // B, block k % B): its start in ``flat``, its channel and log time
+    # message k = (tick k // B, block k % B): its start in the stream of all records (W bytes
+    # a tick), its channel and log time
     msg_start = (np.arange(T, dtype=np.int64)[:, None] * W + starts[None, :]).reshape(-1)
     msg_end = msg_start + np.tile(np.asarray(lengths, dtype=np.int64), T)
     msg_channel = np.tile(np.asarray([b.channel for b in blocks], dtype=np.int64), T)
-    msg_time = np.repeat(np.asarray(log_time, dtype=np.int64), B)
+    msg_time = np.repeat(log_time, B)
 
-    out: list[bytes] = [_MAGIC, _record(_HEADER_OP, _str(profile) + _str(library))]
-    offset = sum(map(len, out))
+    start = _MAGIC + _record(_HEADER_OP, _str(profile) + _str(library))
+    fh.write(start)
+    offset = len(start)  # written so far; chunks are written as they are made
     schema_records = b"".join(
         _record(_SCHEMA, struct.pack("<H", k + 1) + _str(name) + _str(enc)
                 + struct.pack("<I", len(data)) + data)
@@ -216,7 +235,8 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
         i1 = int(np.searchsorted(msg_end, s - p + chunk_size, side="right"))
         i1 = min(i1, n_msg - 1)
         e = int(msg_end[i1])
-        data = (prefix if i0 == 0 else b"") + flat[s:e].tobytes()
+        ta, tb = s // W, -(-e // W)
+        data = (prefix if i0 == 0 else b"") + rows(ta, tb)[s - ta * W:e - ta * W].tobytes()
         sl = slice(i0, i1 + 1)
         t0, t1 = int(msg_time[sl].min()), int(msg_time[sl].max())
         t1 = max(t1, 0)
@@ -224,7 +244,7 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
         chunk = _record(_CHUNK, struct.pack("<QQQI", t0, t1, len(data), zlib.crc32(data))
                         + _str("zstd") + struct.pack("<Q", len(compressed)) + compressed)
         chunk_start = offset
-        out.append(chunk)
+        fh.write(chunk)
         offset += len(chunk)
         index_start = offset
         ch = msg_channel[sl]
@@ -241,7 +261,7 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
             index_offsets.append((c, index_start + pos))
             index_bytes.append(r)
             pos += len(r)
-        out += index_bytes
+        fh.write(b"".join(index_bytes))
         offset += pos
         offsets = b"".join(struct.pack("<HQ", c, o) for c, o in index_offsets)
         chunk_indexes.append(_record(_CHUNK_INDEX, struct.pack("<QQQQ", t0, t1, chunk_start,
@@ -251,7 +271,7 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
                                      + struct.pack("<QQ", len(compressed), len(data))))
         i0 = i1 + 1
     data_end = _record(_DATA_END, struct.pack("<I", 0))
-    out.append(data_end)
+    fh.write(data_end)
     offset += len(data_end)
 
     summary_start = offset
@@ -279,9 +299,7 @@ def write_rows(fh: IO[bytes], *, profile: str, library: str,
     crc = zlib.crc32(summary)
     crc = zlib.crc32(struct.pack("<BQQQ", _FOOTER, 20, summary_start if summary else 0,
                                  summary_offset_start), crc)
-    out.append(summary)
-    out.append(_record(_FOOTER, struct.pack("<QQI", summary_start if summary else 0,
-                                            summary_offset_start, crc)))
-    out.append(_MAGIC)
-    for part in out:
-        fh.write(part)
+    fh.write(summary)
+    fh.write(_record(_FOOTER, struct.pack("<QQI", summary_start if summary else 0,
+                                          summary_offset_start, crc)))
+    fh.write(_MAGIC)

@@ -641,15 +641,24 @@ def _mcap_str(b: U8, p: int) -> tuple[str, int]:
 
 class _Arena:
     """Decompressed chunks laid one after the other in shared buffers, so that a batch of them
-    is spans of one buffer (no copy to join them); a full buffer is left to its views."""
+    is spans of one buffer (no copy to join them); a full buffer is left to its views.
 
-    def __init__(self, size: int = 1 << 24) -> None:
+    ``on_full`` (a streamed read: the collector's flush) is called before a new buffer is
+    taken: the queued messages in the full one are handed on first, so that a batch never
+    spans two buffers (no copy to join it) and the full buffer is freed before the next one is
+    written (one arena resident, not two: -16 MB at the peak of a read)."""
+
+    def __init__(self, size: int = 1 << 24, on_full: Callable[[], None] | None = None) -> None:
         self.size = size
         self.buf: U8 | None = None
         self.at = 0
+        self.on_full = on_full
 
     def take(self, n: int) -> U8:
         if self.buf is None or self.at + n > self.buf.shape[0]:
+            if self.buf is not None and self.on_full is not None:
+                self.on_full()
+            self.buf = None  # the full one goes (once its views do) before the next is taken
             self.buf = np.empty(max(self.size, n), dtype=np.uint8)
             self.at = 0
         view = self.buf[self.at:self.at + n]
@@ -790,7 +799,7 @@ class _McapFile:
         buf, end = self.buf, self.buf.shape[0]
         wanted = _mcap_channels(self.meta, want, topic_list, topic_of)
         lut = _lut(wanted)
-        arena = _Arena()
+        arena = _Arena(on_full=col.flush if col.sink is not None else None)
         for cstart, t0, t1, counts in sorted(self.chunks):
             if not any(counts.get(c, 0) for c in wanted):
                 continue

@@ -8,10 +8,9 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from deflect_cli import sensors
 from deflect_cli.angles import wrap
@@ -21,6 +20,9 @@ from deflect_cli.errors import ConfigError, TopicError, UsageError
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS, Inputs, prepare
 from deflect_cli.pipeline.run import Progress, build_terms, run_filter
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def variant_configs(config: Config) -> list[tuple[str, Config]]:
@@ -60,6 +62,8 @@ class MethodResult:
 
 def score(inputs: Inputs, methods: Sequence[MethodResult]) -> pd.DataFrame:
     """``metrics.csv``: one row per method and scored frame."""
+    import pandas as pd
+
     robot = inputs.robot
     frames = list(inputs.truth_position)
     rows = []

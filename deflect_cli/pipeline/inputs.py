@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
 from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, ModelError, TopicError
@@ -202,8 +201,14 @@ def window(config: Config, ticks: np.ndarray, origin_ns: int, info: RecordingInf
 
 
 def _held(reference: np.ndarray) -> np.ndarray:
-    """Forward-fill each joint's reference over NaN gaps."""
-    return np.asarray(pd.DataFrame(reference).ffill().to_numpy(), dtype=float)
+    """Forward-fill each joint's reference over NaN gaps (leading NaN stay NaN): each entry
+    takes the row of the latest finite value of its column at or before it."""
+    a = np.asarray(reference, dtype=float)
+    if a.ndim != 2 or a.size == 0:
+        return a.copy()
+    rows = np.where(np.isnan(a), 0, np.arange(a.shape[0])[:, None])
+    np.maximum.accumulate(rows, axis=0, out=rows)
+    return np.asarray(np.take_along_axis(a, rows, axis=0))
 
 
 def prepare(config: Config, log: str | Path, truth: bool = False,

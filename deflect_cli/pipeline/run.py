@@ -1,5 +1,10 @@
 """``deflect run`` as a library function: the filter over a prepared recording, and the tables
-its report is written from (estimate, summary). Nothing here prints or writes files."""
+its report is written from (estimate, summary). Nothing here prints or writes files.
+
+The estimate is kept as its columns (name -> (T,) array, in estimate.csv's order): the report's
+writers read those; :attr:`RunResult.estimate` is the same table as a pandas DataFrame, made when
+first asked for (pandas costs ~0.3 s and ~30 MB to import, which a run without plots does not
+need)."""
 
 from __future__ import annotations
 
@@ -7,13 +12,12 @@ import math
 import platform
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from deflect_cli import __version__
 from deflect_cli.angles import wrap
@@ -23,6 +27,9 @@ from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import Inputs, prepare
 from deflect_cli.sensors.base import Term
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 Progress = Callable[[int, int], None]
 
@@ -140,8 +147,10 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
                   gravity=g)
 
 
-def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.DataFrame:
-    """``estimate.csv``'s table, columns in DESIGN.md's order."""
+def estimate_columns(config: Config, inputs: Inputs, result: FilterResult
+                     ) -> dict[str, np.ndarray]:
+    """``estimate.csv``'s columns in DESIGN.md's order: name -> (T,) array (``stamp_ns``
+    int64, the others float64)."""
     robot = inputs.robot
     n = result.steps  # all ticks, or those done before an interrupt
     stamps = inputs.table.stamp_ns[:n]
@@ -164,7 +173,15 @@ def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.D
     cols["log_evidence_step"] = result.log_evidence_step
     for k, name in enumerate(result.terms):
         cols[f"loglik_{name}"] = result.loglik[:, k]
-    return pd.DataFrame(cols)
+    return {k: np.asarray(v, dtype=np.int64 if k == "stamp_ns" else np.float64)
+            for k, v in cols.items()}
+
+
+def estimate_frame(config: Config, inputs: Inputs, result: FilterResult) -> pd.DataFrame:
+    """``estimate.csv``'s table as a DataFrame, columns in DESIGN.md's order."""
+    import pandas as pd
+
+    return pd.DataFrame(estimate_columns(config, inputs, result))
 
 
 def versions() -> dict[str, str]:
@@ -247,24 +264,46 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
     }
 
 
-def check_finite(df: pd.DataFrame, what: str) -> None:
-    """Never silently wrong: refuse to report NaN or inf."""
-    num = df.select_dtypes(include=[np.number])
-    bad = ~np.isfinite(num.to_numpy(dtype=float))
-    if bad.any():
-        cols = [c for c, b in zip(num.columns, bad.any(axis=0), strict=True) if b]
+def check_finite(df: pd.DataFrame | Mapping[str, np.ndarray], what: str) -> None:
+    """Never silently wrong: refuse to report NaN or inf (in a DataFrame's numeric columns, or
+    a mapping's numeric arrays)."""
+    if isinstance(df, Mapping):
+        cols = [str(c) for c, v in df.items() if np.asarray(v).dtype.kind in "fc"
+                and not np.isfinite(v).all()]
+    else:
+        num = df.select_dtypes(include=[np.number])
+        bad = ~np.isfinite(num.to_numpy(dtype=float))
+        cols = [str(c) for c, b in zip(num.columns, bad.any(axis=0), strict=True) if b]
+    if cols:
         raise DeflectError(f"{what}: non-finite values in {', '.join(cols)} (a bug: please report)")
 
 
 @dataclass
 class RunResult:
-    """What ``deflect run`` computed: the inputs, the filter's output, and the report's tables."""
+    """What ``deflect run`` computed: the inputs, the filter's output, and the report's tables
+    (``columns``: estimate.csv's, name -> (T,) array; :attr:`estimate` the same as a
+    DataFrame)."""
 
     config: Config
     inputs: Inputs
     filter: FilterResult
-    estimate: pd.DataFrame
+    columns: dict[str, np.ndarray]
     summary: dict[str, Any]
+    _frame: Any = field(default=None, repr=False, compare=False)
+
+    @property
+    def estimate(self) -> pd.DataFrame:
+        """estimate.csv's table as a pandas DataFrame (made on first use)."""
+        if self._frame is None:
+            import pandas as pd
+
+            self._frame = pd.DataFrame(self.columns)
+        return self._frame
+
+    @property
+    def ticks(self) -> int:
+        """The rows of the estimate: the ticks done (all, or those before an interrupt)."""
+        return int(self.columns["stamp_ns"].shape[0])
 
     @property
     def interrupted(self) -> bool:
@@ -279,7 +318,7 @@ def run(config: Config, log: str | Path, progress: Progress | None = None) -> Ru
     result = run_filter(config, inputs, progress, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt
-    est = estimate_frame(config, inputs, result)
+    est = estimate_columns(config, inputs, result)
     check_finite(est, "estimate.csv")
     from deflect_cli.pipeline.calibrate import mis_mount_warnings
 

@@ -18,12 +18,21 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from deflect_cli.config import ReportConfig
-from deflect_cli.pipeline.compare import CompareResult
-from deflect_cli.pipeline.run import RunResult
-from deflect_cli.pipeline.sweep import SweepResult
-from deflect_cli.report.files import begin, csv_text, output_dir, prepare_out, write_atomic
+from deflect_cli.report.files import (
+    begin,
+    output_dir,
+    prepare_out,
+    write_atomic,
+    write_csv,
+)
+
+if TYPE_CHECKING:  # the results' modules (pandas for sweep's) are imported by their commands
+    from deflect_cli.pipeline.compare import CompareResult
+    from deflect_cli.pipeline.run import RunResult
+    from deflect_cli.pipeline.sweep import SweepResult
 
 __all__ = ["COMPARE_WRITERS", "RUN_WRITERS", "output_dir", "plot_format", "prepare_out",
            "write_atomic", "write_compare", "write_run", "write_sweep"]
@@ -60,7 +69,7 @@ def plot_format(report: ReportConfig) -> str:
 
 def run_estimate(result: RunResult, out: Path) -> list[Path]:
     path = out / "estimate.csv"
-    write_atomic(path, csv_text(result.estimate, FLOAT_FORMAT))
+    write_csv(path, result.columns, FLOAT_FORMAT)
     return [path]
 
 
@@ -82,21 +91,21 @@ def run_config(result: RunResult, out: Path) -> list[Path]:
 def run_mcap(result: RunResult, out: Path) -> list[Path]:
     from deflect_cli.report.recording import write_estimate_mcap
 
-    return [write_estimate_mcap(out / "estimate.mcap", result.estimate, result.inputs.robot,
+    return [write_estimate_mcap(out / "estimate.mcap", result.columns, result.inputs.robot,
                                 result.config.report.frames)]
 
 
 def run_tum(result: RunResult, out: Path) -> list[Path]:
     from deflect_cli.report.recording import write_tum
 
-    return write_tum(out / "tum", result.estimate, result.config.report.frames)
+    return write_tum(out / "tum", result.columns, result.config.report.frames)
 
 
 def run_plots(result: RunResult, out: Path) -> list[Path]:
     from deflect_cli.report.plots import plot_run
 
     inputs = result.inputs
-    n = len(result.estimate)  # the ticks done (all, or those before an interrupt)
+    n = result.ticks  # the ticks done (all, or those before an interrupt)
     truth_joints = None if inputs.truth_joints is None else inputs.truth_joints[:n]
     truth_position = {f: p[:n] for f, p in inputs.truth_position.items()
                       if f in result.config.report.frames}
@@ -147,7 +156,7 @@ def compare_errors(result: CompareResult, out: Path) -> list[Path]:
     from deflect_cli.report.tables import errors_table
 
     path = out / "errors.csv"
-    write_atomic(path, csv_text(errors_table(result), FLOAT_FORMAT))
+    write_csv(path, errors_table(result), FLOAT_FORMAT)
     return [path]
 
 
@@ -159,7 +168,7 @@ def compare_estimates(result: CompareResult, out: Path) -> list[Path]:
     paths = []
     for name, table in method_estimates(result).items():
         path = folder / method_filename(name)
-        write_atomic(path, csv_text(table, FLOAT_FORMAT))
+        write_csv(path, table, FLOAT_FORMAT)
         paths.append(path)
     return paths
 

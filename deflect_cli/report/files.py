@@ -24,7 +24,7 @@ import contextlib
 import os
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -33,8 +33,8 @@ from deflect_cli.errors import UsageError
 if TYPE_CHECKING:
     import pandas as pd
 
-__all__ = ["OUTPUTS", "atomic_open", "begin", "clear_outputs", "csv_text", "file_mode",
-           "output_dir", "prepare_out", "umask", "write_atomic"]
+__all__ = ["OUTPUTS", "atomic_open", "begin", "clear_outputs", "csv_parts", "csv_text",
+           "file_mode", "output_dir", "prepare_out", "umask", "write_atomic", "write_csv"]
 
 _PLOT_EXTS = ("png", "pdf", "svg")
 _RUN_PLOTS = ("joints", "frames", "ess")
@@ -104,30 +104,55 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         fh.write(data)
 
 
-def csv_text(df: pd.DataFrame, float_format: str) -> str:
-    """``df.to_csv(index=False, float_format=float_format)``, the same text, ~5x faster for the
-    tables deflect writes: int64 and float64 columns whose values are finite and whose names
-    need no quoting are formatted a row at a time with one ``%`` format (pandas formats value by
-    value through its formatter objects). Any other table goes to pandas."""
+def csv_text(table: pd.DataFrame | Mapping[str, Any], float_format: str) -> str:
+    """``DataFrame(table).to_csv(index=False, float_format=float_format)`` (see
+    :func:`csv_parts`)."""
+    return "".join(csv_parts(table, float_format))
+
+
+def write_csv(path: Path, table: pd.DataFrame | Mapping[str, Any], float_format: str) -> None:
+    """:func:`csv_text` into ``path``, whole or absent, written a block of rows at a time."""
+    with atomic_open(path, "w") as fh:
+        for part in csv_parts(table, float_format):
+            fh.write(part)
+
+
+def csv_parts(table: pd.DataFrame | Mapping[str, Any], float_format: str) -> Iterator[str]:
+    """``DataFrame(table).to_csv(index=False, float_format=float_format)``, the same text in
+    parts,
+    ~4x faster for the tables deflect writes: when every column is int64 or float64, every
+    value finite and no name needs quoting, each row is formatted with one ``%`` format
+    (pandas formats value by value through its formatter objects), a block of rows at a time
+    (the rows' Python floats are the temporaries). Any other table goes to pandas. ``table``:
+    a DataFrame, or columns (name -> (T,) array, in order)."""
     import numpy as np
 
-    names = [str(c) for c in df.columns]
-    kinds = [df[c].dtype for c in df.columns]
-    plain = all(not any(ch in n for ch in ',"\r\n') and n == n.strip() and n
-                for n in names)
-    if not (plain and len(set(names)) == len(names) and len(names)
-            and all(k == np.int64 or k == np.float64 for k in kinds)):
-        return str(df.to_csv(index=False, float_format=float_format))
-    floats = [c for c, k in zip(df.columns, kinds, strict=True) if k == np.float64]
-    fvals = df[floats].to_numpy(dtype=np.float64) if floats else np.zeros((len(df), 0))
-    if not np.isfinite(fvals).all():  # pandas writes NaN as "", inf by its own rules
-        return str(df.to_csv(index=False, float_format=float_format))
-    # one row: every column's value in order, ints with %d; the columns gathered into one
-    # object array per row keeps the order without per-value work in Python
+    if isinstance(table, Mapping):
+        names = [str(c) for c in table]
+        cols = [np.asarray(v) for v in table.values()]
+    else:
+        names = [str(c) for c in table.columns]
+        cols = [table[c].to_numpy() for c in table.columns]
+    kinds = [c.dtype for c in cols]
+    plain = all(n and n == n.strip() and not any(ch in n for ch in ',"\r\n') for n in names)
+    fast = (plain and len(set(names)) == len(names) and bool(names)
+            and all(k == np.int64 or k == np.float64 for k in kinds)
+            and len({c.shape for c in cols}) == 1 and cols[0].ndim == 1
+            and all(np.isfinite(c).all() for c, k in zip(cols, kinds, strict=True)
+                    if k == np.float64))
+    if not fast:  # pandas writes NaN as "", inf by its own rules, quotes names
+        if isinstance(table, Mapping):
+            import pandas
+
+            table = pandas.DataFrame(dict(table))
+        yield str(table.to_csv(index=False, float_format=float_format))
+        return
     fmt = ",".join("%d" if k == np.int64 else float_format for k in kinds) + "\n"
-    cols = [df[c].to_numpy() for c in df.columns]
-    rows = zip(*[c.tolist() for c in cols], strict=True)
-    return ",".join(names) + "\n" + "".join(fmt % r for r in rows)
+    yield ",".join(names) + "\n"
+    T, block = cols[0].shape[0], 2048
+    for a in range(0, T, block):
+        rows = zip(*[c[a:a + block].tolist() for c in cols], strict=True)
+        yield "".join([fmt % r for r in rows])
 
 
 def _owned_files(out: Path) -> list[Path]:

@@ -30,14 +30,23 @@ Both are written whole (a temporary file, then a rename).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Union
 
 import numpy as np
-import pandas as pd
 
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.report.files import atomic_open
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from deflect_cli.io.mcaprows import RowBlock
+
+#: estimate.csv's table: a DataFrame, or its columns (name -> (T,) array; ``RunResult.columns``)
+Estimate = Union["pd.DataFrame", Mapping[str, Any]]
 
 __all__ = ["JOINT_STATES", "JOINT_STATES_HI", "JOINT_STATES_LO", "TF_PREFIX", "TF_TOPIC",
            "base_frame", "joint_positions", "write_estimate_mcap", "write_tum"]
@@ -62,14 +71,28 @@ def base_frame(robot: RobotModel) -> str:
     return frames[1] if len(frames) > 1 else frames[0]
 
 
-def joint_positions(robot: RobotModel, estimate: pd.DataFrame,
+def _col(estimate: Estimate, name: str) -> np.ndarray:
+    return np.asarray(estimate[name], dtype=np.float64)
+
+
+def _stamps(estimate: Estimate) -> np.ndarray:
+    return np.asarray(estimate["stamp_ns"], dtype=np.int64)
+
+
+def _rows(estimate: Estimate) -> int:
+    if isinstance(estimate, Mapping):
+        return len(next(iter(estimate.values()), ()))
+    return len(estimate)
+
+
+def joint_positions(robot: RobotModel, estimate: Estimate,
                     suffix: str = "") -> tuple[list[str], np.ndarray]:
     """Every movable joint's name and its value per tick (T, n): the state joints from
     estimate.csv's column ``J + suffix`` (``""``, ``"_lo"``, ``"_hi"``), the others held."""
     model = robot.model
     names: list[str] = []
     cols: list[np.ndarray] = []
-    T = len(estimate)
+    T = _rows(estimate)
     state = set(robot.joints)
     for jid in range(1, model.njoints):
         name = str(model.names[jid])
@@ -77,7 +100,7 @@ def joint_positions(robot: RobotModel, estimate: pd.DataFrame,
         if jm.nq not in (1, 2):
             continue  # a floating or planar joint has no JointState entry
         if name in state:
-            cols.append(estimate[f"{name}{suffix}"].to_numpy(dtype=np.float64))
+            cols.append(_col(estimate, f"{name}{suffix}"))
         else:
             q = robot.q_hold[jm.idx_q: jm.idx_q + jm.nq]
             value = float(q[0]) if jm.nq == 1 else float(np.arctan2(q[1], q[0]))
@@ -87,10 +110,10 @@ def joint_positions(robot: RobotModel, estimate: pd.DataFrame,
     return names, values
 
 
-def _joint_state_rows(stamps: np.ndarray, names: Sequence[str],
-                      values: np.ndarray) -> np.ndarray:
+def _joint_state_rows(stamps: np.ndarray, names: Sequence[str], values: np.ndarray,
+                      ticks: slice = slice(None)) -> np.ndarray:
     """``sensor_msgs/msg/JointState`` per tick (T, L) CDR bytes: header (stamp, frame ""),
-    the names, the positions ``values`` (T, n), no velocity or effort."""
+    the names, the positions ``values`` (T, n), no velocity or effort; of ``ticks`` only."""
     from deflect_cli.io.mcaprows import CdrTemplate
 
     cdr = CdrTemplate()
@@ -103,13 +126,16 @@ def _joint_state_rows(stamps: np.ndarray, names: Sequence[str],
     pos = cdr.float64s(len(names))
     cdr.uint32(0)  # velocity
     cdr.uint32(0)  # effort
-    return cdr.fill(len(stamps), stamps, [stamp], [(pos, values)])
+    st = stamps[ticks]
+    return cdr.fill(len(st), st, [stamp], [(pos, values[ticks])])
 
 
 def _tf_rows(stamps: np.ndarray, parent: str,
-             poses: Sequence[tuple[str, np.ndarray, np.ndarray]]) -> np.ndarray:
+             poses: Sequence[tuple[str, np.ndarray, np.ndarray]],
+             ticks: slice = slice(None)) -> np.ndarray:
     """``tf2_msgs/msg/TFMessage`` per tick (T, L) CDR bytes: one transform per pose (child,
-    positions (T, 3), quaternions xyzw (T, 4)), each stamped with the tick, parent ``parent``."""
+    positions (T, 3), quaternions xyzw (T, 4)), each stamped with the tick, parent ``parent``;
+    of ``ticks`` only."""
     from deflect_cli.io.mcaprows import CdrTemplate
 
     cdr = CdrTemplate()
@@ -120,24 +146,29 @@ def _tf_rows(stamps: np.ndarray, parent: str,
         stamp_at.append(cdr.stamp())
         cdr.string(parent)
         cdr.string(child)
-        values.append((cdr.float64s(3), p))
-        values.append((cdr.float64s(4), q))
-    return cdr.fill(len(stamps), stamps, stamp_at, values)
+        values.append((cdr.float64s(3), p[ticks]))
+        values.append((cdr.float64s(4), q[ticks]))
+    st = stamps[ticks]
+    return cdr.fill(len(st), st, stamp_at, values)
 
 
-def write_estimate_mcap(path: Path, estimate: pd.DataFrame, robot: RobotModel,
+def _block(channel: int, sequence: np.ndarray, rows: Callable[..., np.ndarray]) -> RowBlock:
+    """A bulk writer's block whose payloads ``rows(ticks=slice(a, b))`` makes a chunk at a
+    time (their length from one tick's)."""
+    from deflect_cli.io.mcaprows import RowBlock
+
+    length = int(rows(ticks=slice(0, 1)).shape[1])
+    return RowBlock(channel, length, lambda a, b: rows(ticks=slice(a, b)), sequence)
+
+
+def write_estimate_mcap(path: Path, estimate: Estimate, robot: RobotModel,
                         frames: Sequence[str]) -> Path:
     """``estimate.mcap`` from estimate.csv's table (see the module docstring). The messages are
     serialised in bulk (:mod:`deflect_cli.io.mcaprows`): the same bytes as rosbags' serialiser
     and mcap's writer give, message by message."""
-    from deflect_cli.io.mcaprows import (
-        JOINT_STATE_MSGDEF,
-        TFMESSAGE_MSGDEF,
-        RowBlock,
-        write_rows,
-    )
+    from deflect_cli.io.mcaprows import JOINT_STATE_MSGDEF, TFMESSAGE_MSGDEF, write_rows
 
-    stamps = estimate["stamp_ns"].to_numpy(dtype=np.int64)
+    stamps = _stamps(estimate)
     T = len(stamps)
     sequence = np.arange(1, T + 1, dtype=np.int64)
     joint_topics = [(JOINT_STATES, ""), (JOINT_STATES_LO, "_lo"), (JOINT_STATES_HI, "_hi")]
@@ -148,32 +179,31 @@ def write_estimate_mcap(path: Path, estimate: pd.DataFrame, robot: RobotModel,
     for topic, sfx in joint_topics:
         names, values = joint_positions(robot, estimate, sfx)
         channels.append((topic, "cdr", 1, qos))
-        blocks.append(RowBlock(len(channels), _joint_state_rows(stamps, names, values),
-                               sequence))
+        blocks.append(_block(len(channels), sequence, functools.partial(
+            _joint_state_rows, stamps, names, values)))
     if frames:
         poses = []
         for f in frames:
-            p = estimate[[f"{f}_{c}" for c in "xyz"]].to_numpy(dtype=np.float64)
-            if all(f"{f}_{c}" in estimate.columns for c in _QUAT):
-                q = estimate[[f"{f}_{c}" for c in _QUAT]].to_numpy(dtype=np.float64)
+            p = np.column_stack([_col(estimate, f"{f}_{c}") for c in "xyz"])
+            if all(f"{f}_{c}" in estimate for c in _QUAT):
+                q = np.column_stack([_col(estimate, f"{f}_{c}") for c in _QUAT])
             else:  # an estimate table without orientations: identity, not a guess
                 q = np.tile([0.0, 0.0, 0.0, 1.0], (T, 1))
             poses.append((TF_PREFIX + f, p, q))
         schemas.append((_TFMESSAGE, "ros2msg", TFMESSAGE_MSGDEF.encode()))
         channels.append((TF_TOPIC, "cdr", 2, qos))
-        blocks.append(RowBlock(len(channels), _tf_rows(stamps, base_frame(robot), poses),
-                               sequence))
+        blocks.append(_block(len(channels), sequence, functools.partial(
+            _tf_rows, stamps, base_frame(robot), poses)))
     with atomic_open(path, "wb") as fh:
         write_rows(fh, profile="ros2", library="deflect", schemas=schemas, channels=channels,
                    log_time=stamps, publish_time=stamps, blocks=blocks)
     return path
 
 
-def tum_lines(estimate: pd.DataFrame, frame: str) -> str:
+def tum_lines(estimate: Estimate, frame: str) -> str:
     """One report frame's TUM trajectory text (see the module docstring)."""
-    stamps = estimate["stamp_ns"].to_numpy(dtype=np.int64)
-    cols = [f"{frame}_{c}" for c in ("x", "y", "z", *_QUAT)]
-    values = estimate[cols].to_numpy(dtype=np.float64)
+    stamps = _stamps(estimate)
+    values = np.column_stack([_col(estimate, f"{frame}_{c}") for c in ("x", "y", "z", *_QUAT)])
     lines = ["# timestamp tx ty tz qx qy qz qw"]
     for ns, row in zip(stamps.tolist(), values, strict=True):
         sec, frac = divmod(int(ns), 1_000_000_000)
@@ -181,7 +211,7 @@ def tum_lines(estimate: pd.DataFrame, frame: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_tum(out_dir: Path, estimate: pd.DataFrame, frames: Sequence[str]) -> list[Path]:
+def write_tum(out_dir: Path, estimate: Estimate, frames: Sequence[str]) -> list[Path]:
     """``OUT_DIR/F.tum`` per report frame."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
