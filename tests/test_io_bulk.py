@@ -461,3 +461,42 @@ def test_stamps_are_the_series_stamps(recordings: dict[str, Path]) -> None:
         assert tab.stamp_ns.tolist() == imu.stamp_ns.tolist()  # type: ignore[attr-defined]
         assert tab.frames == ("link2_imu",)
         assert int(tab.stamp_ns[0]) >= T0
+
+
+def test_imu_rows_follow_the_numpy_rules() -> None:
+    """The fused Imu pass (bulk.imu_rows) against the decoder's numpy rules, _imu_reason and
+    _has_orientation, on rows with every case: non-finite, huge (overflowing) and zero values,
+    the -1 covariance flag, an all-zero quaternion; on all rows and on a subset."""
+    from deflect_cli.io import decode
+    from deflect_cli.io.bulk import ImuTable, imu_rows
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    vals = rng.normal(size=(n, 3 + 9 + 3 + 9 + 3 + 9 + 4)) * 10
+    g, a, q = vals[:, 0:3], vals[:, 12:15], vals[:, 24:28]
+    cov = vals[:, 28:37]
+    pick = rng.random(n)
+    g[pick < 0.05, 1] = np.nan
+    a[(pick > 0.05) & (pick < 0.1), 2] = np.inf
+    g[(pick > 0.1) & (pick < 0.15), 0] = 1e200  # g² overflows to inf
+    a[(pick > 0.15) & (pick < 0.2)] = 0.0
+    a[(pick > 0.2) & (pick < 0.25), 0] = 600.0
+    cov[pick > 0.8, 0] = -1.0
+    q[(pick > 0.7) & (pick < 0.75)] = 0.0
+    q[(pick > 0.6) & (pick < 0.65), 3] = np.nan
+    t = ImuTable(ok=np.ones(n, bool), stamp_ns=np.arange(n, dtype=np.int64),
+                 frame_id=np.zeros(n, np.int32), frames=("",), orientation=q,
+                 orientation_covariance=cov, angular_velocity=g,
+                 angular_velocity_covariance=vals[:, 3:12], linear_acceleration=a,
+                 linear_acceleration_covariance=vals[:, 15:24])
+    codes = (decode.NAN, decode.IMPLAUSIBLE, decode.ZERO_ACCEL)
+    for rows in (np.arange(n), np.flatnonzero(rng.random(n) < 0.5)):
+        v, why = imu_rows(t, rows, decode.MAX_GYRO, decode.MAX_ACCEL, codes)
+        np.testing.assert_array_equal(why, decode._imu_reason(g[rows], a[rows]))
+        has = decode._has_orientation(q[rows], cov[rows, 0])
+        np.testing.assert_array_equal(v[:, 10], has.astype(float))
+        np.testing.assert_array_equal(v[:, 0:3], g[rows])
+        np.testing.assert_array_equal(v[:, 3:6], a[rows])
+        np.testing.assert_array_equal(v[has, 6:10], q[rows][has])
+        assert np.isnan(v[~has, 6:10]).all()
+        assert {int(c) for c in why} == {0, *codes}

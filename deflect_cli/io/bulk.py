@@ -63,6 +63,7 @@ from .msgtypes import (
 __all__ = [
     "BULK_TYPES",
     "ImuTable",
+    "imu_rows",
     "JointStateTable",
     "OdometryTable",
     "Packed",
@@ -858,6 +859,49 @@ def _decode_tf(p: Packed, ros1: bool) -> TFTable:
 #: message types with a bulk decoder
 BULK_TYPES = (IMU, JOINT_STATE, POSE_STAMPED, POSE_COV_STAMPED, TRANSFORM_STAMPED, ODOMETRY,
               TFMESSAGE)
+
+
+@numba.njit(cache=True)
+def _k_imu_rows(g, a, q, cov0, rows, max_g2, max_a2, nan, implausible, zero_accel, v, why):  # type: ignore[no-untyped-def]  # noqa: E501
+    for k in range(rows.shape[0]):
+        i = rows[k]
+        g0, g1, g2 = g[i, 0], g[i, 1], g[i, 2]
+        a0, a1, a2 = a[i, 0], a[i, 1], a[i, 2]
+        code = np.uint8(0)
+        if not (np.isfinite(g0) and np.isfinite(g1) and np.isfinite(g2) and np.isfinite(a0)
+                and np.isfinite(a1) and np.isfinite(a2)):
+            code = nan
+        elif (g0 * g0 + g1 * g1 + g2 * g2 > max_g2) or (a0 * a0 + a1 * a1 + a2 * a2 > max_a2):
+            code = implausible
+        elif a0 == 0.0 and a1 == 0.0 and a2 == 0.0:
+            code = zero_accel
+        why[k] = code
+        q0, q1, q2, q3 = q[i, 0], q[i, 1], q[i, 2], q[i, 3]
+        has = (cov0[i] != -1.0 and np.isfinite(q0) and np.isfinite(q1) and np.isfinite(q2)
+               and np.isfinite(q3) and (q0 != 0.0 or q1 != 0.0 or q2 != 0.0 or q3 != 0.0))
+        v[k, 0], v[k, 1], v[k, 2] = g0, g1, g2
+        v[k, 3], v[k, 4], v[k, 5] = a0, a1, a2
+        if has:
+            v[k, 6], v[k, 7], v[k, 8], v[k, 9], v[k, 10] = q0, q1, q2, q3, 1.0
+        else:
+            v[k, 6], v[k, 7], v[k, 8], v[k, 9], v[k, 10] = np.nan, np.nan, np.nan, np.nan, 0.0
+
+
+def imu_rows(table: ImuTable, rows: NDArray[np.int64], max_gyro: float, max_accel: float,
+             codes: tuple[int, int, int]) -> tuple[F64, NDArray[np.uint8]]:
+    """An Imu table's ``rows`` as reader rows, in one pass: (n, 11) gyro 3, accel 3,
+    orientation 4 (NaN where the message gives none: covariance[0] = -1, non-finite or all
+    zeros), 1.0 where it gives one; and per row a reason code (``codes``: non-finite values,
+    implausible magnitudes (|gyro|² > max_gyro², |accel|² > max_accel²), a zero accelerometer;
+    else 0), the first that applies, as :mod:`deflect_cli.io.decode` defines them."""
+    n = rows.shape[0]
+    v = np.empty((n, 11))
+    why = np.empty(n, dtype=np.uint8)
+    nan, implausible, zero = (np.uint8(c) for c in codes)
+    _k_imu_rows(table.angular_velocity, table.linear_acceleration, table.orientation,
+                np.ascontiguousarray(table.orientation_covariance[:, 0]), rows,
+                max_gyro * max_gyro, max_accel * max_accel, nan, implausible, zero, v, why)
+    return v, why
 
 
 def decode_bulk(

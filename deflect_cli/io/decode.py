@@ -506,20 +506,15 @@ class ImuDecoder(Decoder):
         self.vals.items.extend(row)
 
     def add_bulk(self, table: Any, log_ns: np.ndarray) -> None:
+        from .bulk import imu_rows
+
         rows = _ok_rows(self, table)
         if rows is None:
             return
-        g = np.asarray(table.angular_velocity)[rows]
-        a = np.asarray(table.linear_acceleration)[rows]
-        q = np.asarray(table.orientation)[rows]
-        has_q = _has_orientation(q, np.asarray(table.orientation_covariance)[rows, 0])
-        v = np.empty((g.shape[0], 11))
-        v[:, 0:3], v[:, 3:6], v[:, 6:10] = g, a, q
-        if not has_q.all():
-            v[~has_q, 6:10] = np.nan
-        v[:, 10] = has_q
-        self._stamps(np.asarray(table.stamp_ns)[rows], np.asarray(log_ns)[rows],
-                     _imu_reason(g, a))
+        # one compiled pass: the rows (_has_orientation's rule) and reasons (_imu_reason's)
+        idx = np.arange(len(table.ok)) if isinstance(rows, slice) else rows
+        v, why = imu_rows(table, idx, MAX_GYRO, MAX_ACCEL, (NAN, IMPLAUSIBLE, ZERO_ACCEL))
+        self._stamps(np.asarray(table.stamp_ns)[rows], np.asarray(log_ns)[rows], why)
         self.vals.block(v)
 
     def values(self) -> np.ndarray:

@@ -1137,8 +1137,10 @@ def _db3_rows(path: Path, db: Any, tkey: dict[int, int]
     for tid, k in tkey.items():
         lut[tid] = k
     rows = rows[(rows[:, 1] >= 0) & (lut[np.maximum(rows[:, 1], 0)] >= 0)]
-    # the query scans timestamp_idx, whose entries are ordered by (timestamp, rowid)
-    rows = rows[np.lexsort((rows[:, 0], rows[:, 2]))]
+    # the query scans timestamp_idx, whose entries are ordered by (timestamp, rowid); the
+    # leaves give rowid order, which a bag written in time order already is (no sort then)
+    if not _in_order(np.zeros(rows.shape[0], np.int64), rows[:, 2], rows[:, 0]):
+        rows = rows[np.lexsort((rows[:, 0], rows[:, 2]))]
     return buf, rows, page_size, usable, lut
 
 
