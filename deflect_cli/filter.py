@@ -734,9 +734,9 @@ class ParticleFilter:
                 float(self.settings.level), SCHEME_IDS[self.settings.resampling],
                 float(self.settings.resample_below), 1.0 / N, float(-np.log(N)),
                 np.zeros(m * N + 1, dtype=np.uint32), np.zeros(E * N + 1, dtype=np.uint32),
-                np.zeros(N), sc["d"], sc["bins"], sc["finite"], sc["bmax"], sc["btot"],
-                sc["bss"], sc["tpart"], sc["cpart"], sc["dmin"], sc["dmax"], sc["hist"],
-                sc["qbuf"]]
+                np.zeros(N), sc["rcum"], sc["rup"], sc["ridx"], sc["d"], sc["bins"],
+                sc["finite"], sc["bmax"], sc["btot"], sc["bss"], sc["tpart"], sc["cpart"],
+                sc["dmin"], sc["dmax"], sc["hist"], sc["qbuf"]]
 
 
 def chunk_ticks(N: int) -> int:

@@ -62,7 +62,13 @@ from deflect_cli.fastmath import FLAGS, sincos
 from deflect_cli.fastmath import wrap as fm_wrap
 from deflect_cli.kinematics import fk_kernel
 from deflect_cli.noise import add_noise_range
-from deflect_cli.resampling import _cumsum, _inverse_cdf, _residual_finish, _residual_split, _strata
+from deflect_cli.resampling import (
+    _cumsum,
+    _inverse_cdf,
+    _residual_finish,
+    _residual_split,
+    _strata_into,
+)
 from deflect_cli.sensors.kernels import term_kernel
 
 #: particles per block (a compile-time constant; see the module docstring)
@@ -563,18 +569,20 @@ def log_block(w, logw, n0, n1):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _ancestors(scheme, bitgen, w, U):  # type: ignore[no-untyped-def]
+def _ancestors(scheme, bitgen, w, U, cum, up, idx):  # type: ignore[no-untyped-def]
     # resampling.SCHEMES with the uniforms drawn from the PCG64 state ``bitgen`` as numpy
-    # draws them there
+    # draws them there; the stratified ones into ``idx`` with the scratch ``cum``, ``up``
     N = w.shape[0]
     if scheme == 0:  # stratified
         draw_doubles(bitgen, U, N)
-        return _strata(w, U)
+        _strata_into(w, U, cum, up, idx)
+        return idx
     if scheme == 1:  # systematic
         draw_doubles(bitgen, U, 1)
         for i in range(1, N):
             U[i] = U[0]
-        return _strata(w, U)
+        _strata_into(w, U, cum, up, idx)
+        return idx
     if scheme == 2:  # multinomial
         draw_doubles(bitgen, U, N)
         return _inverse_cdf(_cumsum(w), np.sort(U))
@@ -628,8 +636,9 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
               e_step, e_z, has_fk, fk_args, work, kid, obs_off, frames, kappa, vm_norm, Linv,
               g_norm, A, b_norm, weighed, level, scheme, resample_below, w_uniform, logw_uniform,
-              words, e_words, U, d, bins, finite, bmax, btot, bss, tpart, cpart, dmin, dmax,
-              hist, qbuf, out_mean, out_lo, out_hi, out_ess, out_inc, out_loglik, counts):
+              words, e_words, U, rcum, rup, ridx, d, bins, finite, bmax, btot, bss, tpart,
+              cpart, dmin, dmax, hist, qbuf, out_mean, out_lo, out_hi, out_ess, out_inc,
+              out_loglik, counts):
     """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call,
     drawing from ``bitgen`` (:func:`pcg_state`, advanced in place);
     the rows go to ``out_*[t − T0]``. ``counts``: low-ESS ticks, collapsed ticks, then each
@@ -762,7 +771,7 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
             counts[0] += 1
         # resample: every step by default, else when ESS < resample_below · N
         if resample_below >= 1.0 or ess < resample_below * N:
-            idx = _ancestors(scheme, bitgen, w, U)
+            idx = _ancestors(scheme, bitgen, w, U, rcum, rup, ridx)
             if parallel:
                 for b in numba.prange(nb):
                     n0 = b * BLOCK
@@ -875,11 +884,12 @@ def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart, q
 
 
 def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
-    """The per-block scratch of the weigh and summary pieces for m joints, K terms, N
-    particles."""
+    """The per-block scratch of the weigh and summary pieces, and the resampling's, for m
+    joints, K terms, N particles."""
     nb = blocks(N)
     return {"finite": np.zeros((nb, K), dtype=np.bool_), "bmax": np.zeros(nb),
             "btot": np.zeros(nb), "bss": np.zeros(nb), "tpart": np.zeros((nb, K)),
             "cpart": np.zeros((nb, m, 2)), "dmin": np.zeros((nb, m)), "dmax": np.zeros((nb, m)),
             "hist": np.zeros((nb, m, HIST_BINS + 1)), "d": np.zeros((m, N)),
-            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((4, N))}
+            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((4, N)),
+            "rcum": np.zeros(N), "rup": np.zeros(N + 3), "ridx": np.zeros(N, dtype=np.int64)}

@@ -154,15 +154,15 @@ def _residual_finish(det, frac, u):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
-def _strata(weights, U):  # type: ignore[no-untyped-def]
+def _strata_merge(weights, U, out):  # type: ignore[no-untyped-def]
     # one point in each stratum [i/N, (i+1)/N): u_i = (i + U_i)/N, merged against the running
-    # cumulative weight (weights need not sum exactly to 1)
+    # cumulative weight (weights need not sum exactly to 1); the definition of the ancestors,
+    # and :func:`_strata`'s path for inputs its counting does not cover
     N = U.shape[0]
     M = weights.shape[0]
     total = 0.0
     for i in range(M):
         total += weights[i]
-    out = np.empty(N, dtype=np.int64)
     j = 0
     acc = weights[0]
     for i in range(N):
@@ -171,6 +171,77 @@ def _strata(weights, U):  # type: ignore[no-untyped-def]
             j += 1
             acc += weights[j]
         out[i] = j
+
+
+@numba.njit(cache=True)
+def _strata_into(weights, U, cum, up, out):  # type: ignore[no-untyped-def]
+    """:func:`_strata_merge`'s ancestors into ``out`` (N,) without its data-dependent branches;
+    scratch ``cum`` (M,), ``up`` (N + 3,).
+
+    Why hand-written: the merge's inner loop exits after a data-dependent number of steps, a
+    mispredicted branch per particle or so (~20 ns each; the resampling's whole cost at
+    N = 2048, 40 → 20 µs). The merge gives ancestor j to the points with c[j−1] < u_i ≤ c[j]
+    (c the running sums in order, as its accumulator takes them), and both c and u ascend:
+    with n_j = #{i : u_i ≤ c[j]}, ancestor i is #{j ≤ M − 2 : n_j ≤ i}, a count per value of
+    n_j and then its running sum. n_j is the stratum of c[j], g = ⌊c[j] N / total⌋, plus one
+    if that stratum's point is ≤ c[j]; that is right unless rounding at a stratum's edge moved
+    a neighbouring point (checked, u_{g−1} ≤ c[j] < u_{g+1}; else counted out). The same
+    ancestors to the bit; inputs outside what this relies on (a negative or NaN weight, a
+    zero or non-finite total, points that do not ascend) take the merge."""
+    N = U.shape[0]
+    M = weights.shape[0]
+    # c: the merge's accumulator, 0 + w_0 + … + w_j; total its last value
+    acc = 0.0
+    ok = True
+    for j in range(M):
+        wj = weights[j]
+        ok = ok & (wj >= 0.0)
+        acc += wj
+        cum[j] = acc
+    total = acc
+    scale = N / total if total > 0.0 else np.inf
+    if not (ok and total < np.inf and scale < np.inf):
+        _strata_merge(weights, U, out)
+        return
+    # up[i + 1] = u_i, between −inf and two +inf
+    up[0] = -np.inf
+    for i in range(N):
+        up[i + 1] = (i + U[i]) / N * total
+    up[N + 1] = np.inf
+    up[N + 2] = np.inf
+    asc = True
+    for i in range(N):
+        asc = asc & (up[i] <= up[i + 1])
+    if not asc:
+        _strata_merge(weights, U, out)
+        return
+    for i in range(N):
+        out[i] = 0
+    one = np.uint64(1)
+    for j in range(M - 1):
+        cj = cum[j]
+        g = np.uint64(cj * scale)  # 0 ≤ g ≤ N: c[j] ≤ total (unsigned: no index wrapping)
+        n = g + np.uint64(up[g + one] <= cj)
+        if not ((up[g] <= cj) & (cj < up[g + 2 * one])):
+            while up[n] > cj:
+                n -= one
+            while up[n + one] <= cj:
+                n += one
+        if n >= N:  # so are the rest: n_j ascends
+            break
+        out[n] += 1
+    run = 0
+    for i in range(N):
+        run += out[i]
+        out[i] = run
+
+
+@numba.njit(cache=True)
+def _strata(weights, U):  # type: ignore[no-untyped-def]
+    # stratified (and systematic) resampling's ancestors for the uniforms U (N,)
+    N = U.shape[0]
+    out = np.empty(N, dtype=np.int64)
+    _strata_into(weights, U, np.empty(weights.shape[0]), np.empty(N + 3), out)
     return out
 
 

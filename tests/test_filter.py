@@ -19,7 +19,7 @@ from deflect_cli.filter import (
     _summarise,
 )
 from deflect_cli.kinematics import RobotModel
-from deflect_cli.resampling import SCHEMES
+from deflect_cli.resampling import SCHEMES, _strata, _strata_merge
 from deflect_cli.sensors.base import Term
 from deflect_cli.sensors.imu import FrameOrientation
 from deflect_cli.sensors.marker import FramePose
@@ -138,6 +138,40 @@ def test_resampling_is_unbiased(name):
         counts += np.bincount(idx, minlength=N)
     # E[count_i] = N w_i; the standard error is at most sqrt(N w_i / R)
     np.testing.assert_allclose(counts / R, N * w, atol=5 * np.sqrt(N * w.max() / R) + 1e-9)
+
+
+def _weights_cases(rng, N):
+    yield rng.random(N)
+    yield np.exp(-rng.standard_normal(N) ** 2 * rng.uniform(0.0, 200.0))  # a few dominate
+    one = np.zeros(N)
+    one[rng.integers(N)] = 1.0
+    yield one
+    yield (rng.random(N) < 0.1) * rng.random(N) + 1e-300  # runs of (nearly) zero weight
+    yield np.full(N, 1.0 / N)
+    yield np.round(rng.random(N) * 4) / 4 + 0.25  # exact sums: points on stratum edges
+    yield rng.random(N) ** 20
+
+
+@pytest.mark.parametrize("N", [1, 2, 3, 7, 64, 257, 2048])
+def test_strata_counting_gives_the_merges_ancestors(N):
+    # _strata counts where the merge (its definition, _strata_merge) walks: the same ancestors
+    # to the bit, normalised or not, for stratified and systematic points and points on edges
+    rng = np.random.default_rng(N)
+    for w in _weights_cases(rng, N):
+        for scale in (1.0, 1.0 / w.sum(), 3.0):
+            for U in (rng.random(N), np.full(N, rng.random()), np.zeros(N),
+                      np.full(N, np.nextafter(1.0, 0.0)), np.round(rng.random(N) * 8) / 8):
+                ref = np.empty(N, dtype=np.int64)
+                _strata_merge(w * scale, U, ref)
+                np.testing.assert_array_equal(_strata(w * scale, U), ref)
+    # inputs outside the counting's assumptions go to the merge
+    for w, U in ((np.array([np.nan, 1.0]), np.array([0.1, 0.5])), (np.zeros(4), rng.random(4)),
+                 (np.array([-1.0, 2.0, 0.5]), rng.random(3)),
+                 (np.ones(3), np.array([0.5, 1.5, -0.2])),
+                 (np.array([1e308, 1e308]), np.array([0.3, 0.7]))):
+        ref = np.empty(U.shape[0], dtype=np.int64)
+        _strata_merge(w, U, ref)
+        np.testing.assert_array_equal(_strata(w, U), ref)
 
 
 class _Broken(Term):
