@@ -93,6 +93,8 @@ def blocks(N: int) -> int:
 # (x >> 11)·2⁻⁵³). The state is read from and written back to the Generator around each chunk
 # (PCG64.state), so the stream is the one numpy continues, and numpy's per-call overhead
 # (~8 ns a draw through the bit generator's function pointer, twice the step itself) is gone.
+# The draws step two interleaved chains (states k and k + 1, each two steps at a time):
+# 4.6 → 2.6 ns a 64-bit draw (draw_words at N = 2048: 19 → 11 µs).
 
 _M_HI = np.uint64(2549297995355413924)
 _M_LO = np.uint64(4865540595714422341)
@@ -120,18 +122,35 @@ def _mulhi(typingctx, a, b):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(inline="always")
-def _next64(st):  # type: ignore[no-untyped-def]
-    # st: (state hi, state lo, inc hi, inc lo) as uint64
-    sh, sl = st[0], st[1]
-    lo = sl * _M_LO
-    hi = _mulhi(sl, _M_LO) + sh * _M_LO + sl * _M_HI
-    lo2 = lo + st[3]
-    hi2 = hi + st[2] + (_ONE if lo2 < lo else _ZERO)
-    st[0] = hi2
-    st[1] = lo2
-    x = hi2 ^ lo2
-    r = hi2 >> _S58
+def _lcg(sh, sl, mh, ml, ch, cl):  # type: ignore[no-untyped-def]
+    # s·m + c mod 2^128, each as (hi, lo) uint64
+    lo = sl * ml
+    hi = _mulhi(sl, ml) + sh * ml + sl * mh
+    lo2 = lo + cl
+    return hi + ch + (_ONE if lo2 < lo else _ZERO), lo2
+
+
+@numba.njit(inline="always")
+def _xsl_rr(h, lo):  # type: ignore[no-untyped-def]
+    # pcg64's output of the state (h, lo)
+    x = h ^ lo
+    r = h >> _S58
     return (x >> r) | (x << ((_S64 - r) & _S63))
+
+
+@numba.njit(inline="always")
+def _lanes(st):  # type: ignore[no-untyped-def]
+    """The next two states s₁, s₂ after st (state hi, state lo, inc hi, inc lo), and the
+    two-step map s_{k+2} = a²·s_k + (a + 1)·inc: two interleaved chains of the stream.
+
+    Why: one state's step is a chain of dependent multiplications (~9 cycles a 64-bit draw);
+    two chains a step apart keep the multiplier busy, the same outputs in the same order."""
+    ih, il = st[2], st[3]
+    ah, al = _lcg(st[0], st[1], _M_HI, _M_LO, ih, il)
+    bh, bl = _lcg(ah, al, _M_HI, _M_LO, ih, il)
+    m2h, m2l = _lcg(_M_HI, _M_LO, _M_HI, _M_LO, _ZERO, _ZERO)
+    c2h, c2l = _lcg(ih, il, _M_HI, _M_LO, ih, il)
+    return ah, al, bh, bl, m2h, m2l, c2h, c2l
 
 
 def pcg_state(rng: np.random.Generator) -> np.ndarray | None:
@@ -155,27 +174,59 @@ def set_pcg_state(rng: np.random.Generator, st: np.ndarray) -> None:
     rng.bit_generator.state = full
 
 
+@numba.njit(inline="always")
+def _put_words(words, i, u):  # type: ignore[no-untyped-def]
+    # the 64-bit draw u as 32-bit words 2i, 2i + 1, in memory order (numpy's view)
+    lo = np.uint32(u & _U32)
+    hi = np.uint32(u >> _S32)
+    if _LITTLE:
+        words[2 * i] = lo
+        words[2 * i + 1] = hi
+    else:
+        words[2 * i] = hi
+        words[2 * i + 1] = lo
+
+
 @numba.njit(cache=True)
 def draw_words(st, words, n):  # type: ignore[no-untyped-def]
     """n 32-bit words into ``words`` (≥ n rounded up to even), as numpy's
     ``random_raw((n + 1) // 2).view(np.uint32)`` gives them (noise._random_words)."""
-    for i in range((n + 1) // 2):
-        u = _next64(st)
-        lo = np.uint32(u & _U32)
-        hi = np.uint32(u >> _S32)
-        if _LITTLE:
-            words[2 * i] = lo
-            words[2 * i + 1] = hi
-        else:
-            words[2 * i] = hi
-            words[2 * i + 1] = lo
+    cnt = (n + 1) // 2
+    if cnt == 0:
+        return
+    ah, al, bh, bl, m2h, m2l, c2h, c2l = _lanes(st)
+    fh, fl = ah, al
+    for p in range(cnt // 2):
+        _put_words(words, 2 * p, _xsl_rr(ah, al))
+        _put_words(words, 2 * p + 1, _xsl_rr(bh, bl))
+        fh, fl = bh, bl
+        ah, al = _lcg(ah, al, m2h, m2l, c2h, c2l)
+        bh, bl = _lcg(bh, bl, m2h, m2l, c2h, c2l)
+    if cnt % 2:
+        _put_words(words, cnt - 1, _xsl_rr(ah, al))
+        fh, fl = ah, al
+    st[0] = fh
+    st[1] = fl
 
 
 @numba.njit(cache=True)
 def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
     """numpy's Generator.random(n) into out[:n]."""
-    for i in range(n):
-        out[i] = np.float64(_next64(st) >> _S11) * (1.0 / 9007199254740992.0)
+    if n == 0:
+        return
+    ah, al, bh, bl, m2h, m2l, c2h, c2l = _lanes(st)
+    fh, fl = ah, al
+    for p in range(n // 2):
+        out[2 * p] = np.float64(_xsl_rr(ah, al) >> _S11) * (1.0 / 9007199254740992.0)
+        out[2 * p + 1] = np.float64(_xsl_rr(bh, bl) >> _S11) * (1.0 / 9007199254740992.0)
+        fh, fl = bh, bl
+        ah, al = _lcg(ah, al, m2h, m2l, c2h, c2l)
+        bh, bl = _lcg(bh, bl, m2h, m2l, c2h, c2l)
+    if n % 2:
+        out[n - 1] = np.float64(_xsl_rr(ah, al) >> _S11) * (1.0 / 9007199254740992.0)
+        fh, fl = ah, al
+    st[0] = fh
+    st[1] = fl
 
 
 # --------------------------------------------------------------------------- predict

@@ -251,3 +251,20 @@ def test_chunks_divide_the_progress_interval():
     for N in (2, 256, 2048, 16384, 100_000, 10**7):
         c = chunk_ticks(N)
         assert 100 % c == 0 and (c * N <= 1 << 21 or c == 1)
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 3, 4, 5, 8191, 8192])
+def test_the_loops_draws_are_numpys(n):
+    # the compiled PCG64 (two interleaved chains of the stream) against numpy's own draws
+    # for odd and even counts, and the state it leaves behind
+    ours, numpys = np.random.default_rng(n), np.random.default_rng(n)
+    st = filterloop.pcg_state(ours)
+    words = np.zeros(n + 1, dtype=np.uint32)
+    filterloop.draw_words(st, words, n)
+    u = np.zeros(n)
+    filterloop.draw_doubles(st, u, n)
+    filterloop.set_pcg_state(ours, st)
+    raw = np.asarray(numpys.bit_generator.random_raw((n + 1) // 2)).view(np.uint32)[:n]
+    np.testing.assert_array_equal(words[:n], raw)
+    np.testing.assert_array_equal(u, numpys.random(n))
+    assert ours.random() == numpys.random()
