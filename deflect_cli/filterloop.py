@@ -318,22 +318,32 @@ def theta_block(x, offset, e_joint, ref, g, theta, n0, n1):  # type: ignore[no-u
 # --------------------------------------------------------------------------- weigh
 
 
+@numba.njit(cache=True, fastmath=FLAGS)
+def _scan_add(row, t):  # type: ignore[no-untyped-def]
+    # NaN → −inf in row, t += row; whether row has a finite value (branch-free: vectorises)
+    nfin = 0
+    for i in range(row.shape[0]):
+        v = row[i]
+        v = v if v == v else -np.inf
+        row[i] = v
+        t[i] += v
+        nfin += v > -np.inf
+    return nfin > 0
+
+
 @numba.njit(cache=True)
-def scan_block(ll, check, finite, b, n0, n1):  # type: ignore[no-untyped-def]
-    """The collapse rule's scan of block b: a NaN log-likelihood is −inf; finite[b, k] says
-    whether checked term k has any finite value in the block."""
+def scan_total_block(ll, check, logw, w, finite, bmax, b, n0, n1):  # type: ignore[no-untyped-def]
+    """The collapse rule's scan of block b (a NaN log-likelihood is −inf; finite[b, k] says
+    whether checked term k has any finite value in the block) and, in the same passes,
+    :func:`total_block` over the checked terms: its result unless the rule drops one."""
+    t = w[n0:n1]
+    lw = logw[n0:n1]
+    for i in range(t.shape[0]):
+        t[i] = lw[i]
     for k in range(ll.shape[0]):
-        if not check[k]:
-            continue
-        row = ll[k, n0:n1]
-        anyfinite = False
-        for i in range(row.shape[0]):
-            v = row[i]
-            if v != v:
-                row[i] = -np.inf
-            elif v > -np.inf:
-                anyfinite = True
-        finite[b, k] = anyfinite
+        if check[k]:
+            finite[b, k] = _scan_add(ll[k, n0:n1], t)
+    bmax[b] = _block_max(w, n0, n1)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -652,8 +662,9 @@ def _ancestors(scheme, bitgen, w, U, cum, up, idx):  # type: ignore[no-untyped-d
 def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2,  # type: ignore[no-untyped-def]
                    e_body, e_tail, e_step, e_joint, ref0, g, theta, has_fk, fk_args, work,
                    pos, quat, kid, act, obs, obs_off, frames, kappa, vm_norm, Linv, g_norm, A,
-                   b_norm, ll, tmp, check, finite):
-    # predict, θeff, FK and every active term for block b, and the collapse rule's scan
+                   b_norm, ll, tmp, check, finite, logw, w, bmax):
+    # predict, θeff, FK and every active term for block b, the collapse rule's scan and the
+    # total over the checked terms
     n0 = b * BLOCK
     n1 = min(N, n0 + BLOCK)
     predict_block(x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2, e_body,
@@ -669,7 +680,7 @@ def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e
             term_kernel(kid[k], theta, pos, quat, obs[obs_off[k]:obs_off[k + 1]], frames[k],
                         kappa[k], vm_norm[k], Linv[k], g_norm[k], A[k], b_norm[k], ll[k],
                         tmp, n0, n1)
-    scan_block(ll, check, finite, b, n0, n1)
+    scan_total_block(ll, check, logw, w, finite, bmax, b, n0, n1)
 
 
 @numba.njit(cache=True)
@@ -733,14 +744,17 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
                                e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
                                has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
-                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite,
+                               logw, w, bmax)
         else:
             for b in range(nb):
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
                                e_words2, e_body, e_tail, e_step, e_joint, ref0, g, theta,
                                has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off, frames,
-                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite)
+                               kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp, check, finite,
+                               logw, w, bmax)
         # the collapse rule: a checked term with no finite value anywhere is dropped
+        dropped = False
         for k in range(K):
             use[k] = check[k]
             if check[k]:
@@ -749,13 +763,10 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
                     anyf = anyf or finite[b, k]
                 if not anyf:
                     use[k] = False
+                    dropped = True
                     counts[2 + k] += 1
             use2[k] = act[k] and (use[k] or not check[k])
-        if parallel:
-            for b in numba.prange(nb):
-                n0 = b * BLOCK
-                total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
-        else:
+        if dropped:  # the total without it (the phase above summed every checked term)
             for b in range(nb):
                 n0 = b * BLOCK
                 total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
@@ -856,7 +867,7 @@ def weigh(ll, check, logw, w, finite, bmax, btot, bss):  # type: ignore[no-untyp
     nb = (N + BLOCK - 1) // BLOCK
     for b in range(nb):
         n0 = b * BLOCK
-        scan_block(ll, check, finite, b, n0, min(N, n0 + BLOCK))
+        scan_total_block(ll, check, logw, w, finite, bmax, b, n0, min(N, n0 + BLOCK))
     dropped = np.zeros(K, dtype=np.bool_)
     use = check.copy()
     for k in range(K):
@@ -867,9 +878,10 @@ def weigh(ll, check, logw, w, finite, bmax, btot, bss):  # type: ignore[no-untyp
             if not anyf:
                 dropped[k] = True
                 use[k] = False
-    for b in range(nb):
-        n0 = b * BLOCK
-        total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+    if dropped.any():
+        for b in range(nb):
+            n0 = b * BLOCK
+            total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
     mx = bmax[0]
     for b in range(1, nb):
         mx = max(mx, bmax[b])
