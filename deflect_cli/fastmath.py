@@ -1,14 +1,18 @@
-"""Vectorisable sin/cos for the compiled per-particle loops.
+"""Vectorisable sin/cos and exp for the compiled per-particle loops.
 
-Why hand-written: numba here has no vector math library (SVML), so ``np.sin`` in a particle
-loop is a scalar libm call that also stops the loop from vectorising. These Taylor polynomials
-on [-π/2, π/2] (degree 17/18, truncation below 1e-14) vectorise and cost about 1 ns a value.
+Why hand-written: numba here has no vector math library (SVML), so ``np.sin`` or ``np.exp`` in
+a particle loop is a scalar libm call (~10 ns for exp) that also stops the loop from
+vectorising. These Taylor polynomials on [-π/2, π/2] (degree 17/18, truncation below 1e-14)
+and :func:`exp` (within 0.9 ulp) vectorise and cost about 1 ns a value.
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba.core import types
+from numba.core.extending import intrinsic
 
 #: LLVM fast-math flags for the compiled kernels: reassociation (vectorised sums), contraction
 #: (FMA), reciprocal and approximate functions, no signed zeros — but not ``nnan``/``ninf``
@@ -43,3 +47,47 @@ def sincos(th):  # type: ignore[no-untyped-def]
 def wrap(v):  # type: ignore[no-untyped-def]
     """v wrapped to [-π, π) (the scalar twin of :func:`deflect_cli.angles.wrap`)."""
     return v - 2.0 * np.pi * np.floor((v + np.pi) * (0.5 / np.pi))
+
+
+#: fast-math flags for :func:`exp`'s callers: contraction only (FMA). Reassociation would
+#: fold the two-part argument reduction, x − n·ln2_hi − n·ln2_lo, into one rounded product and
+#: lose up to ~200 ulp at |x| ≈ 700.
+EXP_FLAGS = {"contract"}
+
+_LOG2E = 1.4426950408889634
+_LN2_HI = 6.93147180369123816490e-01  # fdlibm's split of ln 2: n·_LN2_HI is exact for |n| < 2^11
+_LN2_LO = 1.90821492927058770002e-10
+
+
+@intrinsic
+def _f64_from_bits(typingctx, b):  # type: ignore[no-untyped-def]
+    """The float64 whose IEEE bits are the int64 b."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
+@numba.njit(inline="always", fastmath=EXP_FLAGS)
+def exp(x):  # type: ignore[no-untyped-def]
+    """e^x within 0.9 ulp (libm: 0.5), subnormal results included; 0 below −745.2, NaN for NaN;
+    for x ≤ 709 (the weights' x − max ≤ 0). Call it from a kernel compiled with
+    :data:`EXP_FLAGS`.
+
+    x = n ln2 + r, |r| ≤ ln2/2 (Cody & Waite's two-part ln 2), e^r by its Taylor polynomial of
+    degree 13 (truncation 4e-18), times 2^n as two powers of two (so that 2^n below the normal
+    range still scales correctly)."""
+    xc = x if x > -746.0 else -746.0
+    xc = xc if xc < 709.0 else 709.0
+    n = np.floor(xc * _LOG2E + 0.5)
+    r = (xc - n * _LN2_HI) - n * _LN2_LO
+    p = 1.0 + r * (1.0 + r * (1.0 / 2 + r * (1.0 / 6 + r * (1.0 / 24 + r * (1.0 / 120 + r * (
+        1.0 / 720 + r * (1.0 / 5040 + r * (1.0 / 40320 + r * (1.0 / 362880 + r * (
+            1.0 / 3628800 + r * (1.0 / 39916800 + r * (1.0 / 479001600 + r * (
+                1.0 / 6227020800)))))))))))))
+    k = np.int64(n)
+    k1 = k >> 1
+    v = p * _f64_from_bits((k1 + 1023) << 52) * _f64_from_bits((k - k1 + 1023) << 52)
+    return v if x == x else x

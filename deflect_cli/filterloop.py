@@ -26,9 +26,9 @@ their own compiled kernels, but a chunk calling them could not be cached.
 
 Blocks: particle loops run over blocks of :data:`BLOCK` particles, and every sum over particles
 (the weights' normaliser and ESS, the terms' posterior means, the circular means, the interval's
-histogram) is a sum per block, then over the blocks in order, in both paths. With N ≤ BLOCK
-(the default 2048) that is the single-loop sum of before, to the bit; beyond, it is what makes
-the result independent of how blocks are spread over threads. Elementwise kernels give the same
+histogram) is a sum per block (in the order its compiled loop fixes, vectorised or not), then
+over the blocks in order, in both paths: what makes the result independent of how blocks are
+spread over threads. Elementwise kernels give the same
 value for a particle whatever range they are called on, since the ranges start at multiples of
 BLOCK (a multiple of every vector width).
 
@@ -58,7 +58,8 @@ from llvmlite import ir
 from numba.core import types
 from numba.core.extending import intrinsic
 
-from deflect_cli.fastmath import FLAGS, sincos
+from deflect_cli.fastmath import EXP_FLAGS, FLAGS, sincos
+from deflect_cli.fastmath import exp as fm_exp
 from deflect_cli.fastmath import wrap as fm_wrap
 from deflect_cli.kinematics import fk_kernel
 from deflect_cli.noise import add_noise_range
@@ -386,15 +387,23 @@ def keep_block(logw, w, bmax, b, n0, n1):  # type: ignore[no-untyped-def]
     bmax[b] = _block_max(w, n0, n1)
 
 
-@numba.njit(cache=True)
-def exp_block(w, mx, btot, b, n0, n1):  # type: ignore[no-untyped-def]
-    """w ← exp(w − max) in block b; btot[b] its sum (in order)."""
-    v = w[n0:n1]
+@numba.njit(cache=True, fastmath=FLAGS)
+def _sum(v):  # type: ignore[no-untyped-def]
+    # Σ v (reassociated: vectorised, in the order this compiled loop fixes)
     tot = 0.0
     for i in range(v.shape[0]):
-        v[i] = np.exp(v[i] - mx)
         tot += v[i]
-    btot[b] = tot
+    return tot
+
+
+@numba.njit(cache=True, fastmath=EXP_FLAGS)
+def exp_block(w, mx, btot, b, n0, n1):  # type: ignore[no-untyped-def]
+    """w ← exp(w − max) in block b (fastmath.exp: vectorised, where np.exp is libm's scalar
+    call); btot[b] its sum."""
+    v = w[n0:n1]
+    for i in range(v.shape[0]):
+        v[i] = fm_exp(v[i] - mx)
+    btot[b] = _sum(v)
 
 
 @numba.njit(cache=True)

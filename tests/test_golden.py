@@ -16,6 +16,10 @@ the same commit and says why, here:
   sample configs on those defaults (offline VQF, a 2 mm marker), the rest-tilt correction, the
   compliance errors' jitter at 2 % per tick, and the sample logs regenerated with the
   simulator's realistic defaults (BMI088 noise, 5° bends, per-joint compliance, joint play).
+* 1e7d1145…: the weights' exp vectorised (fastmath.exp, within 0.9 ulp of e^x) and the von
+  Mises term as −2κ sin²(d/2) (the sine polynomial only): last bits only, the same resampling
+  throughout (angles within 9e-16 rad of the previous pin's, ESS within 7e-13, log-evidence
+  within 4e-15).
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "a596a4632b53e6ed6e6de1f990cc843545958cbcc4bcf13c489ef82301acbda9"
+PINNED_SHA256 = "1e7d1145d49b4886acfc5b9dcedc29c8238f7956294a1324c87e6cb3b3c57358"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

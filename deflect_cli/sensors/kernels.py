@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numba
 
-from deflect_cli.fastmath import FLAGS, sincos
+from deflect_cli.fastmath import FLAGS, sincos_half
 
 #: the compiled loop's likelihood kernels, by id (``KernelSpec.kernel``)
 VON_MISES, GAUSSIAN3, BINGHAM, POSE = 0, 1, 2, 3
@@ -30,7 +30,10 @@ KERNELS = {"von_mises": VON_MISES, "gaussian3": GAUSSIAN3, "bingham": BINGHAM, "
 
 @numba.njit(cache=True, fastmath=FLAGS)
 def vm_kernel(theta, u, kappa, log_norm, out, n0, n1):  # type: ignore[no-untyped-def]
-    """Σ_j VM(κ_j)(u_j − θ_j) over the joints with a value (NaN: absent at this tick)."""
+    """Σ_j VM(κ_j)(u_j − θ_j) over the joints with a value (NaN: absent at this tick):
+    κ (cos d − 1) − log(2π i0e(κ)) as −2κ sin²(d/2) − log(2π i0e(κ)), d = u − θ, which needs
+    only the sine half of :func:`~deflect_cli.fastmath.sincos_half` (its cosine polynomial is
+    dropped: half the work of cos d = cos²(d/2) − sin²(d/2))."""
     m = theta.shape[0]
     o = out[n0:n1]
     for i in range(o.shape[0]):
@@ -39,11 +42,12 @@ def vm_kernel(theta, u, kappa, log_norm, out, n0, n1):  # type: ignore[no-untype
         uj = u[j]
         if uj != uj:  # NaN: joint absent at this tick
             continue
-        k = kappa[j]
-        c = -log_norm[j] - k
+        k2 = -2.0 * kappa[j]
+        c = -log_norm[j]
         th = theta[j, n0:n1]
         for i in range(o.shape[0]):
-            o[i] += k * sincos(uj - th[i])[1] + c
+            s = sincos_half(uj - th[i])[0]
+            o[i] += k2 * (s * s) + c
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
