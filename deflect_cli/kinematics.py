@@ -18,9 +18,10 @@ overlap check per loop instead of one per pair of rows), and one branch-free loo
 and placement. On the sample arm (4 joints, 3 frames; 2-core VM under load 5) that took a call
 at N = 2048 from 237 µs to 102 µs, and at N = 16384 from 2.0 ms to 0.7 ms (minimum of repeats),
 with the same bits on arm4; on UR5 and Panda a few values per thousand change by one ulp (the
-vectorised loop contracts a product differently). A non-identity joint placement, as on UR5 and
-Panda, still compiles to scalar code: with these fast-math flags LLVM does not vectorise the
-general quaternion product.
+vectorised loop contracts a product differently). A child of the root computes its parent's
+part once, not per particle (:func:`_root_joint`: 64 → 60 µs a call at N = 2048). A
+non-identity joint placement, as on UR5 and Panda, still compiles to scalar code: with these
+fast-math flags LLVM does not vectorise the general quaternion product.
 """
 
 from __future__ import annotations
@@ -556,6 +557,52 @@ def _joint(kd, idn, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az):  #
         _joint_loop(4, False, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az)
 
 
+@numba.njit(inline="always", fastmath=FLAGS)
+def _root_joint_loop(KD, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az):  # type: ignore[no-untyped-def]
+    # _joint_loop for a joint whose parent is the root: its parent pose, and so the
+    # translation and parent ⊙ placement, are the same for every particle (computed once)
+    for j in range(cnt):
+        if KD == 0:
+            r0, r1, r2, r3 = a0, a1, a2, aw
+        else:
+            s, cw = sincos_half(xs[j])
+            r0, r1, r2, r3 = _joint_rot(KD, a0, a1, a2, aw, ax, ay, az, s, cw)
+        Pk[j] = r0
+        Pk[FK_BLOCK + j] = r1
+        Pk[2 * FK_BLOCK + j] = r2
+        Pk[3 * FK_BLOCK + j] = r3
+        Pk[4 * FK_BLOCK + j] = t0
+        Pk[5 * FK_BLOCK + j] = t1
+        Pk[6 * FK_BLOCK + j] = t2
+
+
+@numba.njit(cache=True, fastmath=FLAGS)
+def _root_joint(kd, idn, cnt, Pr, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az):  # type: ignore[no-untyped-def]
+    """:func:`_joint` for a child of the root (``Pr``: the root's pose, the same in every
+    particle's slot): the parent's part once, not per particle (the same arithmetic, so the
+    same bits; a third off the first joint's cost)."""
+    px, py, pz, pw = Pr[0], Pr[FK_BLOCK], Pr[2 * FK_BLOCK], Pr[3 * FK_BLOCK]
+    t0, t1, t2 = _translate(px, py, pz, pw, Pr[4 * FK_BLOCK], Pr[5 * FK_BLOCK],
+                            Pr[6 * FK_BLOCK], tx, ty, tz)
+    if idn:
+        a0, a1, a2, aw = px, py, pz, pw
+    else:  # parent ⊙ placement
+        aw = pw * bw - px * bx - py * by - pz * bz
+        a0 = pw * bx + px * bw + py * bz - pz * by
+        a1 = pw * by - px * bz + py * bw + pz * bx
+        a2 = pw * bz + px * by - py * bx + pz * bw
+    if kd == 0:
+        _root_joint_loop(0, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
+    elif kd == 1:
+        _root_joint_loop(1, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
+    elif kd == 2:
+        _root_joint_loop(2, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
+    elif kd == 3:
+        _root_joint_loop(3, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
+    else:
+        _root_joint_loop(4, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
+
+
 @numba.njit(cache=True, fastmath=FLAGS)
 def _frame_position(cnt, Pp, tx, ty, tz, ox, oy, oz):  # type: ignore[no-untyped-def]
     for j in range(cnt):
@@ -613,10 +660,17 @@ def _fk_kernel(xT, n0, n1, parent, col, kind, axis, qj, tj, ident, fparent, fq, 
         b1 = b0 + cnt
         for k in range(J):
             p = parent[k]
-            _joint(kind[k], ident[k], cnt, work[p * _POSE:(p + 1) * _POSE],
-                   work[k * _POSE:(k + 1) * _POSE], xT[max(col[k], 0), b0:b1],
-                   qj[k, 0], qj[k, 1], qj[k, 2], qj[k, 3], tj[k, 0], tj[k, 1], tj[k, 2],
-                   axis[k, 0], axis[k, 1], axis[k, 2])
+            Pp = work[p * _POSE:(p + 1) * _POSE]
+            Pk = work[k * _POSE:(k + 1) * _POSE]
+            xs = xT[max(col[k], 0), b0:b1]
+            if p == J:
+                _root_joint(kind[k], ident[k], cnt, Pp, Pk, xs, qj[k, 0], qj[k, 1], qj[k, 2],
+                            qj[k, 3], tj[k, 0], tj[k, 1], tj[k, 2], axis[k, 0], axis[k, 1],
+                            axis[k, 2])
+            else:
+                _joint(kind[k], ident[k], cnt, Pp, Pk, xs, qj[k, 0], qj[k, 1], qj[k, 2],
+                       qj[k, 3], tj[k, 0], tj[k, 1], tj[k, 2], axis[k, 0], axis[k, 1],
+                       axis[k, 2])
         for f in range(Fn):
             p = fparent[f]
             Pp = work[p * _POSE:(p + 1) * _POSE]
