@@ -39,9 +39,9 @@ then the resampling uniforms), always on one thread before the parallel parts, s
 not depend on the thread count.
 
 Threads (``filter.threads``): with ``parallel`` the block loops are numba ``prange`` loops
-(blocks in any order on any thread; each block's FK has its own work area); the serial parts
-are the draws, the resampling's merge and the blocks' sums in order. Results are the same
-bits for any thread count.
+(blocks in any order on any thread; each block's FK has its own work area), and the interval's
+quantiles run a joint per thread; the serial parts are the draws, the resampling and the
+blocks' sums in order. Results are the same bits for any thread count.
 
 Conventions: particles (R, N) with R = m + compliance errors (rows m..), joint-major as in
 filter.py; weights normalised, log-weights with the maximum subtracted; a tick's rows: mean,
@@ -521,14 +521,14 @@ def hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, n1):  # type: ignore[no-unty
 
 
 @numba.njit(cache=True)
-def _bin_of(hist, p):  # type: ignore[no-untyped-def]
-    # the bin that holds the weighted quantile p, and the weight below it
-    acc = 0.0
+def _bin_of(cum, p):  # type: ignore[no-untyped-def]
+    # the bin that holds the weighted quantile p, and the weight below it, from the bins'
+    # running sums cum[c] = h[0] + … + h[c] (in order): the first bin whose running sum reaches
+    # p, a count of those below (the walk up the histogram without its data-dependent exit)
     c = 0
-    while c < HIST_BINS and acc + hist[c] < p:
-        acc += hist[c]
-        c += 1
-    return c, acc
+    for i in range(HIST_BINS):
+        c += cum[i] < p
+    return c, (cum[c - 1] if c > 0 else 0.0)
 
 
 @numba.njit(cache=True)
@@ -548,8 +548,9 @@ def _quantile_in(vals, ws, cnt, acc, p, hi_v):  # type: ignore[no-untyped-def]
 @numba.njit(cache=True)
 def _quantiles(d, w, bins, hist, p_lo, p_hi, hi_v, buf):  # type: ignore[no-untyped-def]
     """The weighted quantiles p_lo and p_hi of d (N,) (inverted CDF: the smallest d whose
-    cumulative weight in ascending d reaches p): the bins that hold them from the histogram,
-    then those bins' few values, gathered in one pass (``buf`` (4, N) scratch) and sorted."""
+    cumulative weight in ascending d reaches p): the bins that hold them from the histogram
+    (``hist``: its running sums, :func:`_bin_of`), then those bins' few values, gathered in one
+    pass (``buf`` (4, N) scratch) and sorted."""
     c_lo, a_lo = _bin_of(hist, p_lo)
     c_hi, a_hi = _bin_of(hist, p_hi)
     n_lo = 0
@@ -569,30 +570,40 @@ def _quantiles(d, w, bins, hist, p_lo, p_hi, hi_v, buf):  # type: ignore[no-unty
 
 
 @numba.njit(cache=True)
-def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf):  # type: ignore[no-untyped-def]
-    """The interval around each joint's mean from the blocks' histograms (inverted-CDF
-    weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean."""
+def interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf):  # type: ignore[no-untyped-def]
+    """Joint j of :func:`interval`, with its own scratch ``buf`` (4, N) (joints can run on
+    different threads)."""
     p_lo = 0.5 * (1.0 - level)
     p_hi = 0.5 * (1.0 + level)
-    for j in range(d.shape[0]):
-        lo_v = dmin[0, j]
-        hi_v = dmax[0, j]
+    lo_v = dmin[0, j]
+    hi_v = dmax[0, j]
+    for b in range(1, nb):
+        lo_v = min(lo_v, dmin[b, j])
+        hi_v = max(hi_v, dmax[b, j])
+    if hi_v <= lo_v:
+        ql = lo_v
+        qh = lo_v
+    else:
+        h = hist[0, j].copy()
         for b in range(1, nb):
-            lo_v = min(lo_v, dmin[b, j])
-            hi_v = max(hi_v, dmax[b, j])
-        if hi_v <= lo_v:
-            ql = lo_v
-            qh = lo_v
-        else:
-            h = hist[0, j].copy()
-            for b in range(1, nb):
-                h += hist[b, j]
-            ql, qh = _quantiles(d[j], w, bins[j], h, p_lo, p_hi, hi_v, buf)
-        # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
-        # the tail mass sits on one side of the mean
-        mu = mean[j]
-        lo[j] = mu + min(ql, 0.0)
-        hi[j] = mu + max(qh, 0.0)
+            h += hist[b, j]
+        for c in range(1, HIST_BINS):  # running sums, in order
+            h[c] += h[c - 1]
+        ql, qh = _quantiles(d[j], w, bins[j], h, p_lo, p_hi, hi_v, buf)
+    # clamp as distributions.circular_interval does: lo <= mean <= hi even when more than
+    # the tail mass sits on one side of the mean
+    mu = mean[j]
+    lo[j] = mu + min(ql, 0.0)
+    hi[j] = mu + max(qh, 0.0)
+
+
+@numba.njit(cache=True)
+def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf):  # type: ignore[no-untyped-def]
+    """The interval around each joint's mean from the blocks' histograms (inverted-CDF
+    weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean;
+    ``buf`` (m, 4, N) scratch."""
+    for j in range(d.shape[0]):
+        interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf[j])
 
 
 @numba.njit(cache=True)
@@ -828,7 +839,12 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
             for b in range(nb):
                 n0 = b * BLOCK
                 hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, min(N, n0 + BLOCK))
-        interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, qbuf)
+        if parallel:
+            for j in numba.prange(m):
+                interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi,
+                               qbuf[j])
+        else:
+            interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, qbuf)
         hold_unresolved(mean, lo, hi, ref0, resolved, prior_half)
         for j in range(m):
             out_mean[r, j] = mean[j]
@@ -936,7 +952,7 @@ def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart, q
     """Weighted circular mean per joint and the weighted quantiles of the angles wrapped
     around it, block by block: the interval is [mean + q_lo, mean + q_hi]. Scratch: ``d``
     (m, N), ``bins`` (m, N) int64, ``hist`` (blocks, m, HIST_BINS + 1), ``dmin``, ``dmax``
-    (blocks, m), ``cpart`` (blocks, m, 2), ``qbuf`` (4, N)."""
+    (blocks, m), ``cpart`` (blocks, m, 2), ``qbuf`` (m, 4, N)."""
     N = w.shape[0]
     nb = (N + BLOCK - 1) // BLOCK
     for b in range(nb):
@@ -963,5 +979,5 @@ def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
             "btot": np.zeros(nb), "bss": np.zeros(nb), "tpart": np.zeros((nb, K)),
             "cpart": np.zeros((nb, m, 2)), "dmin": np.zeros((nb, m)), "dmax": np.zeros((nb, m)),
             "hist": np.zeros((nb, m, HIST_BINS + 1)), "d": np.zeros((m, N)),
-            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((4, N)),
+            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((m, 4, N)),
             "rcum": np.zeros(N), "rup": np.zeros(N + 3), "ridx": np.zeros(N, dtype=np.int64)}
