@@ -3,7 +3,8 @@
 States. ``filter.state = "absolute"`` tracks θeff itself, as the paper does: the encoders are
 an observation, VM(κw)(θref − θeff) per joint and tick, the particles a random walk. The default
 ``"offset"`` tracks the deflection Δ = θeff − μ around the model's expectation μ = θref + c·g(θref)
-(c the compliance, 0 unless calibrated; g the gravity torque). There the encoders define μ
++ b·s (c the compliance, b the play, 0 unless calibrated; g the gravity torque, s the side of
+the play, :mod:`deflect_cli.play`). There the encoders define μ
 rather than observe anything: their term VM(κw)(−Δ) is the *prior* on the deflection, so it
 enters through the dynamics, not the weights. Δ is a stationary first-order autoregression on
 the circle, Δ_t = ρ·Δ_{t−1} + v_t, v ~ VM(κv), with ρ = √(1 − κw/κv) per joint, whose
@@ -21,6 +22,11 @@ the first weighting is tempered (an SMC sampler: the likelihood raised to β fro
 steps that keep the ESS at half the particles, with resampling and Metropolis moves between
 steps), so that a likelihood far narrower than the initial spread does not collapse the cloud
 onto one particle.
+
+Sensor states. A term may carry a nuisance of its own in the particles (:meth:`Term.state`:
+e.g. an IMU's slow tilt error, ``imu.NAME.tilt_bias_deg``): rows after the compliance errors,
+each a Gauss–Markov AR(1) per tick started at its stationary law, weighed only through its
+term.
 
 Conventions: particles are stored as ``(m, N)`` (joint-major) so that loops over particles are
 contiguous; :attr:`ParticleFilter.particles` gives the usual ``(N, m)`` view. Weights are kept
@@ -310,7 +316,8 @@ class ParticleFilter:
         self._kappa0 = (np.broadcast_to(np.asarray(k0, dtype=float), (self.m,)).copy()
                         if k0 is not None else
                         (self.prior_kappa.copy() if self.offset else np.full(self.m, 0.1)))
-        # the compliance errors carried by the particles (offset state): rows m.. of x
+        # the compliance errors carried by the particles (offset state): rows m.. of x; the
+        # terms' own state rows (Term.state) after them
         sd = np.zeros(self.m) if compliance_sd is None or not self.offset else \
             np.asarray(compliance_sd, dtype=float)
         self._e_joint = np.flatnonzero((sd > 0) & self.resolved).astype(np.int64)

@@ -43,9 +43,11 @@ Threads (``filter.threads``): with ``parallel`` the block loops are numba ``pran
 quantiles run a joint per thread; the serial parts are the draws, the resampling and the
 blocks' sums in order. Results are the same bits for any thread count.
 
-Conventions: particles (R, N) with R = m + compliance errors (rows m..), joint-major as in
-filter.py; weights normalised, log-weights with the maximum subtracted; a tick's rows: mean,
-lo, hi (m,), ESS, log-evidence increment, per-term posterior-weighted mean log-likelihood (K,).
+Conventions: particles (R, N) with R = m + the compliance errors (rows m..) + the terms' own
+state rows (``Term.state``, after those; a Bingham term with a tilt error reads its two rows),
+joint-major as in filter.py; weights normalised, log-weights with the maximum subtracted; a
+tick's rows: mean, lo, hi (m,), ESS, log-evidence increment, per-term posterior-weighted mean
+log-likelihood (K,).
 """
 
 from __future__ import annotations
