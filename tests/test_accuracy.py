@@ -113,8 +113,10 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "not met yet (issue 10): on arm4 seed 2 the 3 mm marker moves link2/link3's error from "
-    "0.07/0.12° to 0.14/0.13° RMS (10 mm: link4 0.17° vs 0.16°), even with 0.57° IMU terms; the "
-    "marker's residuals against the truth are white and unbiased (2.5 mm RMS at the ticks)"))
+    "0.07/0.12° to 0.14/0.13° RMS (10 mm: link4 0.17° vs 0.16°). With the IMU orientations "
+    "replaced by truth + white 0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow "
+    "tilt error is what the marker's residual takes up; no λ, and no Gauss-Markov tilt state "
+    "(imu.NAME.tilt_bias_deg, world or IMU axes), fixed it: see the README's Limitations"))
 def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
     # per joint: RMS with the marker fused <= without it (within the Monte-Carlo noise of one
     # run, 10 % or 0.03°), at 3 mm and 10 mm markers
