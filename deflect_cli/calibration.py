@@ -798,22 +798,8 @@ class _Problem:
                 raise ValueError(f"imus[{n!r}].bingham: must be 4 finite values <= 0, "
                                  f"got {info.bingham!r}")
             self.lam0[i] = lam
-        self.c0 = np.zeros(m)
-        for jname, c in ov.compliance.items():
-            if jname not in self.joints:
-                raise ValueError(f"compliance: {jname!r} is not a state joint "
-                                 f"({', '.join(self.joints)})")
-            if not math.isfinite(float(c)):
-                raise ValueError(f"compliance[{jname!r}]: must be finite, got {c!r}")
-            self.c0[self.joints.index(jname)] = float(c)
-        self.b0 = np.zeros(m)
-        for jname, b in ov.backlash.items():
-            if jname not in self.joints:
-                raise ValueError(f"backlash: {jname!r} is not a state joint "
-                                 f"({', '.join(self.joints)})")
-            if not math.isfinite(float(b)):
-                raise ValueError(f"backlash[{jname!r}]: must be finite, got {b!r}")
-            self.b0[self.joints.index(jname)] = float(b)
+        self.c0 = _per_joint(ov.compliance, self.joints, "compliance")
+        self.b0 = _per_joint(ov.backlash, self.joints, "backlash")
         self.cov0 = [_checked_covariance(mk_info[n].covariance, f"markers[{n!r}].covariance")
                      for n in mk_names]
         self.covr0 = [_checked_covariance(mk_info[n].rotation_covariance,
@@ -1304,6 +1290,18 @@ class _Problem:
 class _NoiseSet:
     imu: list[_Noise]
     marker: list[_Noise]
+
+
+def _per_joint(values: Mapping[str, float], joints: Sequence[str], key: str) -> FloatArray:
+    """(m,) from joint → value (0 where not given), each joint a state joint, each finite."""
+    out = np.zeros(len(joints))
+    for jname, v in values.items():
+        if jname not in joints:
+            raise ValueError(f"{key}: {jname!r} is not a state joint ({', '.join(joints)})")
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{key}[{jname!r}]: must be finite, got {v!r}")
+        out[list(joints).index(jname)] = float(v)
+    return out
 
 
 def _chol(c: FloatArray) -> FloatArray:

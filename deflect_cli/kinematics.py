@@ -491,6 +491,30 @@ def _joint_rot(kind, a0, a1, a2, aw, ax, ay, az, s, cw):  # type: ignore[no-unty
             aw * cz + a0 * cy - a1 * cx + a2 * cw, aw * cw - a0 * cx - a1 * cy - a2 * cz)
 
 
+@numba.njit(inline="always", fastmath=FLAGS)
+def _placed(px, py, pz, pw, bx, by, bz, bw):  # type: ignore[no-untyped-def]
+    # parent ⊙ placement, as (x, y, z, w)
+    return (pw * bx + px * bw + py * bz - pz * by, pw * by - px * bz + py * bw + pz * bx,
+            pw * bz + px * by - py * bx + pz * bw, pw * bw - px * bx - py * by - pz * bz)
+
+
+@numba.njit(inline="always", fastmath=FLAGS)
+def _store_pose(KD, j, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az):  # type: ignore[no-untyped-def]
+    # particle j's pose: (parent ⊙ placement) a turned by its joint (kind KD, 0: held), at t
+    if KD == 0:
+        r0, r1, r2, r3 = a0, a1, a2, aw
+    else:
+        s, cw = sincos_half(xs[j])
+        r0, r1, r2, r3 = _joint_rot(KD, a0, a1, a2, aw, ax, ay, az, s, cw)
+    Pk[j] = r0
+    Pk[FK_BLOCK + j] = r1
+    Pk[2 * FK_BLOCK + j] = r2
+    Pk[3 * FK_BLOCK + j] = r3
+    Pk[4 * FK_BLOCK + j] = t0
+    Pk[5 * FK_BLOCK + j] = t1
+    Pk[6 * FK_BLOCK + j] = t2
+
+
 #: particles per FK block: a block's joint poses (7 · FK_BLOCK values each) stay in cache from
 #: joint to joint. A compile-time constant, so that the components of a pose are at constant
 #: distances in the work area: LLVM then checks one overlap per loop and vectorises it (with
@@ -511,23 +535,9 @@ def _joint_loop(KD, IDN, cnt, Pp, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az
                                 Pp[6 * FK_BLOCK + j], tx, ty, tz)
         if IDN:
             a0, a1, a2, aw = px, py, pz, pw
-        else:  # parent ⊙ placement
-            aw = pw * bw - px * bx - py * by - pz * bz
-            a0 = pw * bx + px * bw + py * bz - pz * by
-            a1 = pw * by - px * bz + py * bw + pz * bx
-            a2 = pw * bz + px * by - py * bx + pz * bw
-        if KD == 0:
-            r0, r1, r2, r3 = a0, a1, a2, aw
         else:
-            s, cw = sincos_half(xs[j])
-            r0, r1, r2, r3 = _joint_rot(KD, a0, a1, a2, aw, ax, ay, az, s, cw)
-        Pk[j] = r0
-        Pk[FK_BLOCK + j] = r1
-        Pk[2 * FK_BLOCK + j] = r2
-        Pk[3 * FK_BLOCK + j] = r3
-        Pk[4 * FK_BLOCK + j] = t0
-        Pk[5 * FK_BLOCK + j] = t1
-        Pk[6 * FK_BLOCK + j] = t2
+            a0, a1, a2, aw = _placed(px, py, pz, pw, bx, by, bz, bw)
+        _store_pose(KD, j, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -562,18 +572,7 @@ def _root_joint_loop(KD, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az):  
     # _joint_loop for a joint whose parent is the root: its parent pose, and so the
     # translation and parent ⊙ placement, are the same for every particle (computed once)
     for j in range(cnt):
-        if KD == 0:
-            r0, r1, r2, r3 = a0, a1, a2, aw
-        else:
-            s, cw = sincos_half(xs[j])
-            r0, r1, r2, r3 = _joint_rot(KD, a0, a1, a2, aw, ax, ay, az, s, cw)
-        Pk[j] = r0
-        Pk[FK_BLOCK + j] = r1
-        Pk[2 * FK_BLOCK + j] = r2
-        Pk[3 * FK_BLOCK + j] = r3
-        Pk[4 * FK_BLOCK + j] = t0
-        Pk[5 * FK_BLOCK + j] = t1
-        Pk[6 * FK_BLOCK + j] = t2
+        _store_pose(KD, j, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -586,11 +585,8 @@ def _root_joint(kd, idn, cnt, Pr, Pk, xs, bx, by, bz, bw, tx, ty, tz, ax, ay, az
                             Pr[6 * FK_BLOCK], tx, ty, tz)
     if idn:
         a0, a1, a2, aw = px, py, pz, pw
-    else:  # parent ⊙ placement
-        aw = pw * bw - px * bx - py * by - pz * bz
-        a0 = pw * bx + px * bw + py * bz - pz * by
-        a1 = pw * by - px * bz + py * bw + pz * bx
-        a2 = pw * bz + px * by - py * bx + pz * bw
+    else:
+        a0, a1, a2, aw = _placed(px, py, pz, pw, bx, by, bz, bw)
     if kd == 0:
         _root_joint_loop(0, cnt, Pk, xs, a0, a1, a2, aw, t0, t1, t2, ax, ay, az)
     elif kd == 1:
@@ -624,11 +620,8 @@ def _frame_orientation(cnt, idn, Pp, bx, by, bz, bw, Fw):  # type: ignore[no-unt
             Fw[3 * FK_BLOCK + j] = sg * Pp[3 * FK_BLOCK + j]
     else:
         for j in range(cnt):
-            px, py, pz, pw = Pp[j], Pp[FK_BLOCK + j], Pp[2 * FK_BLOCK + j], Pp[3 * FK_BLOCK + j]
-            aw = pw * bw - px * bx - py * by - pz * bz
-            a0 = pw * bx + px * bw + py * bz - pz * by
-            a1 = pw * by - px * bz + py * bw + pz * bx
-            a2 = pw * bz + px * by - py * bx + pz * bw
+            a0, a1, a2, aw = _placed(Pp[j], Pp[FK_BLOCK + j], Pp[2 * FK_BLOCK + j],
+                                     Pp[3 * FK_BLOCK + j], bx, by, bz, bw)
             sg = 1.0 if aw >= 0.0 else -1.0
             Fw[j] = sg * a0
             Fw[FK_BLOCK + j] = sg * a1

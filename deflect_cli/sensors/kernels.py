@@ -69,6 +69,22 @@ def gauss3_kernel(pos, f, p_obs, Linv, log_norm, out, n0, n1):  # type: ignore[n
         o[i] = -0.5 * (z0 * z0 + z1 * z1 + z2 * z2) - log_norm
 
 
+@numba.njit(inline="always", fastmath=FLAGS)
+def _residual(qx, qy, qz, qw, ex, ey, ez, ew):  # type: ignore[no-untyped-def]
+    # r = q_obs ⊙ conj(p), p = (ex, ey, ez, ew)
+    px, py, pz, pw = -ex, -ey, -ez, ew
+    return (qw * px + qx * pw + qy * pz - qz * py, qw * py - qx * pz + qy * pw + qz * px,
+            qw * pz + qx * py - qy * px + qz * pw, qw * pw - qx * px - qy * py - qz * pz)
+
+
+@numba.njit(inline="always", fastmath=FLAGS)
+def _quadratic(A, r0, r1, r2, r3):  # type: ignore[no-untyped-def]
+    # rᵀ A r for a symmetric A
+    return (A[0, 0] * r0 * r0 + A[1, 1] * r1 * r1 + A[2, 2] * r2 * r2 + A[3, 3] * r3 * r3
+            + 2.0 * (A[0, 1] * r0 * r1 + A[0, 2] * r0 * r2 + A[0, 3] * r0 * r3
+                     + A[1, 2] * r1 * r2 + A[1, 3] * r1 * r3 + A[2, 3] * r2 * r3))
+
+
 @numba.njit(cache=True, fastmath=FLAGS)
 def bingham_kernel(quat, f, q, A, log_norm, out, n0, n1):  # type: ignore[no-untyped-def]
     """Bingham with exp(rᵀ A r) on r = q ⊙ conj(quat[f]) (xyzw)."""
@@ -79,16 +95,8 @@ def bingham_kernel(quat, f, q, A, log_norm, out, n0, n1):  # type: ignore[no-unt
     ew = quat[f, 3, n0:n1]
     o = out[n0:n1]
     for i in range(o.shape[0]):
-        # r = q_obs ⊙ conj(p)
-        px, py, pz, pw = -ex[i], -ey[i], -ez[i], ew[i]
-        r0 = qw * px + qx * pw + qy * pz - qz * py
-        r1 = qw * py - qx * pz + qy * pw + qz * px
-        r2 = qw * pz + qx * py - qy * px + qz * pw
-        r3 = qw * pw - qx * px - qy * py - qz * pz
-        s = (A[0, 0] * r0 * r0 + A[1, 1] * r1 * r1 + A[2, 2] * r2 * r2 + A[3, 3] * r3 * r3
-             + 2.0 * (A[0, 1] * r0 * r1 + A[0, 2] * r0 * r2 + A[0, 3] * r0 * r3
-                      + A[1, 2] * r1 * r2 + A[1, 3] * r1 * r3 + A[2, 3] * r2 * r3))
-        o[i] = s - log_norm
+        r0, r1, r2, r3 = _residual(qx, qy, qz, qw, ex[i], ey[i], ez[i], ew[i])
+        o[i] = _quadratic(A, r0, r1, r2, r3) - log_norm
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -106,11 +114,7 @@ def bingham_tilt_kernel(quat, f, q, A, log_norm, x, row, out, n0, n1):  # type: 
     byr = x[row + 1, n0:n1]
     o = out[n0:n1]
     for i in range(o.shape[0]):
-        px, py, pz, pw = -ex[i], -ey[i], -ez[i], ew[i]
-        s0 = qw * px + qx * pw + qy * pz - qz * py
-        s1 = qw * py - qx * pz + qy * pw + qz * px
-        s2 = qw * pz + qx * py - qy * px + qz * pw
-        s3 = qw * pw - qx * px - qy * py - qz * pz
+        s0, s1, s2, s3 = _residual(qx, qy, qz, qw, ex[i], ey[i], ez[i], ew[i])
         # r = conj(b) ⊙ s, conj(b) = (−bx, −by, 0, bw)
         bx = 0.5 * bxr[i]
         by = 0.5 * byr[i]
@@ -119,10 +123,7 @@ def bingham_tilt_kernel(quat, f, q, A, log_norm, x, row, out, n0, n1):  # type: 
         r1 = bw * s1 - by * s3 + bx * s2
         r2 = bw * s2 - bx * s1 + by * s0
         r3 = bw * s3 + bx * s0 + by * s1
-        v = (A[0, 0] * r0 * r0 + A[1, 1] * r1 * r1 + A[2, 2] * r2 * r2 + A[3, 3] * r3 * r3
-             + 2.0 * (A[0, 1] * r0 * r1 + A[0, 2] * r0 * r2 + A[0, 3] * r0 * r3
-                      + A[1, 2] * r1 * r2 + A[1, 3] * r1 * r3 + A[2, 3] * r2 * r3))
-        o[i] = v - log_norm
+        o[i] = _quadratic(A, r0, r1, r2, r3) - log_norm
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
