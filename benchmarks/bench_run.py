@@ -36,18 +36,23 @@ _PROBE = (
 )
 
 
+# As a user's machine runs them: bytecode cached (an environment that forbids writing it makes
+# every command compile deflect's ~60 modules again, ~0.2 s).
+ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def timed(args: list[str]) -> tuple[float, float]:
     """Wall time (s) and peak RSS (MB) of one process: run from a fresh probe process, whose
     only child it is (ru_maxrss of the children is the largest child's so far)."""
     res = subprocess.run([sys.executable, "-c", _PROBE, *args], check=True,
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, env=ENV)
     wall, kb = res.stdout.split()
     return float(wall), float(kb) / 1024.0
 
 
 def figure(label: str, args: list[str], repeat: int, target_s: float | None = None,
            target_mb: float | None = None) -> None:
-    subprocess.run(args, check=True, capture_output=True)  # warm: caches, compiled kernels
+    subprocess.run(args, check=True, capture_output=True, env=ENV)  # warm: caches, kernels
     runs = [timed(args) for _ in range(repeat)]
     walls = [w for w, _ in runs]
     rss = max(m for _, m in runs)

@@ -35,7 +35,6 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import solve_triangular
-from scipy.optimize import brentq
 from scipy.special import i0e, i1e, logsumexp
 
 from deflect_cli.angles import wrap
@@ -466,6 +465,8 @@ def _acg_b(a: FloatArray) -> float:
 
     if g(4.0) >= 0.0:  # all a_i = 0: uniform, Ω = I
         return 4.0
+    from scipy.optimize import brentq  # here: scipy.optimize costs a run ~0.4 s to import
+
     return float(brentq(g, 1.0, 4.0, xtol=1e-14, rtol=4 * np.finfo(float).eps))
 
 

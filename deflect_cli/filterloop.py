@@ -717,7 +717,7 @@ def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ign
     circular_block(theta, w, cpart, b, n0, n1)
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, parallel=True, nogil=True)
 def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
               x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,

@@ -30,6 +30,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from importlib import resources
@@ -209,7 +210,7 @@ class RobotModel:
     ) -> None:
         self.urdf_path = resolve_urdf(urdf)
         self.model = _load(self.urdf_path)
-        self.data = self.model.createData()
+        self._local = threading.local()
         self.joints = tuple(joints)
         if not self.joints:
             raise ModelError("robot.joints: the state needs at least one joint")
@@ -303,6 +304,15 @@ class RobotModel:
 
     def state_velocity_indices(self) -> list[int]:
         return [int(self.model.joints[j].idx_v) for j in self._jid]
+
+    @property
+    def data(self) -> pin.Data:
+        """Pinocchio's workspace for this model, one per thread: `run`'s mount check fits
+        beside the filter, and a Data shared by two threads would mix their results."""
+        d = getattr(self._local, "data", None)
+        if d is None:
+            d = self._local.data = self.model.createData()
+        return d
 
     def gravity(self, theta: Sequence[float] | FloatArray) -> FloatArray:
         """Generalised gravity torque g(θ) of the state joints (N·m), Pinocchio's RNEA at rest."""

@@ -123,6 +123,36 @@ def test_gravity_matches_pinocchio_and_bends_horizontal_arm(arm4):
     assert np.degrees(np.abs(0.033 * arm4.gravity(np.zeros(4)))).max() < 0.01
 
 
+def test_threads_get_their_own_pinocchio_workspace(arm4):
+    # `run` fits its mount check on a thread beside the filter: poses and gravity torques
+    # computed on two threads at once are each thread's own
+    import threading
+
+    rng = np.random.default_rng(3)
+    postures = [rng.uniform(-2, 2, (200, 4)) for _ in range(2)]
+    expected = [[(arm4.gravity(t), arm4.frame_pose(t, "grasp_point")[0]) for t in p]
+                for p in postures]
+    got: list[list] = [[], []]
+    datas = [None, None]
+    start = threading.Barrier(2)
+
+    def work(i):
+        start.wait()
+        datas[i] = arm4.data
+        got[i] = [(arm4.gravity(t), arm4.frame_pose(t, "grasp_point")[0]) for t in postures[i]]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert datas[0] is not datas[1] and datas[0] is not arm4.data
+    for i in range(2):
+        for (g, p), (g_ref, p_ref) in zip(got[i], expected[i], strict=True):
+            np.testing.assert_array_equal(g, g_ref)
+            np.testing.assert_array_equal(p, p_ref)
+
+
 def test_errors_name_the_joint():
     assert "arm4" in shipped_robots()
     with pytest.raises(ModelError, match="'nope' is not a joint"):

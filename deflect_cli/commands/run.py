@@ -60,7 +60,7 @@ def _run_one(cfg: Any, log: Path, out: Path, force: bool, quiet: bool,
         with computing_into(out_dir, f"interrupted before the first tick: nothing written to "
                             f"{out}{before}", cfg.filter.particles) as stage, \
                 progress_bar("filtering", quiet) as bar:
-            result = pipeline.run(cfg, log, progress=bar)
+            result = pipeline.run(cfg, log, progress=bar, warm=report.run_modules(cfg))
         s = result.summary
         try:
             files = write_report(report.write_run, result, out_dir, stage)

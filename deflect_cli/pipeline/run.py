@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import platform
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -321,20 +322,65 @@ class RunResult:
         return bool(self.summary["interrupted"])
 
 
-def run(config: Config, log: str | Path, progress: Progress | None = None) -> RunResult:
+def run(config: Config, log: str | Path, progress: Progress | None = None,
+        warm: Sequence[str] = ()) -> RunResult:
     """The filter on one recording. An interrupt (Ctrl-C) while filtering keeps the ticks done:
-    the result covers those and says ``interrupted``; one before the first tick propagates."""
+    the result covers those and says ``interrupted``; one before the first tick propagates.
+    ``warm``: modules the caller will need after the run (its report's), imported while the
+    filter runs."""
     t0 = time.perf_counter()
     inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
+    # The mount check's fit and the imports in ``warm`` run on the second core while the
+    # filter runs (its compiled loop holds no GIL); started only now, since everything before
+    # needs the GIL too. Sample log, paired against running them after: 0.90× wall, with
+    # plots 0.91×.
+    check = _Beside(_mount_check, config, inputs)
+    if warm:
+        _Beside(_import_all, warm)  # a later import of these waits for this one's
     result = run_filter(config, inputs, progress, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt
     est = estimate_columns(config, inputs, result)
     check_finite(est, "estimate.csv")
-    from deflect_cli.pipeline.calibrate import mis_mount_warnings
-
-    mounts = mis_mount_warnings(config, inputs) if not result.interrupted else []
+    mounts = check.result() if not result.interrupted else []
     summary = summary_dict(config, inputs, result, time.perf_counter() - t0)
     summary["warnings"] += mounts
     summary["imus_mis_mounted"] = [w.split(":", 1)[0].removeprefix("imu.") for w in mounts]
     return RunResult(config, inputs, result, est, summary)
+
+
+def _import_all(names: Sequence[str]) -> None:
+    import importlib
+
+    for name in names:
+        importlib.import_module(name)
+
+
+def _mount_check(config: Config, inputs: Inputs) -> list[str]:
+    from deflect_cli.pipeline.calibrate import mis_mount_warnings
+
+    return mis_mount_warnings(config, inputs)
+
+
+class _Beside:
+    """``fn(*args)`` on a daemon thread, started now; :meth:`result` waits for it and returns
+    its value or raises its exception. A daemon: an interrupted run does not wait for it."""
+
+    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
+        self._value: Any = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, args=(fn, args), daemon=True,
+                                        name=f"deflect-{fn.__name__}")
+        self._thread.start()
+
+    def _work(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> None:
+        try:
+            self._value = fn(*args)
+        except BaseException as err:  # noqa: BLE001 - handed to the caller in result()
+            self._error = err
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self._value

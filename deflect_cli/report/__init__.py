@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from deflect_cli.config import ReportConfig
 from deflect_cli.report.files import (
@@ -122,6 +122,12 @@ RUN_WRITERS: list[tuple[Enabled, Callable[[RunResult, Path], list[Path]]]] = [
     (_tum, run_tum),
     (_plots, run_plots),
 ]
+
+
+def run_modules(config: Any) -> tuple[str, ...]:
+    """The modules :func:`write_run` will import for this config (the plots': matplotlib and
+    pandas, ~1 s), for :func:`deflect_cli.pipeline.run` to import while the filter runs."""
+    return ("deflect_cli.report.plots",) if _plots(config.report) else ()
 
 
 def write_run(result: RunResult, out: Path) -> list[Path]:
