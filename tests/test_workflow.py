@@ -202,3 +202,25 @@ def test_a_run_without_plots_imports_no_plotting_or_table_library(recording, tmp
     assert res.stdout.strip() == "[]"
     assert sorted(p.name for p in out.iterdir()) == ["config.toml", "estimate.csv",
                                                      "estimate.mcap", "summary.json"]
+
+
+def test_what_runs_beside_the_filter_hands_back_its_result_or_its_error(recording):
+    # run's mount check and the report's imports run on a second thread while the filter
+    # runs: the same warnings as in line, the value or the error comes back to the caller,
+    # and the modules asked for are imported
+    import sys
+
+    from deflect_cli.pipeline.calibrate import mis_mount_warnings
+    from deflect_cli.pipeline.run import _Beside
+
+    cfg = load_config(IMUS, overrides=["filter.particles=64",
+                                       "imu.link2.mount=[0.0, 0.05, 0.0, 0.99875]"])
+    res = pipeline.run(cfg, recording, warm=("deflect_cli.report.plots",))
+    inline = mis_mount_warnings(cfg, pipeline.prepare(cfg, recording, truth=True,
+                                                      truth_optional=True))
+    assert inline and res.summary["warnings"][-len(inline):] == inline
+    assert res.summary["imus_mis_mounted"] == ["link2"]
+    assert "deflect_cli.report.plots" in sys.modules
+    assert _Beside(lambda a, b: a + b, 2, 3).result() == 5
+    with pytest.raises(ZeroDivisionError):
+        _Beside(lambda: 1 / 0).result()
