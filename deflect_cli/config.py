@@ -95,6 +95,9 @@ class FilterConfig:
     resampling: str = key(string(tuple(SCHEMES)), _FILTER.resampling)
     resample_below: float = key(number(0.0, 1.0), _FILTER.resample_below)
     level: float = key(number(0.0, 1.0, lo_open=True, hi_open=True), _FILTER.level)
+    # threads for the particle loops (blocks of 2048 particles: helps from N = 4096 on); the
+    # results do not depend on it
+    threads: int = key(number(1, 256, integer=True), _FILTER.threads)
     # offset state: the prior allows the most loaded joint to deflect this much (1σ, degrees)
     prior_bend_deg: float = key(number(0.0, 90.0), 5.0)
 

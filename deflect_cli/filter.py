@@ -593,6 +593,7 @@ class ParticleFilter:
         progress: Callable[[int], None] | None = None,
         keep_on_interrupt: bool = False,
         gravity: FloatArray | None = None,
+        stop: threading.Event | None = None,
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
@@ -609,6 +610,8 @@ class ParticleFilter:
         progress : called with the number of steps done, every 100 steps
         keep_on_interrupt : on Ctrl-C, return the steps done so far (``interrupted`` set,
             arrays cut to ``steps`` rows) instead of raising KeyboardInterrupt
+        stop : an event that stops the run as Ctrl-C does, from any thread (Ctrl-C in the
+            main thread sets it): how filters run side by side are stopped together
         """
         T = reference.shape[0]
         res = FilterResult(
@@ -619,7 +622,7 @@ class ParticleFilter:
         )
         specs = self.kernel_specs() if self.settings.compiled else None
         interrupted = False
-        with _sigint_flag() as flag:
+        with _sigint_flag(stop) as flag:
             try:
                 if specs is None:
                     self._run_steps(reference, observations, gravity, res, 0, T, progress,
@@ -778,11 +781,11 @@ def chunk_ticks(N: int) -> int:
 
 
 @contextmanager
-def _sigint_flag() -> Iterator[threading.Event]:
-    """While the block runs (in the main thread), SIGINT only sets the flag it yields; the
-    previous handler is restored after. Elsewhere the flag is never set (and SIGINT keeps its
-    handler, which cannot be changed there)."""
-    flag = threading.Event()
+def _sigint_flag(flag: threading.Event | None = None) -> Iterator[threading.Event]:
+    """While the block runs (in the main thread), SIGINT only sets the flag it yields (``flag``,
+    or a new one); the previous handler is restored after. Elsewhere SIGINT keeps its handler,
+    which cannot be changed there: only whoever holds ``flag`` sets it."""
+    flag = threading.Event() if flag is None else flag
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return

@@ -211,7 +211,7 @@ def test_what_runs_beside_the_filter_hands_back_its_result_or_its_error(recordin
     import sys
 
     from deflect_cli.pipeline.calibrate import mis_mount_warnings
-    from deflect_cli.pipeline.run import _Beside
+    from deflect_cli.pipeline.threads import Beside
 
     cfg = load_config(IMUS, overrides=["filter.particles=64",
                                        "imu.link2.mount=[0.0, 0.05, 0.0, 0.99875]"])
@@ -221,6 +221,47 @@ def test_what_runs_beside_the_filter_hands_back_its_result_or_its_error(recordin
     assert inline and res.summary["warnings"][-len(inline):] == inline
     assert res.summary["imus_mis_mounted"] == ["link2"]
     assert "deflect_cli.report.plots" in sys.modules
-    assert _Beside(lambda a, b: a + b, 2, 3).result() == 5
+    assert Beside(lambda a, b: a + b, 2, 3).result() == 5
     with pytest.raises(ZeroDivisionError):
-        _Beside(lambda: 1 / 0).result()
+        Beside(lambda: 1 / 0).result()
+
+
+def test_compare_runs_its_filters_side_by_side_with_the_same_results(recording):
+    # two filters at a time (threads; each its own seed): the same methods in the same order,
+    # bit for bit, a progress count over all of them that only rises, and a stop that ends
+    # the filters running beside this thread too
+    import threading
+
+    from deflect_cli.pipeline.compare import compare_methods
+    from deflect_cli.pipeline.threads import side_by_side
+
+    cfg = load_config(IMUS, overrides=["filter.particles=256"])
+    inputs = pipeline.prepare(cfg, recording, truth=True)
+    seen: list[tuple[int, int]] = []
+    one = compare_methods(cfg, inputs, recording, ablate=True, workers=1)
+    two = compare_methods(cfg, inputs, recording, ablate=True, workers=2,
+                                   progress=lambda d, t: seen.append((d, t)))
+    assert [m.name for m in two] == [m.name for m in one]
+    assert len([m for m in one if m.lo is not None]) >= 3  # the filter and two ablations
+    for a, b in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a.theta, b.theta)
+        assert a.log_evidence == b.log_evidence
+    done = [d for d, _ in seen]
+    assert done == sorted(done) and seen[-1][1] == 3 * len(inputs.table.stamp_ns)
+
+    stop = threading.Event()
+    started = threading.Event()
+
+    def long_filter():
+        started.set()
+        return pipeline.run_filter(cfg, inputs, stop=stop)
+
+    def stopper():
+        started.wait()
+        stop.set()
+        raise KeyboardInterrupt  # as Ctrl-C in this thread's filter would
+
+    with pytest.raises(KeyboardInterrupt):
+        side_by_side([stopper, long_filter], 2, stop)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run_filter(cfg, inputs, stop=stop)  # set before: stops after the first tick

@@ -256,14 +256,32 @@ def say(quiet: bool, text: str) -> None:
 # memory, checked before the filter allocates
 
 
+def _filter_shape(config: Any, particles: int | None) -> tuple[int, int, int, int]:
+    # (N, joints, frames, terms) of the config's filter, for resources' estimates
+    items = config.sensor_items()
+    frames = len({f for kind, item in items for f, _ in kind.frames(item)})
+    n = config.filter.particles if particles is None else particles
+    return n, len(config.robot.joints), frames, len(items)
+
+
 def check_memory(config: Any, particles: int | None = None) -> None:
     """Refuse (ConfigError) a particle count whose filter cannot fit in memory, up front."""
     from deflect_cli.resources import check_particles_fit
 
-    items = config.sensor_items()
-    frames = len({f for kind, item in items for f, _ in kind.frames(item)})
-    n = config.filter.particles if particles is None else particles
-    check_particles_fit(n, len(config.robot.joints), frames, len(items))
+    check_particles_fit(*_filter_shape(config, particles))
+
+
+def filters_at_once(config: Any, particles: int | None = None) -> int:
+    """How many filters `compare` runs side by side: two where there are cores for two (each
+    using ``filter.threads``) and memory for two of its largest, else one."""
+    from deflect_cli.resources import available_bytes, filter_bytes
+
+    cores = os.cpu_count() or 1
+    if cores < 2 * max(1, int(config.filter.threads)):
+        return 1
+    have = available_bytes()
+    return 2 if have is None or 2 * filter_bytes(*_filter_shape(config, particles)) <= have \
+        else 1
 
 
 # --------------------------------------------------------------------------------------------

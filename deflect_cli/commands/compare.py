@@ -14,6 +14,7 @@ from deflect_cli.commands.common import (
     common,
     computing_into,
     config_log_out,
+    filters_at_once,
     guarded,
     progress_bar,
     with_seed,
@@ -52,7 +53,8 @@ def compare(config: Path, log: Path, out: Path, ablate: bool, overrides: tuple[s
         with computing_into(out_dir, f"interrupted before the metrics were computed: nothing "
                             f"written to {out}", _largest_particles(cfg)) as stage, \
                 progress_bar("filtering", quiet) as bar:
-            result = pipeline.compare(cfg, log, progress=bar, ablate=ablate)
+            result = pipeline.compare(cfg, log, progress=bar, ablate=ablate,
+                                      workers=filters_at_once(cfg, _largest_particles(cfg)))
         try:
             write_report(report.write_compare, result, out_dir, stage)
         except KeyboardInterrupt:

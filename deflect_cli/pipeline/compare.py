@@ -4,8 +4,9 @@ variants on one recording, scored against its truth. Nothing here prints or writ
 from __future__ import annotations
 
 import math
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -20,6 +21,7 @@ from deflect_cli.errors import ConfigError, TopicError, UsageError
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS, Inputs, prepare
 from deflect_cli.pipeline.run import Progress, build_terms, run_filter
+from deflect_cli.pipeline.threads import side_by_side
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -138,14 +140,16 @@ def direct_fusion_note(config: Config) -> str | None:
 
 
 def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = None,
-                    progress: Progress | None = None,
-                    ablate: bool = False) -> list[MethodResult]:
+                    progress: Progress | None = None, ablate: bool = False,
+                    workers: int = 1) -> list[MethodResult]:
     """Naive FK, direct fusion in both Euler orders, the filter and its variants; with
     ``ablate``, the filter once more without each fused sensor (methods ``without_NAME``).
 
     A variant that changes what is read (an IMU's Madgwick gain, a marker's role, ...) reads
     the recording again; one that changes only likelihoods reuses ``inputs``. Variants cannot
-    change ``robot.*`` or ``time.*``: every method is scored on the same ticks.
+    change ``robot.*`` or ``time.*``: every method is scored on the same ticks. ``workers``:
+    filters run at a time (threads; each filter's own seed, so the same results for any
+    number); ``progress`` then counts the ticks of all of them.
     """
     methods = [MethodResult("naive_fk", inputs.reference_held.copy())]
     df = config.direct_fusion
@@ -160,22 +164,53 @@ def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = Non
                 raise ConfigError(f"direct_fusion.joints: {err}") from err
             methods.append(MethodResult(f"direct_fusion_{order}", theta))
     base_reading = _reading(config)
-    for name, cfg in variant_configs(config):
-        own = inputs
-        if _reading(cfg) != base_reading and log is not None:
-            own = prepare(cfg, log)
-            if not np.array_equal(own.table.stamp_ns, inputs.table.stamp_ns):
-                raise ConfigError(f"variant.{name}.set: changes the ticks; variants must keep "
-                                  "the base config's tick stream")
-        res = run_filter(cfg, own, progress)
-        methods.append(MethodResult(name, res.mean.copy(), res.log_evidence, res.lo.copy(),
-                                    res.hi.copy(), cfg.filter.level))
+    runs: list[tuple[str, Config, tuple[str, ...]]] = [
+        (name, cfg, ()) for name, cfg in variant_configs(config)]
     if ablate:
-        for sensor in fused_sensors(config, inputs.robot):
-            res = run_filter(config, inputs, progress, without=(sensor,))
-            methods.append(MethodResult(f"without_{sensor}", res.mean.copy(), res.log_evidence,
-                                        res.lo.copy(), res.hi.copy(), config.filter.level))
-    return methods
+        runs += [(f"without_{sensor}", config, (sensor,))
+                 for sensor in fused_sensors(config, inputs.robot)]
+    stop = threading.Event()
+    count = _Ticks(progress, len(inputs.table.stamp_ns), len(runs))
+
+    def job(k: int) -> Callable[[], MethodResult]:
+        name, cfg, without = runs[k]
+
+        def one() -> MethodResult:
+            own = inputs
+            if _reading(cfg) != base_reading and log is not None:
+                own = prepare(cfg, log)
+                if not np.array_equal(own.table.stamp_ns, inputs.table.stamp_ns):
+                    raise ConfigError(f"variant.{name}.set: changes the ticks; variants must "
+                                      "keep the base config's tick stream")
+            res = run_filter(cfg, own, count.of(k), without=without, stop=stop)
+            return MethodResult(name, res.mean.copy(), res.log_evidence, res.lo.copy(),
+                                res.hi.copy(), cfg.filter.level)
+
+        return one
+
+    return methods + side_by_side([job(k) for k in range(len(runs))], workers, stop)
+
+
+class _Ticks:
+    """The ticks done by several filter runs as one progress count (of ``runs`` × T)."""
+
+    def __init__(self, progress: Progress | None, T: int, runs: int) -> None:
+        self.progress = progress
+        self.total = T * runs
+        self.done = [0] * runs
+        self.lock = threading.Lock()
+
+    def of(self, k: int) -> Progress | None:
+        if self.progress is None:
+            return None
+
+        def update(done: int, total: int) -> None:
+            with self.lock:
+                self.done[k] = done
+                assert self.progress is not None
+                self.progress(sum(self.done), self.total)
+
+        return update
 
 
 @dataclass
@@ -220,9 +255,9 @@ def _check_truth_overlaps(config: Config, inputs: Inputs, log: str | Path) -> No
 
 
 def compare(config: Config, log: str | Path, progress: Progress | None = None,
-            ablate: bool = False) -> CompareResult:
+            ablate: bool = False, workers: int = 1) -> CompareResult:
     """Naive FK, direct fusion and the filter variants on ``log``, scored against its truth
-    (``ablate``: see :func:`compare_methods`)."""
+    (``ablate``, ``workers``: see :func:`compare_methods`)."""
     t0 = time.perf_counter()
     inputs = prepare(config, log, truth=True)
     if not inputs.truth_position and inputs.truth_joints is None:
@@ -231,7 +266,7 @@ def compare(config: Config, log: str | Path, progress: Progress | None = None,
             f"or record {GROUND_TRUTH_JOINTS}"
         )
     _check_truth_overlaps(config, inputs, log)
-    methods = compare_methods(config, inputs, log, progress, ablate)
+    methods = compare_methods(config, inputs, log, progress, ablate, workers)
     note = direct_fusion_note(config)
     return CompareResult(config, inputs, methods, score(inputs, methods),
                          [note] if note else [], time.perf_counter() - t0)

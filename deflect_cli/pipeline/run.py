@@ -27,6 +27,7 @@ from deflect_cli.errors import ConfigError, DeflectError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import Inputs, prepare
+from deflect_cli.pipeline.threads import Beside
 from deflect_cli.sensors.base import Term
 
 if TYPE_CHECKING:
@@ -49,7 +50,7 @@ def filter_settings(config: Config) -> FilterSettings:
         return FilterSettings(particles=f.particles, kappa_initial=f.kappa_initial,
                               kappa_system=f.kappa_system, state=f.state,
                               resampling=f.resampling, resample_below=f.resample_below,
-                              seed=f.seed, level=f.level)
+                              seed=f.seed, level=f.level, threads=f.threads)
     except ValueError as err:  # the schema should have caught it; still a config error
         raise ConfigError(f"filter: {err}") from err
 
@@ -125,11 +126,12 @@ def _first_rows(arrays: list[np.ndarray]) -> list[np.ndarray | None]:
 
 
 def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
-               keep_on_interrupt: bool = False, without: Sequence[str] = ()) -> FilterResult:
+               keep_on_interrupt: bool = False, without: Sequence[str] = (),
+               stop: threading.Event | None = None) -> FilterResult:
     """The particle filter over an aligned recording (see ParticleFilter.run): each term reads
     the observation aligned under its name; the offset state's centre is μ (:func:`model_mean`)
     and joints no term resolves are held there. ``without``: sensors (term names) left out, as
-    if the config did not fuse them (``compare --ablate``)."""
+    if the config did not fuse them (``compare --ablate``); ``stop``: ParticleFilter.run's."""
     from deflect_cli.filter import resolved_joints
 
     robot = inputs.robot
@@ -156,7 +158,7 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
     T = table.stamp_ns.shape[0]
     cb = None if progress is None else (lambda k: progress(k, T))
     return pf.run(mu, observations, progress=cb, keep_on_interrupt=keep_on_interrupt,
-                  gravity=g)
+                  gravity=g, stop=stop)
 
 
 def estimate_columns(config: Config, inputs: Inputs, result: FilterResult
@@ -334,9 +336,9 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     # filter runs (its compiled loop holds no GIL); started only now, since everything before
     # needs the GIL too. Sample log, paired against running them after: 0.90× wall, with
     # plots 0.91×.
-    check = _Beside(_mount_check, config, inputs)
+    check = Beside(_mount_check, config, inputs)
     if warm:
-        _Beside(_import_all, warm)  # a later import of these waits for this one's
+        Beside(_import_all, warm)  # a later import of these waits for this one's
     result = run_filter(config, inputs, progress, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt
@@ -361,26 +363,3 @@ def _mount_check(config: Config, inputs: Inputs) -> list[str]:
 
     return mis_mount_warnings(config, inputs)
 
-
-class _Beside:
-    """``fn(*args)`` on a daemon thread, started now; :meth:`result` waits for it and returns
-    its value or raises its exception. A daemon: an interrupted run does not wait for it."""
-
-    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
-        self._value: Any = None
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._work, args=(fn, args), daemon=True,
-                                        name=f"deflect-{fn.__name__}")
-        self._thread.start()
-
-    def _work(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> None:
-        try:
-            self._value = fn(*args)
-        except BaseException as err:  # noqa: BLE001 - handed to the caller in result()
-            self._error = err
-
-    def result(self) -> Any:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-        return self._value
