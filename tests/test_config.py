@@ -30,6 +30,7 @@ def build(**over):
     ([("filter.state", "abs")], r"filter\.state: 'abs' is not one of absolute, offset"),
     ([("filter.particles", 1.5)], r"filter\.particles: expected an integer, got 1\.5"),
     ([("filter.kappa_system", -1.0)], r"filter\.kappa_system: must be >= 0"),
+    ([("filter.threads", 0)], r"filter\.threads: must be >= 1"),
     ([("imu.a.bingham", [1, 0, 0, 0])], r"imu\.a\.bingham: must be <= 0"),
     ([("imu.a.bingham", [0, 0, 0])], r"imu\.a\.bingham: expected 4 numbers, got 3"),
     ([("imu.zz.bingham", [0, 0, 0, 0])], r"no imu named 'zz' \(have: a\)"),
@@ -93,3 +94,10 @@ def test_with_overrides_keeps_the_written_tree():
     assert v.filter.particles == 64 and v.imu[0].bingham == (-1.0, -1.0, -1.0, 0.0)
     assert cfg.imu[0].bingham == (-3000.0, -3000.0, 0.0, 0.0)  # the original is unchanged
     assert "particles = 64" in cfg.to_toml()
+
+
+def test_filter_threads_reach_the_filter():
+    from deflect_cli.pipeline.run import filter_settings
+
+    assert filter_settings(build_config(BASE)).threads == 1
+    assert filter_settings(build_config(BASE, overrides=[("filter.threads", 2)])).threads == 2
