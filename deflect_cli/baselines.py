@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:  # imported where used: scipy.spatial (~0.1 s) is not run's to import
+    from scipy.spatial.transform import Rotation
 
 from deflect_cli.angles import wrap
 from deflect_cli.kinematics import RobotModel
@@ -146,6 +148,8 @@ def direct_fusion(
             raise ValueError(f"orientations['{imu}']: must have shape ({T}, 4), "
                              f"got {np.shape(orientations[imu])}")
 
+    from scipy.spatial.transform import Rotation
+
     # Steps 0-1: body orientations, yaw-cancelled, with identity placeholders where missing.
     level: dict[str, tuple[Rotation, NDArray[np.bool_]]] = {
         BASE: (Rotation.identity(T), np.ones(T, dtype=np.bool_))
@@ -181,6 +185,8 @@ def direct_fusion(
 
 def _mount(robot: RobotModel, frame: str) -> Rotation:
     """Rotation ``M_f`` of a frame relative to the body of its parent joint (step 0)."""
+    from scipy.spatial.transform import Rotation
+
     placement = robot.model.frames[robot.model.getFrameId(frame)].placement
     return Rotation.from_matrix(np.asarray(placement.rotation, dtype=np.float64))
 
@@ -189,6 +195,8 @@ def _cancel_yaw(
     q: FloatArray, mount: Rotation, euler: str
 ) -> tuple[Rotation, NDArray[np.bool_]]:
     """Yaw-cancelled body rotations (T,) (identity where missing), and the (T,) present mask."""
+    from scipy.spatial.transform import Rotation
+
     norm = np.linalg.norm(q, axis=1)
     ok = np.isfinite(q).all(axis=1) & (norm > 0.0)
     filled = np.where(ok[:, None], q, np.array([0.0, 0.0, 0.0, 1.0]))
@@ -208,6 +216,8 @@ def _model_relative(
     robot: RobotModel, theta: FloatArray, parent: str, child: str, imu_frames: Mapping[str, str]
 ) -> Rotation:
     """Rotation of ``child``'s body relative to ``parent``'s in the model at ``theta``."""
+    from scipy.spatial.transform import Rotation
+
 
     def frame_rot(imu: str) -> Rotation:
         if imu == BASE:
