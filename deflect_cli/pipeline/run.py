@@ -362,4 +362,3 @@ def _mount_check(config: Config, inputs: Inputs) -> list[str]:
     from deflect_cli.pipeline.calibrate import mis_mount_warnings
 
     return mis_mount_warnings(config, inputs)
-
