@@ -3,6 +3,8 @@
 * `deflect run` on a 5-minute recording of the sample arm (simulated once: encoders at 50 Hz,
   two IMUs at 100 Hz, the end-effector marker) and on the 40 s sample log, warm (the kernels in
   numba's on-disk cache, the files in the page cache), plots off and on;
+* `deflect compare` on the 5-minute recording (naive FK, direct fusion, the filter and the
+  config's two variants: three filters, two at a time on a machine with two cores);
 * `deflect --help` (what every command pays before it starts).
 
 Each figure is the median (and range) of ``--repeat`` fresh processes; the peak resident
@@ -92,6 +94,9 @@ def main() -> None:
                 "report.plots=false"], args.repeat, 1.5)
         figure("deflect run, 40 s sample log, plots",
                [*run, str(SAMPLE), "-o", str(out), "--force", "-q"], args.repeat)
+        figure("deflect compare, 5-minute recording, no plots",
+               [DEFLECT, "compare", str(CONFIG), str(long_log), "-o", str(folder / "cmp"),
+                "--force", "-q", "--set", "report.plots=false"], args.repeat)
         figure("deflect --help", [DEFLECT, "--help"], args.repeat, 0.3)
 
 
