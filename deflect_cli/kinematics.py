@@ -252,6 +252,10 @@ class RobotModel:
             self._jid.append(jid)
             self._axis.append(axis)
             self._continuous.append(cont)
+        # each state joint's configuration and velocity index, looked up once: through the
+        # bindings (model.joints[j] copies a joint model) it cost 2/3 of a gravity call
+        self._iq = [int(self.model.joints[j].idx_q) for j in self._jid]
+        self._iv = [int(self.model.joints[j].idx_v) for j in self._jid]
         self.q_hold = pin.neutral(self.model)
         for name, value in (hold or {}).items():
             if name not in names:
@@ -287,8 +291,7 @@ class RobotModel:
     def q_full(self, theta: Sequence[float] | FloatArray) -> FloatArray:
         """Pinocchio configuration (nq,) for state angles ``theta (m,)``."""
         q = self.q_hold.copy()
-        for jid, cont, value in zip(self._jid, self._continuous, theta, strict=True):
-            i = self.model.joints[jid].idx_q
+        for i, cont, value in zip(self._iq, self._continuous, theta, strict=True):
             if cont:
                 q[i : i + 2] = (np.cos(value), np.sin(value))
             else:
@@ -303,7 +306,7 @@ class RobotModel:
         return v
 
     def state_velocity_indices(self) -> list[int]:
-        return [int(self.model.joints[j].idx_v) for j in self._jid]
+        return list(self._iv)
 
     @property
     def data(self) -> pin.Data:
@@ -317,7 +320,7 @@ class RobotModel:
     def gravity(self, theta: Sequence[float] | FloatArray) -> FloatArray:
         """Generalised gravity torque g(θ) of the state joints (N·m), Pinocchio's RNEA at rest."""
         g = pin.computeGeneralizedGravity(self.model, self.data, self.q_full(theta))
-        return np.asarray(g[self.state_velocity_indices()], dtype=float)
+        return np.asarray(g[self._iv], dtype=float)
 
     def _T_base(self, q: FloatArray) -> pin.SE3:
         if self.base_frame is None:
