@@ -101,3 +101,22 @@ def test_filter_threads_reach_the_filter():
 
     assert filter_settings(build_config(BASE)).threads == 1
     assert filter_settings(build_config(BASE, overrides=[("filter.threads", 2)])).threads == 2
+
+
+def test_compare_runs_two_filters_only_with_cores_and_memory_for_two(monkeypatch):
+    import deflect_cli.resources as res
+    from deflect_cli.commands import common
+
+    cfg = build_config(BASE, overrides=[("filter.particles", 100_000)])
+    need = res.filter_bytes(*common._filter_shape(cfg, None))
+    monkeypatch.setattr(common.os, "cpu_count", lambda: 2)
+    monkeypatch.setattr(res, "available_bytes", lambda: 3 * need)
+    assert common.filters_at_once(cfg) == 2
+    monkeypatch.setattr(res, "available_bytes", lambda: 2 * need - 1)  # one fits, two do not
+    assert common.filters_at_once(cfg) == 1
+    monkeypatch.setattr(res, "available_bytes", lambda: 3 * need)
+    threaded = build_config(BASE, overrides=[("filter.particles", 100_000),
+                                             ("filter.threads", 2)])
+    assert common.filters_at_once(threaded) == 1  # two filters of two threads: 4 cores
+    monkeypatch.setattr(common.os, "cpu_count", lambda: 1)
+    assert common.filters_at_once(cfg) == 1
