@@ -240,7 +240,7 @@ def test_compare_runs_its_filters_side_by_side_with_the_same_results(recording):
     seen: list[tuple[int, int]] = []
     one = compare_methods(cfg, inputs, recording, ablate=True, workers=1)
     two = compare_methods(cfg, inputs, recording, ablate=True, workers=2,
-                                   progress=lambda d, t: seen.append((d, t)))
+                          progress=lambda d, t: seen.append((d, t)))
     assert [m.name for m in two] == [m.name for m in one]
     assert len([m for m in one if m.lo is not None]) >= 3  # the filter and two ablations
     for a, b in zip(one, two, strict=True):
