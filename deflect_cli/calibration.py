@@ -1121,24 +1121,19 @@ class _Problem:
                         Js.append(s * Jw.reshape(3, len(er), self.n_par).transpose(1, 0, 2)
                                   .reshape(-1, self.n_par))
                     Cs.append(np.full(3 * len(er), knee / nz.kappa))
+        # the nuisances' priors: the accelerometer biases N(0, σ_b²), the initial-side
+        # offsets N(0, σ_o²); pseudo-residuals x/σ, never robust
+        priors = [(self.ix_o, self.o_sigma)]
         if len(self.ix_bias):
-            # the accelerometer-bias prior N(0, σ_b²): pseudo-residuals β/σ_b, never robust
             assert self.bias_sigma is not None
-            nb = len(self.ix_bias)
-            rs.append(ev.x[self.ix_bias] / self.bias_sigma)
+            priors.insert(0, (self.ix_bias, self.bias_sigma))
+        for ix, sigma in priors:
+            rs.append(ev.x[ix] / sigma)
             if jacobian:
-                Jp = np.zeros((nb, self.n_par))
-                Jp[np.arange(nb), self.ix_bias] = 1.0 / self.bias_sigma
+                Jp = np.zeros((len(ix), self.n_par))
+                Jp[np.arange(len(ix)), ix] = 1.0 / sigma
                 Js.append(Jp)
-            Cs.append(np.full(nb, 1e12))
-        # the initial-side offsets' prior N(0, σ_o²), likewise
-        no = len(self.ix_o)
-        rs.append(ev.x[self.ix_o] / self.o_sigma)
-        if jacobian:
-            Jo = np.zeros((no, self.n_par))
-            Jo[np.arange(no), self.ix_o] = 1.0 / self.o_sigma
-            Js.append(Jo)
-        Cs.append(np.full(no, 1e12))
+            Cs.append(np.full(len(ix), 1e12))
         r = np.concatenate(rs) if rs else np.zeros(0)
         J = (np.concatenate(Js) if Js else np.zeros((0, self.n_par))) if jacobian else None
         return r, J, np.concatenate(Cs) if Cs else np.zeros(0)
@@ -1266,8 +1261,8 @@ class _Problem:
             if not seen_by[j]:
                 out.append(_Fixed(b, d, reason=f"no IMU or marker is downstream of {name}: no "
                                                "sensor sees its play"))
-            elif s_all.size == 0 or not (s_all[:, j].min() < -0.99 < 0.99
-                                         < s_all[:, j].max()):
+            elif s_all.size == 0 or not (s_all[:, j].min() < -0.99
+                                         and s_all[:, j].max() > 0.99):
                 out.append(_Fixed(b, d, reason=(
                     f"{name} never reverses its direction of motion over the data (by "
                     f"{2 * math.degrees(play.TRAVEL_RAD):g}° at least), so its play is a "
