@@ -352,7 +352,7 @@ class ParticleFilter:
         self._ref = np.full(self.m, np.nan)  # latest μ per joint, NaN until first seen
         self._ref0 = np.zeros(self.m)  # the same, 0 until first seen: the offset state's shift
         self._ctx = StepContext(self._theta, self._pos, self._quat)
-        self._scratch = scratch(self.m, len(self.terms), N)
+        self._scratch = scratch(self.m, len(self.terms), N, self._parallel)
         self._tmp = np.zeros(N)
         self.dropped_terms = {t.name: 0 for t in self.terms}
         self.collapsed_steps = 0
@@ -360,6 +360,12 @@ class ParticleFilter:
         # the interval of an unsampled joint: the prior's central interval around μ
         self._prior_half = np.array([central_half_width(k, settings.level)
                                      for k in self.prior_kappa])
+
+    @property
+    def _parallel(self) -> bool:
+        """Whether the compiled chunks run their block loops on threads (more than one
+        thread, and more than one block of particles)."""
+        return self.settings.threads > 1 and filterloop.blocks(self.N) > 1
 
     @property
     def particles(self) -> FloatArray:
@@ -683,7 +689,7 @@ class ParticleFilter:
             self._run_steps(reference, observations, gravity, res, t, T, progress, flag)
             return
         args = self._chunk_args(specs, reference, observations, gravity)
-        parallel = self.settings.threads > 1 and filterloop.blocks(self.N) > 1
+        parallel = self._parallel
         chunk = chunk_ticks(self.N)
         counts = np.zeros(2 + len(self.terms), dtype=np.int64)
         with _numba_threads(self.settings.threads if parallel else 1):

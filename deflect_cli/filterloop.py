@@ -605,10 +605,10 @@ def interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf
 @numba.njit(cache=True)
 def interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf):  # type: ignore[no-untyped-def]
     """The interval around each joint's mean from the blocks' histograms (inverted-CDF
-    weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean;
-    ``buf`` (m, 4, N) scratch."""
+    weighted quantiles of d; see filter._weighted_quantiles), clamped to hold the mean, a
+    joint after another: ``buf`` (≥ 1, 4, N) scratch, its first row used."""
     for j in range(d.shape[0]):
-        interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf[j])
+        interval_joint(j, d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, buf[0])
 
 
 @numba.njit(cache=True)
@@ -957,7 +957,7 @@ def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart, q
     """Weighted circular mean per joint and the weighted quantiles of the angles wrapped
     around it, block by block: the interval is [mean + q_lo, mean + q_hi]. Scratch: ``d``
     (m, N), ``bins`` (m, N) int64, ``hist`` (blocks, m, HIST_BINS + 1), ``dmin``, ``dmax``
-    (blocks, m), ``cpart`` (blocks, m, 2), ``qbuf`` (m, 4, N)."""
+    (blocks, m), ``cpart`` (blocks, m, 2), ``qbuf`` (1, 4, N)."""
     N = w.shape[0]
     nb = (N + BLOCK - 1) // BLOCK
     for b in range(nb):
@@ -976,13 +976,16 @@ def summarise(theta, w, level, mean, lo, hi, d, bins, hist, dmin, dmax, cpart, q
     interval(d, w, bins, hist, nb, dmin, dmax, level, mean, lo, hi, qbuf)
 
 
-def scratch(m: int, K: int, N: int) -> dict[str, np.ndarray]:
+def scratch(m: int, K: int, N: int, parallel: bool = False) -> dict[str, np.ndarray]:
     """The per-block scratch of the weigh and summary pieces, and the resampling's, for m
-    joints, K terms, N particles."""
+    joints, K terms, N particles; ``parallel``: for :func:`run_chunk`'s threads (the
+    interval's quantiles a joint per thread, each with its own (4, N) buffer; one otherwise,
+    4m words a particle fewer)."""
     nb = blocks(N)
     return {"finite": np.zeros((nb, K), dtype=np.bool_), "bmax": np.zeros(nb),
             "btot": np.zeros(nb), "bss": np.zeros(nb), "tpart": np.zeros((nb, K)),
             "cpart": np.zeros((nb, m, 2)), "dmin": np.zeros((nb, m)), "dmax": np.zeros((nb, m)),
             "hist": np.zeros((nb, m, HIST_BINS + 1)), "d": np.zeros((m, N)),
-            "bins": np.zeros((m, N), dtype=np.int64), "qbuf": np.zeros((m, 4, N)),
+            "bins": np.zeros((m, N), dtype=np.int64),
+            "qbuf": np.zeros((m if parallel else 1, 4, N)),
             "rcum": np.zeros(N), "rup": np.zeros(N + 3), "ridx": np.zeros(N, dtype=np.int64)}

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -278,13 +279,45 @@ def test_particles_that_cannot_fit_are_refused_up_front(
     assert not (tmp_path / "r").exists()
 
 
-def test_particle_estimate_against_the_filter() -> None:
-    from deflect_cli.resources import check_particles_fit, filter_bytes
+def _particle_arrays_bytes(obj: object, n: int, depth: int = 0) -> dict[int, int]:
+    # every array of at least n/2 float64 reachable from obj (attributes, dicts, sequences)
+    if isinstance(obj, np.ndarray):
+        return {id(obj): obj.nbytes} if obj.nbytes >= 4 * n else {}
+    if depth > 3:
+        return {}
+    items = (obj.values() if isinstance(obj, dict) else obj if isinstance(obj, list | tuple)
+             else vars(obj).values() if hasattr(obj, "__dict__") else ())
+    out: dict[int, int] = {}
+    for v in items:
+        out.update(_particle_arrays_bytes(v, n, depth + 1))
+    return out
 
-    # the filter's own arrays for N = 4096, 4 joints, 2 frames, 3 terms: at least these
-    n, m, frames, terms = 4096, 4, 2, 3
-    held = 8 * n * (3 * m + 7 * frames + terms + 2)
-    assert filter_bytes(n, m, frames, terms) >= held
+
+def test_particle_estimate_against_the_filter() -> None:
+    import dataclasses
+
+    from deflect_cli.config import load_config
+    from deflect_cli.filter import ParticleFilter
+    from deflect_cli.kinematics import RobotModel
+    from deflect_cli.pipeline.run import build_terms, filter_settings
+    from deflect_cli.resources import SAFETY, check_particles_fit, filter_bytes
+
+    # the arrays a real filter holds (the sample config: 4 joints, 3 frames, 4 terms, with
+    # compliance errors, at N = 8192: several blocks) fit in the estimate before its safety
+    # factor, with the threads' scratch too; one thread holds one quantile buffer, not m
+    cfg = load_config(CONFIG)
+    robot = RobotModel(cfg.robot.urdf, cfg.robot.joints)
+    built = build_terms(cfg, robot)
+    n, m, frames, terms = 8192, len(cfg.robot.joints), 3, len(built)
+    held = {}
+    for threads in (1, 2):
+        pf = ParticleFilter(robot, built, dataclasses.replace(filter_settings(cfg), particles=n,
+                                                              threads=threads),
+                            compliance_sd=np.full(m, 0.01))
+        held[threads] = sum(_particle_arrays_bytes(pf, n).values())
+        assert held[threads] > 8 * n * (3 * m + 7 * frames)  # the walk found state, FK, …
+        assert held[threads] <= filter_bytes(n, m, frames, terms) / SAFETY
+    assert held[2] - held[1] == 8 * n * 4 * (m - 1)
     assert check_particles_fit(n, m, frames, terms, available=2**30) == filter_bytes(
         n, m, frames, terms)
     from deflect_cli.errors import ConfigError
