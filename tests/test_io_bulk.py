@@ -463,10 +463,31 @@ def test_stamps_are_the_series_stamps(recordings: dict[str, Path]) -> None:
         assert int(tab.stamp_ns[0]) >= T0
 
 
+def _imu_reason(g: np.ndarray, a: np.ndarray) -> np.ndarray:
+    # the reason codes written as numpy rules: nan, implausible, zero_accel or 0 per row
+    from deflect_cli.io import decode
+
+    why = np.zeros(g.shape[0], dtype=np.uint8)
+    finite = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
+    why[~finite] = decode.NAN
+    with np.errstate(over="ignore", invalid="ignore"):
+        g2 = g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2]
+        a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]
+        wild = finite & ((g2 > decode.MAX_GYRO**2) | (a2 > decode.MAX_ACCEL**2))
+    why[wild] = decode.IMPLAUSIBLE
+    why[finite & ~wild & (a == 0.0).all(axis=1)] = decode.ZERO_ACCEL
+    return why
+
+
+def _has_orientation(q: np.ndarray, cov0: np.ndarray) -> np.ndarray:
+    # an orientation is given (covariance[0] != -1), finite and not all zeros
+    return (cov0 != -1.0) & np.isfinite(q).all(axis=1) & (q != 0.0).any(axis=1)
+
+
 def test_imu_rows_follow_the_numpy_rules() -> None:
-    """The fused Imu pass (bulk.imu_rows) against the decoder's numpy rules, _imu_reason and
-    _has_orientation, on rows with every case: non-finite, huge (overflowing) and zero values,
-    the -1 covariance flag, an all-zero quaternion; on all rows and on a subset."""
+    """The fused Imu pass (bulk.imu_rows) against the decoder's rules written in numpy, on rows
+    with every case: non-finite, huge (overflowing) and zero values, the -1 covariance flag, an
+    all-zero quaternion; on all rows and on a subset."""
     from deflect_cli.io import decode
     from deflect_cli.io.bulk import ImuTable, imu_rows
 
@@ -492,8 +513,8 @@ def test_imu_rows_follow_the_numpy_rules() -> None:
     codes = (decode.NAN, decode.IMPLAUSIBLE, decode.ZERO_ACCEL)
     for rows in (np.arange(n), np.flatnonzero(rng.random(n) < 0.5)):
         v, why = imu_rows(t, rows, decode.MAX_GYRO, decode.MAX_ACCEL, codes)
-        np.testing.assert_array_equal(why, decode._imu_reason(g[rows], a[rows]))
-        has = decode._has_orientation(q[rows], cov[rows, 0])
+        np.testing.assert_array_equal(why, _imu_reason(g[rows], a[rows]))
+        has = _has_orientation(q[rows], cov[rows, 0])
         np.testing.assert_array_equal(v[:, 10], has.astype(float))
         np.testing.assert_array_equal(v[:, 0:3], g[rows])
         np.testing.assert_array_equal(v[:, 3:6], a[rows])

@@ -452,26 +452,6 @@ def _ok_rows(dec: Decoder, table: Any) -> slice | np.ndarray | None:
     return rows if rows.size else None
 
 
-def _imu_reason(g: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Per row (n, 3) gyro and accelerometer: codes of nan, implausible, zero_accel or 0."""
-    why = np.zeros(g.shape[0], dtype=np.uint8)
-    finite = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
-    why[~finite] = NAN
-    with np.errstate(over="ignore", invalid="ignore"):
-        g2 = g[:, 0] * g[:, 0] + g[:, 1] * g[:, 1] + g[:, 2] * g[:, 2]
-        a2 = a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1] + a[:, 2] * a[:, 2]
-        wild = finite & ((g2 > MAX_GYRO * MAX_GYRO) | (a2 > MAX_ACCEL * MAX_ACCEL))
-    why[wild] = IMPLAUSIBLE
-    zero = finite & ~wild & (a == 0.0).all(axis=1)
-    why[zero] = ZERO_ACCEL
-    return why
-
-
-def _has_orientation(q: np.ndarray, cov0: np.ndarray) -> np.ndarray:
-    """Per row: an orientation is given (covariance[0] != -1), finite and not all zeros."""
-    return (cov0 != -1.0) & np.isfinite(q).all(axis=1) & (q != 0.0).any(axis=1)
-
-
 class ImuDecoder(Decoder):
     """Gyro, accelerometer and the orientation where the messages carry a real one (see the
     module docstring); rows of 11 numbers: gyro 3, accel 3, quaternion 4 (NaN where none),
@@ -489,7 +469,7 @@ class ImuDecoder(Decoder):
         gx, gy, gz, ax, ay, az = g.x, g.y, g.z, a.x, a.y, a.z
         qx, qy, qz, qw = q.x, q.y, q.z, q.w
         fin = math.isfinite
-        reason = ""  # as _imu_reason, for one message
+        reason = ""  # as bulk.imu_rows, for one message
         if not (fin(gx) and fin(gy) and fin(gz) and fin(ax) and fin(ay) and fin(az)):
             reason = "nan"
         elif (gx * gx + gy * gy + gz * gz > MAX_GYRO * MAX_GYRO
@@ -511,7 +491,7 @@ class ImuDecoder(Decoder):
         rows = _ok_rows(self, table)
         if rows is None:
             return
-        # one compiled pass: the rows (_has_orientation's rule) and reasons (_imu_reason's)
+        # one compiled pass: the rows and reasons (the rules of add, above)
         idx = np.arange(len(table.ok)) if isinstance(rows, slice) else rows
         v, why = imu_rows(table, idx, MAX_GYRO, MAX_ACCEL, (NAN, IMPLAUSIBLE, ZERO_ACCEL))
         self._stamps(np.asarray(table.stamp_ns)[rows], np.asarray(log_ns)[rows], why)
