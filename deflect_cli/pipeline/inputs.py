@@ -16,6 +16,7 @@ Nothing here prints or writes.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -51,6 +52,12 @@ class Inputs:
     ticks_before_reference: int = 0
     # each sensor's observation series before alignment (its own stamps)
     observations: dict[str, ObservationSeries] = field(default_factory=dict)
+
+    @functools.cached_property
+    def gravity(self) -> np.ndarray:
+        """g(θref) per tick (T, m), Pinocchio's generalised gravity at the held reference:
+        computed once, for every filter run on these inputs (compare's several)."""
+        return np.array([self.robot.gravity(th) for th in self.reference_held])
 
 
 def load_robot(config: Config) -> RobotModel:

@@ -55,11 +55,6 @@ def filter_settings(config: Config) -> FilterSettings:
         raise ConfigError(f"filter: {err}") from err
 
 
-def _gravity(inputs: Inputs) -> np.ndarray:
-    """g(θref) per tick (T, m), Pinocchio's generalised gravity at the held reference."""
-    return np.array([inputs.robot.gravity(th) for th in inputs.reference_held])
-
-
 def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> np.ndarray:
     """μ per tick (T, m): θref, plus c·g(θref) where ``robot.compliance`` gives a joint's
     compliance c (rad/N·m; g the gravity torque at the held reference), plus b·s where
@@ -71,7 +66,7 @@ def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> n
     b = np.array([config.robot.backlash.get(j, 0.0) for j in joints])
     mu = ref
     if c.any():
-        g = _gravity(inputs) if g is None else g
+        g = inputs.gravity if g is None else g
         mu = mu + c * g
     if b.any():
         mu = mu + b * play.side(ref)[0]
@@ -144,7 +139,7 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
             t.ticks_at(period)
     settings = filter_settings(config)
     offset = settings.state == "offset"
-    g = _gravity(inputs) if offset or config.robot.compliance else None
+    g = inputs.gravity if offset or config.robot.compliance else None
     mu = model_mean(config, inputs, g)
     observations = [table.obs[t.name] for t in terms]
     resolved = e_sd = None
