@@ -119,8 +119,7 @@ def write_csv(path: Path, table: pd.DataFrame | Mapping[str, Any], float_format:
 
 def csv_parts(table: pd.DataFrame | Mapping[str, Any], float_format: str) -> Iterator[str]:
     """``DataFrame(table).to_csv(index=False, float_format=float_format)``, the same text in
-    parts,
-    ~4x faster for the tables deflect writes: when every column is int64 or float64, every
+    parts, ~4x faster for the tables deflect writes: when every column is int64 or float64, every
     value finite and no name needs quoting, each row is formatted with one ``%`` format
     (pandas formats value by value through its formatter objects), a block of rows at a time
     (the rows' Python floats are the temporaries). Any other table goes to pandas. ``table``:
