@@ -238,9 +238,15 @@ def test_compare_runs_its_filters_side_by_side_with_the_same_results(recording):
     cfg = load_config(IMUS, overrides=["filter.particles=256"])
     inputs = pipeline.prepare(cfg, recording, truth=True)
     seen: list[tuple[int, int]] = []
+    threads: set[str] = set()
+
+    def progress(done: int, total: int) -> None:
+        seen.append((done, total))
+        threads.add(threading.current_thread().name)
+
     one = compare_methods(cfg, inputs, recording, ablate=True, workers=1)
-    two = compare_methods(cfg, inputs, recording, ablate=True, workers=2,
-                          progress=lambda d, t: seen.append((d, t)))
+    two = compare_methods(cfg, inputs, recording, ablate=True, workers=2, progress=progress)
+    assert len(threads) == 2  # the filters did run on two threads
     assert [m.name for m in two] == [m.name for m in one]
     assert len([m for m in one if m.lo is not None]) >= 3  # the filter and two ablations
     for a, b in zip(one, two, strict=True):
