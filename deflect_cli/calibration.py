@@ -1691,18 +1691,16 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
         tau[n] = float(x[prob.ix_tau[i]])
         k = f"imu.{n}.time_offset"
         tau_se[n] = math.nan if k in whole else float(se_all[prob.ix_tau[i]])
-    comp: dict[str, float] = {}
-    comp_se: dict[str, float] = {}
-    for j, name in enumerate(prob.joints):
-        comp[name] = float(x[prob.ix_c[j]])
-        k = f"robot.compliance.{name}"
-        comp_se[name] = math.nan if k in whole else float(se_all[prob.ix_c[j]])
-    back: dict[str, float] = {}
-    back_se: dict[str, float] = {}
-    for j, name in enumerate(prob.joints):
-        back[name] = float(x[prob.ix_b[j]])
-        k = f"robot.backlash.{name}"
-        back_se[name] = math.nan if k in whole else float(se_all[prob.ix_b[j]])
+
+    def per_joint(key: str, ix: NDArray[np.int64]) -> tuple[dict[str, float], dict[str, float]]:
+        # each joint's value and standard error (NaN where wholly undetermined)
+        vals = {name: float(x[ix[j]]) for j, name in enumerate(prob.joints)}
+        ses = {name: math.nan if f"{key}.{name}" in whole else float(se_all[ix[j]])
+               for j, name in enumerate(prob.joints)}
+        return vals, ses
+
+    comp, comp_se = per_joint("robot.compliance", prob.ix_c)
+    back, back_se = per_joint("robot.backlash", prob.ix_b)
     stats: dict[str, SensorStatistics] = {}
     series: dict[str, tuple[TiltSeries, ...]] = {}
     for n in prob.imu_names:
