@@ -20,6 +20,9 @@ the same commit and says why, here:
   Mises term as −2κ sin²(d/2) (the sine polynomial only): last bits only, the same resampling
   throughout (angles within 9e-16 rad of the previous pin's, ESS within 7e-13, log-evidence
   within 4e-15).
+* 3b4b702a…: an interpolated stream is missing at a tick whose next sample is missing (a
+  dropout), no longer the latest sample held for up to ``max_age``: a held marker on a moving
+  arm had collapsed the particle cloud at a dropout's start.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "1e7d1145d49b4886acfc5b9dcedc29c8238f7956294a1324c87e6cb3b3c57358"
+PINNED_SHA256 = "3b4b702a897f46b1358f07018a84e7962c51726d0fd7b8b6db2d0633795bcd25"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

@@ -66,12 +66,16 @@ def test_slerp_halfway_equals_quat_slerp() -> None:
     np.testing.assert_array_equal(q[0], q0)
     np.testing.assert_allclose(q[1], quat.slerp(q0, q1, 0.5), atol=0, rtol=0)
     np.testing.assert_array_equal(q[2], q1)
-    np.testing.assert_array_equal(q[3], q1)  # no later sample: latest (age 50)
-    # too far from the later sample (max_age 40): latest rule, and 50 is within 40? no → NaN
+    # no later sample: missing, not the latest held (age 50 < max_age 60): a held sample of a
+    # moving marker is where it was, not where it is
+    assert np.isnan(q[3]).all()
+    # too far from the later sample (max_age 40): missing
     t2 = align(ticks, (), {"o": _obs(o, 40, "slerp", q=True)})
     assert np.isnan(t2.obs["o"][1]).all()
+    np.testing.assert_array_equal(t2.obs["o"][[0, 2]], [q0, q1])  # samples at the ticks
     t3 = align(np.array([30], dtype=np.int64), (), {"o": _obs(o, 40, "slerp", q=True)})
-    np.testing.assert_array_equal(t3.obs["o"][0], q0)  # later sample 70 away: latest
+    assert np.isnan(t3.obs["o"][0]).all()  # later sample 70 away: in a gap, missing
+    assert t3.missing == {"o": 1}
     lat = align(ticks, (), {"o": _obs(o, 60, q=True)})
     np.testing.assert_array_equal(lat.obs["o"][1], q0)
 

@@ -5,10 +5,13 @@ older than its ``max_age_ns``, else it is missing there (NaN row). ``per_column`
 reference joint angles) are looked up per column (each joint's latest non-NaN value).
 Interpolated series — ``linear`` (vectors), ``slerp`` (xyzw quaternions), ``pose`` (position
 linear, quaternion slerp) — take the samples just before and just after the tick when both are
-within ``max_age_ns`` of it, else the latest rule applies: deflect works offline, so the sample
-after a tick is available, and a marker at 30 Hz seen 30 ms late on an arm moving 0.8 rad/s is
-a centimetre off. Everything is vectorised
-with :func:`numpy.searchsorted`.
+within ``max_age_ns`` of it, a sample stamped at the tick itself, and are missing otherwise:
+deflect works offline, so the sample after a tick is available, and a marker at 30 Hz seen
+30 ms late on an arm moving 0.8 rad/s is a centimetre off. Where the next sample is missing (a
+dropout, the end of the stream) the latest one is not held either: the simulated arm4's base
+swinging at 0.8 rad/s carried a marker held for 0.1 s into a dropout 16–55 mm from where it was,
+which collapsed the particle cloud (ESS 1) and left every joint 0.4° off for the rest of the
+recording. Everything is vectorised with :func:`numpy.searchsorted`.
 
 Conventions: time int64 ns; quaternions xyzw; positions metres.
 """
@@ -145,7 +148,9 @@ def _bracket(s: ObservationSeries, ticks: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def _interpolated(s: ObservationSeries, ticks: np.ndarray) -> np.ndarray:
     j, j1, use, frac = _bracket(s, ticks)
-    v = _take(s.values, j)
+    # no bracket: only a sample at the tick itself counts (module docstring)
+    at_tick = (j >= 0) & (s.stamp_ns[np.maximum(j, 0)] == ticks) if len(s) else j >= 0
+    v = _take(s.values, np.where(use | at_tick, j, -1))
     if not use.any():
         return v
     a, b, f = s.values[j[use]], s.values[j1[use]], frac[use]
