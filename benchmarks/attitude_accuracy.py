@@ -21,10 +21,13 @@ Sections (``--section``):
   raw samples with Ts = the median stamp difference ("naive"). The truth is taken at the true
   sampling instants, so stamp jitter counts as an error of the stamps.
 * ``sweep``: tilt error of VQF settings around the package's defaults over the three robots.
+* ``motion``: offline VQF with and without the link's acceleration from the encoders taken out
+  of the accelerometer first (``deflect_cli.attitude.motion``), per smoothing window; the
+  figures are in that module's docstring.
 
 Run by hand (about 3 minutes on 2 cores; ``--duration`` shortens it)::
 
-    .venv/bin/python benchmarks/attitude_accuracy.py [--section robots|sampling|sweep|all]
+    .venv/bin/python benchmarks/attitude_accuracy.py [--section robots|sampling|sweep|motion|all]
 
 Measured (seed 1, 40 s at 200 Hz, largest bend 5°; k = 0.0303 arm4, 0.00147 UR5, 0.00170
 Panda). Tilt error RMS / p95 (deg); run time per 8000-sample recording on this VM (noisy, one
@@ -328,9 +331,51 @@ def section_sweep(args: argparse.Namespace) -> None:
             print(f"{label:24s} " + " ".join(f"{v:17.3f}" for v in vals))
 
 
+# ------------------------------------------------------------------------------- motion
+def section_motion(args: argparse.Namespace) -> None:
+    """Offline VQF with the rest stage, on the accelerometer as read and with the link's
+    acceleration from the (noisy, 50 Hz) encoders taken out (deflect_cli.attitude.motion), per
+    Savitzky–Golay window."""
+    from deflect_cli.attitude.motion import (
+        MotionSettings,
+        compensated,
+        frame_acceleration,
+        reference_motion,
+    )
+    from deflect_cli.attitude.rest import rest_corrected
+    from deflect_cli.series import JointStateSeries
+
+    windows = (0.1, 0.3, 0.6)
+    print(f"\n## motion: offline VQF + rest tilt, tilt error RMS (deg); {args.duration:.0f} s, "
+          f"seeds {args.seed} and {args.seed + 1}")
+    print(f"{'robot':6s} {'seed':>4s} {'imu':15s} {'as read':>8s} "
+          + " ".join(f"{f'{w:g} s':>8s}" for w in windows))
+    for name in ROBOTS:
+        for seed in (args.seed, args.seed + 1):
+            robot, sim, gain, settings = simulate_robot(name, args.duration, args.bend, seed)
+            ref = next(s.series for s in sim.streams if s.topic == "/joint_states")
+            assert isinstance(ref, JointStateSeries)
+            motions = [reference_motion(ref, robot.joints, MotionSettings(window_s=w))
+                       for w in windows]
+            for frame, imu in imu_streams(sim):
+                truth = true_orientations(robot, sim, gain, imu.stamp_ns, frame,
+                                          settings.start_ns)
+                cells = []
+                for motion in (None, *motions):
+                    s = imu
+                    if motion is not None:
+                        s = compensated(imu, frame_acceleration(robot, motion, frame,
+                                                                imu.stamp_ns)[0])
+                    pose, _ = rest_corrected(s, vqf_offline(s)[0])
+                    err = tilt_error_deg(pose.quat_xyzw, truth)
+                    cells.append(f"{np.sqrt(np.mean(err ** 2)):8.3f}")
+                print(f"{name:6s} {seed:4d} {frame:15s} " + " ".join(cells))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    ap.add_argument("--section", choices=("robots", "sampling", "sweep", "all"), default="all")
+    ap.add_argument("--section", choices=("robots", "sampling", "sweep", "motion", "all"),
+                    default="all")
     ap.add_argument("--duration", type=float, default=40.0, help="simulated seconds")
     ap.add_argument("--bend", type=float, default=5.0, help="largest bend (deg) -> gain k")
     ap.add_argument("--seed", type=int, default=1)
@@ -341,6 +386,8 @@ def main() -> None:
         section_sampling(args)
     if args.section in ("sweep", "all"):
         section_sweep(args)
+    if args.section in ("motion", "all"):
+        section_motion(args)
 
 
 if __name__ == "__main__":

@@ -322,6 +322,30 @@ class RobotModel:
         g = pin.computeGeneralizedGravity(self.model, self.data, self.q_full(theta))
         return np.asarray(g[self._iv], dtype=float)
 
+    def frame_acceleration(self, theta: FloatArray, dtheta: FloatArray, ddtheta: FloatArray,
+                           frame: str) -> FloatArray:
+        """The classical linear acceleration (T, 3) of ``frame``'s origin, in the frame's own
+        axes (m/s²; Pinocchio's ``getFrameClassicalAcceleration``, LOCAL), for state angles,
+        rates and accelerations (T, m) each; held joints at rest. The model root is inertial:
+        the base frame does not change it."""
+        fid = self._check_frame(frame, "frame")
+        T = theta.shape[0]
+        q = np.tile(self.q_hold, (T, 1))
+        for c, (i, cont) in enumerate(zip(self._iq, self._continuous, strict=True)):
+            if cont:
+                q[:, i], q[:, i + 1] = np.cos(theta[:, c]), np.sin(theta[:, c])
+            else:
+                q[:, i] = theta[:, c]
+        v = np.zeros((T, self.model.nv))
+        a = np.zeros((T, self.model.nv))
+        v[:, self._iv], a[:, self._iv] = dtheta, ddtheta
+        out = np.empty((T, 3))
+        model, data = self.model, self.data
+        for k in range(T):
+            pin.forwardKinematics(model, data, q[k], v[k], a[k])
+            out[k] = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL).linear
+        return out
+
     def _T_base(self, q: FloatArray) -> pin.SE3:
         if self.base_frame is None:
             return pin.SE3.Identity()

@@ -348,11 +348,12 @@ def test_message_orientation_equals_the_madgwick_stage(tmp_path):
     from deflect_cli.series import ImuSeries
     from deflect_cli.simulate import SimImu, SimulateSettings, simulate
 
-    # the Madgwick stage alone: the rest-tilt correction needs the accelerometer, which an
-    # orientation-only path does not use
+    # the Madgwick stage alone: the rest-tilt correction and the motion compensation work on
+    # the accelerometer, which an orientation-only path does not use
     cfg = load_config(CONFIGS / "arm4_imus.toml", [
         "report.plots=false", "imu.link2.orientation=madgwick", "imu.link3.orientation=madgwick",
-        "imu.link2.rest_tilt=false", "imu.link3.rest_tilt=false"])
+        "imu.link2.rest_tilt=false", "imu.link3.rest_tilt=false",
+        "imu.link2.motion_compensation=false", "imu.link3.motion_compensation=false"])
     robot = pipeline.load_robot(cfg)
     sim = simulate(robot, "/joint_states", [SimImu("link2", "/imu/link2", "link2_imu"),
                                             SimImu("link3", "/imu/link3", "link3_imu")],

@@ -23,6 +23,8 @@ the same commit and says why, here:
 * 3b4b702a…: an interpolated stream is missing at a tick whose next sample is missing (a
   dropout), no longer the latest sample held for up to ``max_age``: a held marker on a moving
   arm had collapsed the particle cloud at a dropout's start.
+* 65ae6779…: the link's acceleration, predicted from θref, taken out of the IMUs'
+  accelerometers before the attitude stage (``imu.NAME.motion_compensation``, default on).
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "3b4b702a897f46b1358f07018a84e7962c51726d0fd7b8b6db2d0633795bcd25"
+PINNED_SHA256 = "65ae6779230f22046d29400b16f66c3abc6a0cd9bc7bcd835ae6e044185dc5d8"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

@@ -37,11 +37,15 @@ from deflect_cli.pipeline.inputs import Inputs, prepare
 
 def raw_imu_config(config: Config) -> Config:
     """The config with each IMU's stage output left as the stage gives it: no mount, no time
-    offset (the calibration's priors), no yaw alignment (tilt residuals do not see yaw)."""
+    offset (the calibration's priors), no yaw alignment (tilt residuals do not see yaw), and
+    no motion compensation: it would rotate the link's acceleration into the IMU's axes by a
+    mount the fit has not found yet (on Panda, 5° mounts: the link6 mount came out 0.31° off
+    with it, 0.2° without)."""
     sets: list[tuple[str, Any]] = []
     for i in config.imu:
         sets += [(f"imu.{i.name}.time_offset", 0.0), (f"imu.{i.name}.mount", [0, 0, 0, 1]),
-                 (f"imu.{i.name}.align_yaw", False)]
+                 (f"imu.{i.name}.align_yaw", False),
+                 (f"imu.{i.name}.motion_compensation", False)]
     return config.with_overrides(sets) if sets else config
 
 

@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 from deflect_cli.series import ObservationSeries
 
 if TYPE_CHECKING:
+    from deflect_cli.attitude.motion import ReferenceMotion
     from deflect_cli.config import Config
     from deflect_cli.io.reader import ReadResult, StreamRequest
     from deflect_cli.kinematics import RobotModel
@@ -207,6 +208,17 @@ class PrepareContext:
     observations: dict[str, ObservationSeries] = field(default_factory=dict)
     tick_streams: dict[str, IntArray] = field(default_factory=dict)  # topic -> stamps
     truth_poses: dict[str, PoseSeries] = field(default_factory=dict)  # frame -> truth poses
+    _motion: ReferenceMotion | None = field(default=None, repr=False)
+
+    def reference_motion(self) -> ReferenceMotion:
+        """θref smoothed with its rates and accelerations (:mod:`deflect_cli.attitude.motion`),
+        computed once for all the IMUs that use it."""
+        if self._motion is None:
+            from deflect_cli.attitude.motion import reference_motion
+
+            assert self.reference is not None  # the reference kind runs first
+            self._motion = reference_motion(self.reference, self.robot.joints)
+        return self._motion
 
     def series(self, request: str) -> Series:
         return self.read.series[request]

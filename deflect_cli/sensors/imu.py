@@ -4,7 +4,9 @@ orientation.
 Config: ``[[imu]]`` tables. The attitude stage (``orientation``) turns raw gyro + accelerometer
 into the IMU's orientation in a gravity-aligned world with arbitrary yaw (``"madgwick"``, the
 paper's; ``"vqf"`` and ``"vqf_offline"``, :mod:`deflect_cli.attitude.vqf`), or takes the
-message's own orientation (``"message"``). Where a raw IMU rests, the tilt is the
+message's own orientation (``"message"``). Before a raw stage, the acceleration of the IMU's
+frame predicted from θref is taken out of the accelerometer (``motion_compensation``,
+:mod:`deflect_cli.attitude.motion`). Where a raw IMU rests, the tilt is the
 accelerometer mean's (``rest_tilt``, :mod:`deflect_cli.attitude.rest`). Each stage's output is
 rotated about the world z axis to agree with the model at the first complete reference
 (``align_yaw``): a 6-axis IMU has no absolute heading, so what remains later is drift.
@@ -28,6 +30,7 @@ from numpy.typing import ArrayLike
 
 from deflect_cli import quat
 from deflect_cli.attitude.madgwick import MadgwickSettings, madgwick
+from deflect_cli.attitude.motion import compensated, frame_acceleration
 from deflect_cli.attitude.rest import rest_corrected
 from deflect_cli.attitude.vqf import vqf, vqf_offline
 from deflect_cli.configkeys import (
@@ -88,6 +91,9 @@ class ImuSettings:
     # where the IMU rests, the tilt of the accelerometer's mean instead of the stage's (whose
     # low-pass still carries the last move's accelerations): raw stages only
     rest_tilt: bool = key(boolean, True)
+    # take the frame's acceleration predicted from θref out of the accelerometer before the
+    # stage (deflect_cli.attitude.motion): raw stages only
+    motion_compensation: bool = key(boolean, True)
     # xyzw: the IMU's axes relative to `frame` (v in IMU axes is R(mount)·v in the frame's)
     mount: tuple[float, ...] = key(unit_quaternion, (0.0, 0.0, 0.0, 1.0))
     time_offset: float = key(number(-10.0, 10.0), 0.0)  # s, added to the IMU's stamps
@@ -227,6 +233,8 @@ class ImuKind(SensorKind):
         if len(s) == 0:
             raise TopicError(f"imu.{item.name}.topic {item.topic}: no usable samples "
                              f"({drops(ctx.counts(f'imu:{item.name}'))})")
+        if item.motion_compensation:
+            s = self._motion_compensated(item, ctx, s)
         try:
             pose, counts = STAGES[item.orientation](s, item)
         except ValueError as err:  # stamps the stage cannot use
@@ -239,6 +247,18 @@ class ImuKind(SensorKind):
             pose, windows = rest_corrected(s, pose)
             ctx.stream(item.name)["rest_windows"] = windows
         return pose
+
+    @staticmethod
+    def _motion_compensated(item: ImuSettings, ctx: PrepareContext, s: ImuSeries) -> ImuSeries:
+        """``s`` with the frame's acceleration predicted from θref taken out of its
+        accelerometer; the samples no stretch of the reference covers are counted."""
+        t = s.stamp_ns + int(round(item.time_offset * 1e9))  # on the reference clock
+        acc, covered = frame_acceleration(ctx.robot, ctx.reference_motion(), item.frame, t)
+        ctx.stream(item.name)["motion_compensation"] = {
+            "samples": int(covered.sum()), "not_covered": int((~covered).sum()),
+            "rms_m_s2": round(float(np.sqrt(np.mean(np.sum(acc ** 2, axis=1)))), 4)
+            if len(s) else 0.0}
+        return compensated(s, acc, item.mount)
 
     def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:
         pose = self._orientation(item, ctx)
