@@ -250,14 +250,13 @@ class ImuKind(SensorKind):
 
     @staticmethod
     def _motion_compensated(item: ImuSettings, ctx: PrepareContext, s: ImuSeries) -> ImuSeries:
-        """``s`` with the frame's acceleration predicted from θref taken out of its
-        accelerometer; the samples no stretch of the reference covers are counted."""
+        """``s`` (not empty) with the frame's acceleration predicted from θref taken out of
+        its accelerometer; the samples no stretch of the reference covers are counted."""
         t = s.stamp_ns + int(round(item.time_offset * 1e9))  # on the reference clock
         acc, covered = frame_acceleration(ctx.robot, ctx.reference_motion(), item.frame, t)
         ctx.stream(item.name)["motion_compensation"] = {
             "samples": int(covered.sum()), "not_covered": int((~covered).sum()),
-            "rms_m_s2": round(float(np.sqrt(np.mean(np.sum(acc ** 2, axis=1)))), 4)
-            if len(s) else 0.0}
+            "rms_m_s2": round(float(np.sqrt(np.mean(np.sum(acc ** 2, axis=1)))), 4)}
         return compensated(s, acc, item.mount)
 
     def prepare(self, item: ImuSettings, ctx: PrepareContext) -> None:
