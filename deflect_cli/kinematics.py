@@ -301,8 +301,23 @@ class RobotModel:
     def velocity_full(self, dtheta: Sequence[float] | FloatArray) -> FloatArray:
         """Pinocchio velocity (nv,) for state joint rates ``dtheta (m,)``; held joints at rest."""
         v = np.zeros(self.model.nv)
-        for jid, value in zip(self._jid, dtheta, strict=True):
-            v[self.model.joints[jid].idx_v] = value
+        v[self._iv] = dtheta
+        return v
+
+    def configurations(self, theta: FloatArray) -> FloatArray:
+        """:meth:`q_full` for each row of ``theta (T, m)``: (T, nq), vectorised over rows."""
+        q = np.tile(self.q_hold, (theta.shape[0], 1))
+        for c, (i, cont) in enumerate(zip(self._iq, self._continuous, strict=True)):
+            if cont:
+                q[:, i], q[:, i + 1] = np.cos(theta[:, c]), np.sin(theta[:, c])
+            else:
+                q[:, i] = theta[:, c]
+        return q
+
+    def velocities(self, dtheta: FloatArray) -> FloatArray:
+        """:meth:`velocity_full` for each row of ``dtheta (T, m)``: (T, nv)."""
+        v = np.zeros((dtheta.shape[0], self.model.nv))
+        v[:, self._iv] = dtheta
         return v
 
     def state_velocity_indices(self) -> list[int]:
@@ -329,19 +344,10 @@ class RobotModel:
         rates and accelerations (T, m) each; held joints at rest. The model root is inertial:
         the base frame does not change it."""
         fid = self._check_frame(frame, "frame")
-        T = theta.shape[0]
-        q = np.tile(self.q_hold, (T, 1))
-        for c, (i, cont) in enumerate(zip(self._iq, self._continuous, strict=True)):
-            if cont:
-                q[:, i], q[:, i + 1] = np.cos(theta[:, c]), np.sin(theta[:, c])
-            else:
-                q[:, i] = theta[:, c]
-        v = np.zeros((T, self.model.nv))
-        a = np.zeros((T, self.model.nv))
-        v[:, self._iv], a[:, self._iv] = dtheta, ddtheta
-        out = np.empty((T, 3))
+        q, v, a = self.configurations(theta), self.velocities(dtheta), self.velocities(ddtheta)
+        out = np.empty((theta.shape[0], 3))
         model, data = self.model, self.data
-        for k in range(T):
+        for k in range(out.shape[0]):
             pin.forwardKinematics(model, data, q[k], v[k], a[k])
             out[k] = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL).linear
         return out

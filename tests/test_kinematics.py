@@ -166,3 +166,18 @@ def test_errors_name_the_joint():
     with pytest.raises(ModelError, match=r"'panda_finger_joint1' is a prismatic \(along y\) "
                                          r"joint.*robot\.hold"):
         RobotModel(path, ["panda_finger_joint1"])
+
+
+def test_configurations_and_velocities_are_q_full_and_velocity_full_row_by_row(arm4):
+    rng = np.random.default_rng(8)
+    theta = rng.uniform(-np.pi, np.pi, size=(20, arm4.m))
+    rates = rng.normal(size=(20, arm4.m))
+    q, v = arm4.configurations(theta), arm4.velocities(rates)
+    assert q.shape == (20, arm4.model.nq) and v.shape == (20, arm4.model.nv)
+    for k in range(20):
+        np.testing.assert_allclose(q[k], arm4.q_full(theta[k]), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(v[k], arm4.velocity_full(rates[k]))
+    # the velocity index of each state joint, through the bindings (not the cached lists)
+    for c, j in enumerate(arm4.joints):
+        jm = arm4.model.joints[arm4.model.getJointId(j)]
+        assert v[0, jm.idx_v] == rates[0, c]
