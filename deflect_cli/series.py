@@ -87,7 +87,8 @@ class ObservationSeries:
     values : (n, k) float64, what the sensor's likelihood term reads; a row with NaN is missing
     max_age_ns : a sample older than this at a tick is missing there
     interpolation : ``"latest"`` (the latest sample at or before the tick); interpolated
-        between the samples around the tick when both are within ``max_age_ns``: ``"linear"``
+        between the samples around the tick when both are within ``max_age_ns`` (else missing,
+        but for a sample stamped at the tick: :mod:`deflect_cli.io.align`): ``"linear"``
         (vectors), ``"slerp"`` (xyzw quaternions), ``"pose"`` (position xyz linear, then an xyzw
         quaternion slerped); ``"per_column"`` (each column's latest non-NaN value: joint angles
         from messages that may lack some joints)
