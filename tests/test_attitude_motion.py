@@ -153,7 +153,7 @@ def test_gaps_in_the_reference_leave_samples_as_read_and_counted():
     assert np.abs(acc[covered]).max() > 0.01  # the covered part does move
 
 
-def test_the_imu_kind_compensates_with_the_mount_and_the_clock_and_reports_it():
+def test_the_imu_kind_compensates_and_reports_it():
     # the sample log through the pipeline: the summary entry counts the compensated samples;
     # switched off, the stage sees the accelerometer as read (the observations differ only
     # then)
@@ -186,3 +186,51 @@ def test_the_mount_rotates_the_frames_acceleration_into_the_imus_axes():
     got = compensated(imu, acc_frame, mount.as_quat())
     np.testing.assert_allclose(got.accel, imu.accel - mount.inv().apply(acc_frame), atol=1e-12)
     np.testing.assert_array_equal(got.gyro, imu.gyro)
+
+
+def test_the_imu_kind_compensates_on_the_reference_clock_in_the_imus_axes(tmp_path):
+    # a noiseless IMU mounted 10° off its frame, its clock 50 ms off the encoders', no bend:
+    # with the true mount and time offset in the config, what the IMU kind leaves of its
+    # accelerometer is gravity in the IMU's axes (from the closed-form trajectory at the true
+    # instants); with either left at its default the link's acceleration is taken out in the
+    # wrong axes or at the wrong time
+    from deflect_cli import sensors
+    from deflect_cli.config import build_config
+    from deflect_cli.pipeline.inputs import load_robot, observe, read_recording
+    from deflect_cli.pipeline.simulate import simulate as simulate_config
+    from deflect_cli.pipeline.simulate import write_simulation
+
+    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": "imu", "topic": "/imu", "frame": "link3_imu"}],
+            "report": {"plots": False},
+            "simulate": {"duration_s": 20.0, "gain": 0.0, "backlash_deg": 0.0,
+                         "imu_mount_error_deg": 10.0, "imu_time_offset_s": 0.05,
+                         **NO_IMU_ERRORS}}
+    cfg = build_config(tree)
+    sim = simulate_config(cfg, seed=2)
+    log = write_simulation(sim, tmp_path / "rec.mcap")
+    true = sim.truth_parameters["imus"]["imu"]
+    robot = load_robot(cfg)
+    kind = sensors.KINDS["imu"]
+    raw = read_recording(cfg, log, False).series["imu:imu"]
+    t_true = raw.stamp_ns + int(round(true["time_offset_s"] * 1e9))
+    theta, _, _ = sim.trajectory.evaluate((t_true - cfg.simulate.start_ns) / 1e9)
+    mount = Rotation.from_quat(true["mount_quat_xyzw"])
+    up = np.array([(Rotation.from_quat(robot.frame_pose(th, "link3_imu")[1]) * mount).inv()
+                   .apply([0.0, 0.0, 9.80665]) for th in theta])  # what a still IMU reads
+    moving = np.linalg.norm(raw.accel - up, axis=1) > 0.05
+    assert moving.mean() > 0.2
+
+    def residual(mount_xyzw, offset) -> float:
+        c = cfg.with_overrides([("imu.imu.mount", list(mount_xyzw)),
+                                ("imu.imu.time_offset", offset)])
+        ctx = observe(c, robot, read_recording(c, log, False), False)
+        left = kind._motion_compensated(c.imu[0], ctx, raw).accel - up
+        return float(np.sqrt(np.mean(np.sum(left[moving] ** 2, axis=1))))
+
+    right = residual(true["mount_quat_xyzw"], true["time_offset_s"])
+    link = float(np.sqrt(np.mean(np.sum((raw.accel - up)[moving] ** 2, axis=1))))
+    assert right < 0.12 * link, (right, link)
+    assert residual((0.0, 0.0, 0.0, 1.0), true["time_offset_s"]) > 1.5 * right
+    assert residual(true["mount_quat_xyzw"], 0.0) > 1.5 * right
