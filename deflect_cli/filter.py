@@ -68,6 +68,7 @@ from deflect_cli.filterloop import (
     hold_unresolved,
     log_block,
     predict_block,
+    rejuvenate,
     scratch,
     summarise,
     term_means,
@@ -86,14 +87,6 @@ STATES = ("absolute", "offset")
 
 #: the fraction of the particles below which a tick's ESS counts as degenerate
 LOW_ESS = filterloop.LOW_ESS
-
-#: per tick, the compliance errors' jitter as a fraction of their prior spread: keeps the
-#: particles of a static parameter from collapsing onto a few values under resampling, and
-#: forgets old ticks (the IMU terms' errors are slow, so a static e would otherwise grow more
-#: confident than its data). Measured on 5 simulated arm4 recordings (20 s, IMUs and a 3 mm
-#: marker): 0.01 left one seed's interval coverage at 0.68 (joint 3) after a move; 0.02 covers
-#: ≥ 0.996 on every joint and seed with the RMS error no worse (mean 0.10° vs 0.12°)
-E_JITTER = 0.02
 
 
 @dataclass(frozen=True)
@@ -341,9 +334,11 @@ class ParticleFilter:
         self._e_noise = VonMisesNoise(1e4)
         self._e_z = np.zeros((self._x_sd.size, N))
         # the von Mises draws of κ = 1e4 are N(0, 0.01²): steps are scaled by 100
+        # the compliance errors' ρ, c and step are set per tick (filterloop.rejuvenate)
         self._e_step = np.concatenate([
-            100.0 * E_JITTER * self._e_sd,
+            np.zeros(self._e_sd.size),
             100.0 * np.sqrt(np.clip(1.0 - rho_s**2, 0.0, 1.0)) * self._x_sd[self._e_sd.size:]])
+        self._e_c = np.zeros(self._x_sd.size)
         self._g = np.zeros(self.m)  # this tick's gravity torque
         rows = row
         self._x = np.zeros((rows, N))
@@ -441,19 +436,21 @@ class ParticleFilter:
 
     def predict(self) -> None:
         """x ← wrap(ρ·x + v), v ~ VM(κv, 0)^m (paper, Sec. IV-A, "Our Settings": ρ = 1; the
-        offset state's ρ < 1 reverts to the prior); the compliance errors e get a small jitter
-        (E_JITTER of their prior per tick) so that resampling does not exhaust them; then θeff
-        and FK."""
+        offset state's ρ < 1 reverts to the prior); the compliance errors e move by the
+        Liu–West kernel (:func:`~deflect_cli.filterloop.rejuvenate`) so that resampling does
+        not exhaust them; then θeff and FK."""
         m, N = self.m, self.N
+        if self._e_sd.size:
+            rejuvenate(self._x, self._w, m, self._e_sd, self._x_rho, self._e_step, self._e_c)
         words = _random_words(self.rng, m * N).reshape(m, N)
         E = self._x_sd.size
-        # N(0, 1) for the jitter from the von Mises table of κ = 1e4 scaled by 100: Gaussian to
+        # N(0, 1) for the moves from the von Mises table of κ = 1e4 scaled by 100: Gaussian to
         # far beyond 5σ, and a quarter of numpy's normal sampler's cost here
         e_words = (_random_words(self.rng, E * N).reshape(E, N) if E
                    else np.zeros((0, N), dtype=np.uint32))
         predict_block(self._x, m, self.offset, self._rho, words, self._noise._body,
                       self._noise._tail, self.resolved, self._e_z, e_words, self._e_noise._body,
-                      self._e_noise._tail, self._e_step, self._x_rho, 0, N)
+                      self._e_noise._tail, self._e_step, self._x_rho, self._e_c, 0, N)
         self._evaluate_theta()
 
     def _term_logliks(self, observations: Sequence[FloatArray | None]) -> None:
@@ -766,8 +763,9 @@ class ParticleFilter:
                 self._quat, self._ll, self._tmp, self._ref, self._ref0, self._g,
                 m, self.offset, self._rho, self.resolved, self._prior_half, self._noise._body,
                 self._noise._tail, self._e_joint, self._e_noise._body, self._e_noise._tail,
-                self._e_step, self._x_rho, self._e_z, self._fk is not None, fk_args, work, kid,
-                obs_off, frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, self._weighed,
+                self._e_step, self._x_rho, self._e_c, self._e_sd, self._e_z,
+                self._fk is not None, fk_args, work, kid, obs_off, frames, srow, kappa,
+                vm_norm, Linv, g_norm, A, b_norm, self._weighed,
                 float(self.settings.level), SCHEME_IDS[self.settings.resampling],
                 float(self.settings.resample_below), 1.0 / N, float(-np.log(N)),
                 np.zeros(m * N + 1, dtype=np.uint32), np.zeros(E * N + 1, dtype=np.uint32),

@@ -80,6 +80,17 @@ BLOCK = 2048
 HIST_BINS = 256
 #: the ESS fraction below which a tick counts as degenerate (filter.LOW_ESS)
 LOW_ESS = 0.01
+#: the compliance errors' move per tick (:func:`rejuvenate`): the Liu–West kernel's h (each
+#: particle moves by h of the cloud's spread, shrunk towards the mean so that the spread stays),
+#: the spread's growth per tick towards the prior's (forgetting: ~1/E_GROW ticks), and a random
+#: walk of E_WALK of the prior's sd per tick (keeps a cloud that collapsed onto one value
+#: moving, and follows an error that drifts with the posture). Measured against the previous
+#: move (a walk of 0.02 of the prior alone) on arm4, UR5 and Panda: see the README's accuracy
+#: section; E_WALK = 0.001 left a calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01
+#: gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
+E_H = 0.1
+E_GROW = 0.002
+E_WALK = 0.005
 
 _LITTLE = sys.byteorder == "little"
 
@@ -237,11 +248,11 @@ def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True)
 def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, e_body, e_tail,  # type: ignore[no-untyped-def]
-                  e_step, e_rho, n0, n1):
+                  e_step, e_rho, e_c, n0, n1):
     """Particles n0..n1−1: x ← wrap(ρ·x + v) on the m angle rows (offset: ρ per joint, else
     1), unresolved joints back to 0; the rows after them (the compliance errors, then the
-    terms' own state rows) x ← ρ_i·x + step_i·z (ρ_i = 1 for the compliance errors: their
-    jitter)."""
+    terms' own state rows) x ← ρ_i·x + c_i + step_i·z (the compliance errors' ρ_i, c_i and
+    step_i from :func:`rejuvenate`; c_i = 0 for the terms' rows)."""
     if offset:
         for j in range(m):
             r = rho[j]
@@ -265,10 +276,44 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
         for i in range(E):
             s = e_step[i]
             r = e_rho[i]
+            c = e_c[i]
             xr = x[m + i, n0:n1]
             zr = e_z[i, n0:n1]
             for k in range(xr.shape[0]):
-                xr[k] = r * xr[k] + s * zr[k]
+                xr[k] = (r * xr[k] + c) + s * zr[k]
+
+
+@numba.njit(cache=True)
+def rejuvenate(x, w, m, e_sd, e_rho, e_step, e_c):  # type: ignore[no-untyped-def]
+    """This tick's move of the compliance errors (rows m..m + len(e_sd) − 1 of x, weights w),
+    into their ρ, c and step of :func:`predict_block`: the Liu–West kernel (Liu & West 2001),
+    e ← a·e + (1 − a)·ē + s·z with a = √(1 − h²) and s² = v·(h² + growth) + walk², where ē,
+    v are the cloud's weighted mean and variance, so the particles of a static parameter keep
+    distinct values under resampling while the cloud keeps its spread; ``growth`` (E_GROW,
+    fading as v nears the prior's variance) forgets old ticks, and a random walk of E_WALK of
+    the prior's sd keeps a collapsed cloud moving.
+
+    Why not a jitter of a fixed fraction of the prior: the prior is wide (a bend of
+    ``prior_bend_deg`` at the largest torque) and the data pin a compliance error far below it,
+    so such a jitter was a random walk of the error at the prior's scale, which a precise
+    marker then pushed about tick by tick (arm4, 3 mm marker: link2 0.06° → 0.11° RMS)."""
+    a = np.sqrt(1.0 - E_H * E_H)
+    N = w.shape[0]
+    for i in range(e_sd.shape[0]):
+        xr = x[m + i]
+        mu = 0.0
+        for n in range(N):
+            mu += w[n] * xr[n]
+        v = 0.0
+        for n in range(N):
+            d = xr[n] - mu
+            v += w[n] * d * d
+        s2 = e_sd[i] * e_sd[i]
+        growth = E_GROW * min(max(1.0 - v / s2, 0.0), 1.0)
+        e_rho[i] = a
+        e_c[i] = (1.0 - a) * mu
+        # the draws are N(0, 0.01²) (filter.predict): steps scaled by 100
+        e_step[i] = 100.0 * np.sqrt(v * (E_H * E_H + growth) + E_WALK * E_WALK * s2)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -685,7 +730,7 @@ def _ancestors(scheme, bitgen, w, U, cum, up, idx):  # type: ignore[no-untyped-d
 
 @numba.njit(cache=True)
 def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2,  # type: ignore[no-untyped-def]
-                   e_body, e_tail, e_step, e_rho, e_joint, ref0, g, theta, has_fk, fk_args,
+                   e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g, theta, has_fk, fk_args,
                    work, pos, quat, kid, act, obs, obs_off, frames, srow, kappa, vm_norm, Linv,
                    g_norm, A, b_norm, ll, tmp, check, finite, logw, w, bmax):
     # predict, θeff, FK and every active term for block b, the collapse rule's scan and the
@@ -693,7 +738,7 @@ def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e
     n0 = b * BLOCK
     n1 = min(N, n0 + BLOCK)
     predict_block(x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2, e_body,
-                  e_tail, e_step, e_rho, n0, n1)
+                  e_tail, e_step, e_rho, e_c, n0, n1)
     theta_block(x, offset, e_joint, ref0, g, theta, n0, n1)
     if has_fk:
         (parent, col, kind, axis, qj, tj, ident, fparent, fq, ft, fident, need_pos,
@@ -721,8 +766,8 @@ def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ign
 def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
               x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
-              e_step, e_rho, e_z, has_fk, fk_args, work, kid, obs_off, frames, srow, kappa,
-              vm_norm, Linv, g_norm, A, b_norm, weighed, level, scheme, resample_below,
+              e_step, e_rho, e_c, e_sd, e_z, has_fk, fk_args, work, kid, obs_off, frames, srow,
+              kappa, vm_norm, Linv, g_norm, A, b_norm, weighed, level, scheme, resample_below,
               w_uniform, logw_uniform, words, e_words, U, rcum, rup, ridx, d, bins, finite,
               bmax, btot, bss, tpart, cpart, dmin, dmax, hist, qbuf, out_mean, out_lo, out_hi,
               out_ess, out_inc, out_loglik, counts):
@@ -759,6 +804,8 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
                 g[j] = gravity[t, j]
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
+        if e_sd.shape[0]:
+            rejuvenate(x, w, m, e_sd, e_rho, e_step, e_c)
         draw_words(bitgen, words, m * N)
         if E:
             draw_words(bitgen, e_words, E * N)
@@ -767,14 +814,14 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
         if parallel:
             for b in numba.prange(nb):
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_rho, e_joint, ref0, g,
+                               e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g,
                                theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
                                frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
                                check, finite, logw, w, bmax)
         else:
             for b in range(nb):
                 _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_rho, e_joint, ref0, g,
+                               e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g,
                                theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
                                frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
                                check, finite, logw, w, bmax)

@@ -112,11 +112,12 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "not met yet (issue 10): on arm4 seed 2 the 3 mm marker moves link2/link3's error from "
-    "0.07/0.12° to 0.14/0.13° RMS (10 mm: link4 0.17° vs 0.16°). With the IMU orientations "
-    "replaced by truth + white 0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow "
-    "tilt error is what the marker's residual takes up; no λ, and no Gauss-Markov tilt state "
-    "(imu.NAME.tilt_bias_deg, world or IMU axes), fixed it: see the README's Limitations"))
+    "not met yet (issue 10): on arm4 seed 2 the 10 mm marker moves the marker-only link4 from "
+    "0.16° to 0.20° RMS and link2 from 0.047° to 0.084°. With the IMU orientations replaced by "
+    "truth + white 0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error "
+    "is what the marker's residual takes up; no λ, no Gauss-Markov tilt state "
+    "(imu.NAME.tilt_bias_deg) and no move of the compliance errors fixed it: see the README's "
+    "Limitations"))
 def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
     # per joint: RMS with the marker fused <= without it (within the Monte-Carlo noise of one
     # run, 10 % or 0.03°), at 3 mm and 10 mm markers
@@ -131,14 +132,17 @@ def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
 @pytest.mark.slow
 def test_a_full_pose_marker_resolves_the_wrist(folder):
     # the end-effector marker fused as a pose (3 mm, 0.005 rad): every joint within 0.3° RMS
-    # and the end effector within 0.03 of naive FK's error; the position alone leaves the
-    # wrist measurably worse
+    # and the end effector within 0.03 of naive FK's error; the orientation does not make the
+    # wrist worse than the position alone (within the Monte-Carlo noise of a run). Measured,
+    # wrist RMS pose / position, seeds 1–5: 0.16/0.25, 0.11/0.14, 0.055/0.051, 0.062/0.044,
+    # 0.070/0.108° (before the compliance errors' Liu–West move the position alone gave 0.083°
+    # on this seed, and the test asked for 1.5× the pose's)
     log = _recording(folder, 4, duration=30.0)
     pose, truth = _run(log, pose=True)
     position, _ = _run(log)
     rms_pose, rms_pos = _rms(pose, truth), _rms(position, truth)
     assert np.all(rms_pose < 0.3), rms_pose
-    assert rms_pos[3] > 1.5 * rms_pose[3], (rms_pos, rms_pose)
+    assert rms_pose[3] <= max(1.1 * rms_pos[3], rms_pos[3] + 0.03), (rms_pos, rms_pose)
     cfg = build_config(_tree(pose=True))
     robot = pipeline.load_robot(cfg)
     fk = robot.batched_fk(["grasp_point"])

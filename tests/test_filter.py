@@ -265,3 +265,32 @@ def test_a_terms_state_rows_follow_their_gauss_markov_prior(arm4):
     corr = [np.corrcoef(start[i], pf._x[row + i])[0, 1] for i in range(2)]
     np.testing.assert_allclose(corr, np.exp(-1.0), atol=0.05)  # 10 ticks of 0.02 s, τ = 0.2 s
     assert stats.kstest(pf._x[row] / sd, "norm").pvalue > 1e-3
+
+
+def test_the_compliance_errors_move_keeps_the_clouds_mean_and_spread():
+    # the Liu–West move (filterloop.rejuvenate, then predict_block's row update): for a cloud
+    # of a static parameter, one tick leaves its weighted mean where it was and grows its
+    # variance only by the forgetting (v·E_GROW, fading at the prior's variance) and the walk
+    # (E_WALK² of the prior's); a collapsed cloud still moves. Checked on the moved particles
+    # themselves, against those closed forms.
+    from deflect_cli import filterloop as fl
+
+    rng = np.random.default_rng(4)
+    N, sd_prior = 400_000, np.array([1.0, 1.0, 1.0])
+    x = np.zeros((3, N))
+    x[0] = 0.3 + 0.1 * rng.standard_normal(N)  # well inside the prior: grows by E_GROW
+    x[1] = -0.2 + 1.5 * rng.standard_normal(N)  # wider than the prior: no growth
+    x[2] = 0.7  # collapsed onto one value
+    w = np.full(N, 1.0 / N)
+    rho, step, c = np.zeros(3), np.zeros(3), np.zeros(3)
+    fl.rejuvenate(x, w, 0, sd_prior, rho, step, c)
+    moved = rho[:, None] * x + c[:, None] + (step[:, None] / 100.0) * rng.standard_normal((3, N))
+    mean, var = x.mean(axis=1), x.var(axis=1)
+    walk = (fl.E_WALK * sd_prior) ** 2
+    expect = var * (1.0 + fl.E_GROW * np.clip(1.0 - var / sd_prior**2, 0.0, 1.0)) + walk
+    assert np.all(np.abs(moved.mean(axis=1) - mean) < 5.0 * np.sqrt(expect / N))
+    np.testing.assert_allclose(moved.var(axis=1), expect, rtol=0.004)
+    assert np.isclose(rho[0], np.sqrt(1.0 - fl.E_H**2))
+    # each particle moves by about h of the spread (not the prior's scale)
+    assert np.std(moved[0] - x[0]) < 2.0 * fl.E_H * np.sqrt(var[0])
+    assert np.std(moved[2]) > 0.0

@@ -25,6 +25,9 @@ the same commit and says why, here:
   arm had collapsed the particle cloud at a dropout's start.
 * 65ae6779…: the link's acceleration, predicted from θref, taken out of the IMUs'
   accelerometers before the attitude stage (``imu.NAME.motion_compensation``, default on).
+* a39bf2c9…: the compliance errors move by the Liu–West kernel (h = 0.1 of the cloud's
+  spread, a growth of 0.2 % per tick, a walk of 0.5 % of the prior) instead of a jitter of 2 %
+  of the prior per tick (filterloop.rejuvenate).
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "65ae6779230f22046d29400b16f66c3abc6a0cd9bc7bcd835ae6e044185dc5d8"
+PINNED_SHA256 = "a39bf2c925d86be1b96eb63a475844dae7ae22fb1df61f9dd38fa146ef89f128"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():
