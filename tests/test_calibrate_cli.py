@@ -133,8 +133,10 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     # joint RMSE within 1.5× of the clean recording's (a floor of 0.05°: the encoders' noise),
     # or within the clean one's plus the calibration's own mount error: a mount off by δ about
     # a joint's axis moves that joint's estimate by δ, 1:1. Measured: arm4 and UR5 meet 1.5×
-    # (UR5 elbow 0.12° against 0.09°, 1.4×); on the Panda joint6 does not (0.19° against
-    # 0.11°: its IMU's mount comes out 0.2° off, mostly about the IMU's z axis).
+    # (UR5 elbow 0.088° against 0.078°); on the Panda joint5 does not (0.15° against 0.084°,
+    # with joint6 0.09° against 0.12°: the link6 IMU's mount comes out 0.2° off, mostly about
+    # the IMU's z axis; before the compliance errors' Liu–West move it was joint6, 0.15° against
+    # 0.10°).
     slack = max(mount_err.values())
     for j in r["joints"]:
         assert (calibrated[j] <= 1.5 * max(reference[j], 0.05)
