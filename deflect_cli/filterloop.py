@@ -729,6 +729,44 @@ def _ancestors(scheme, bitgen, w, U, cum, up, idx):  # type: ignore[no-untyped-d
 
 
 @numba.njit(cache=True)
+def collapse_rule(ll, check, use, dropped, logw, w, finite, bmax, N):  # type: ignore[no-untyped-def]
+    """After the blocks' scan (:func:`scan_total_block`): a checked term with no finite value
+    on any particle is dropped (``dropped[k]``; ``use`` the checked terms kept), the total
+    computed again without it; when no particle has a finite weight at all the predictive
+    weights are kept. Returns (the largest log-weight, collapsed)."""
+    K = check.shape[0]
+    nb = (N + BLOCK - 1) // BLOCK
+    any_dropped = False
+    for k in range(K):
+        use[k] = check[k]
+        dropped[k] = False
+        if check[k]:
+            anyf = False
+            for b in range(nb):
+                anyf = anyf or finite[b, k]
+            if not anyf:
+                use[k] = False
+                dropped[k] = True
+                any_dropped = True
+    if any_dropped:  # the total without it (the scan summed every checked term)
+        for b in range(nb):
+            n0 = b * BLOCK
+            total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+    mx = bmax[0]
+    for b in range(1, nb):
+        mx = max(mx, bmax[b])
+    collapsed = not (mx > -np.inf)
+    if collapsed:  # keep the predictive weights
+        for b in range(nb):
+            n0 = b * BLOCK
+            keep_block(logw, w, bmax, b, n0, min(N, n0 + BLOCK))
+        mx = bmax[0]
+        for b in range(1, nb):
+            mx = max(mx, bmax[b])
+    return mx, collapsed
+
+
+@numba.njit(cache=True)
 def _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z, e_words2,  # type: ignore[no-untyped-def]
                    e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g, theta, has_fk, fk_args,
                    work, pos, quat, kid, act, obs, obs_off, frames, srow, kappa, vm_norm, Linv,
@@ -785,6 +823,7 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
     check = np.zeros(K, dtype=np.bool_)
     use = np.zeros(K, dtype=np.bool_)
     use2 = np.zeros(K, dtype=np.bool_)
+    dropped = np.zeros(K, dtype=np.bool_)
     lo_v = np.empty(m)
     hi_v = np.empty(m)
     mean = np.empty(m)
@@ -825,34 +864,12 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
                                theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
                                frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
                                check, finite, logw, w, bmax)
-        # the collapse rule: a checked term with no finite value anywhere is dropped
-        dropped = False
+        mx, collapsed = collapse_rule(ll, check, use, dropped, logw, w, finite, bmax, N)
         for k in range(K):
-            use[k] = check[k]
-            if check[k]:
-                anyf = False
-                for b in range(nb):
-                    anyf = anyf or finite[b, k]
-                if not anyf:
-                    use[k] = False
-                    dropped = True
-                    counts[2 + k] += 1
+            if dropped[k]:
+                counts[2 + k] += 1
             use2[k] = act[k] and (use[k] or not check[k])
-        if dropped:  # the total without it (the phase above summed every checked term)
-            for b in range(nb):
-                n0 = b * BLOCK
-                total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
-        mx = bmax[0]
-        for b in range(1, nb):
-            mx = max(mx, bmax[b])
-        collapsed = not (mx > -np.inf)
-        if collapsed:  # keep the predictive weights
-            for b in range(nb):
-                n0 = b * BLOCK
-                keep_block(logw, w, bmax, b, n0, min(N, n0 + BLOCK))
-            mx = bmax[0]
-            for b in range(1, nb):
-                mx = max(mx, bmax[b])
+        if collapsed:
             counts[1] += 1
         if parallel:
             for b in numba.prange(nb):
@@ -946,30 +963,8 @@ def weigh(ll, check, logw, w, finite, bmax, btot, bss):  # type: ignore[no-untyp
         n0 = b * BLOCK
         scan_total_block(ll, check, logw, w, finite, bmax, b, n0, min(N, n0 + BLOCK))
     dropped = np.zeros(K, dtype=np.bool_)
-    use = check.copy()
-    for k in range(K):
-        if check[k]:
-            anyf = False
-            for b in range(nb):
-                anyf = anyf or finite[b, k]
-            if not anyf:
-                dropped[k] = True
-                use[k] = False
-    if dropped.any():
-        for b in range(nb):
-            n0 = b * BLOCK
-            total_block(ll, use, logw, w, bmax, b, n0, min(N, n0 + BLOCK))
-    mx = bmax[0]
-    for b in range(1, nb):
-        mx = max(mx, bmax[b])
-    collapsed = not (mx > -np.inf)
-    if collapsed:
-        for b in range(nb):
-            n0 = b * BLOCK
-            keep_block(logw, w, bmax, b, n0, min(N, n0 + BLOCK))
-        mx = bmax[0]
-        for b in range(1, nb):
-            mx = max(mx, bmax[b])
+    use = np.zeros(K, dtype=np.bool_)
+    mx, collapsed = collapse_rule(ll, check, use, dropped, logw, w, finite, bmax, N)
     for b in range(nb):
         n0 = b * BLOCK
         exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
