@@ -87,7 +87,7 @@ LOW_ESS = 0.01
 #: moving, and follows an error that drifts with the posture). Measured against the previous
 #: move (a walk of 0.02 of the prior alone) on arm4, UR5 and Panda: see the README's accuracy
 #: section; E_WALK = 0.001 left a calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01
-#: gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
+#: without the growth gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
 E_H = 0.1
 E_GROW = 0.002
 E_WALK = 0.005
