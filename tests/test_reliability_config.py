@@ -57,3 +57,27 @@ def test_usual_values_still_pass() -> None:
     assert _cov([0.01, 0.02, 0.03]) == (0.01, 0.02, 0.03)
     full = [[1e-4, 2e-5, 0.0], [2e-5, 1e-4, 1e-6], [0.0, 1e-6, 4e-4]]
     assert np.asarray(_cov(full)).tolist() == full
+
+
+def test_an_encoder_kappa_above_the_system_noise_is_flagged(tmp_path) -> None:
+    # offset state: κw > κv would be clipped to κv's spread (ρ = 0) without a word; the run's
+    # summary.json says so, naming both keys, and the absolute state (where κw is the encoders'
+    # own likelihood) is not flagged
+    from deflect_cli import pipeline
+    from deflect_cli.config import load_config
+    from deflect_cli.pipeline.run import kappa_warning
+
+    from .conftest import ROOT
+
+    cfg = ROOT / "configs" / "arm4_imu_ee.toml"
+    assert kappa_warning(load_config(cfg, [])) is None
+    tight = load_config(cfg, ["reference.kappa=1e6", "report.plots=false",
+                              "filter.particles=64"])
+    msg = kappa_warning(tight)
+    assert msg is not None and "reference.kappa" in msg and "filter.kappa_system" in msg
+    assert kappa_warning(load_config(cfg, ["reference.kappa=1e6", "filter.kappa_system=1e6"])) \
+        is None
+    assert kappa_warning(load_config(cfg, ["reference.kappa=1e6", "filter.state=absolute"])) \
+        is None
+    out = pipeline.run(tight, ROOT / "sample_logs" / "arm4.mcap")
+    assert msg in out.summary["warnings"]

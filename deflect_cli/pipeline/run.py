@@ -234,13 +234,28 @@ def degeneracy_warning(config: Config, result: FilterResult) -> str | None:
             "more filter.particles helps either way")
 
 
+def kappa_warning(config: Config) -> str | None:
+    """A one-line warning when, in the offset state, an encoder κw exceeds the system noise's
+    κv: the deflection's per-tick spread is then κv's (ρ² = 1 − κw/κv clips at 0), so the
+    tighter κw has no effect."""
+    if config.filter.state != "offset" or not config.filter.kappa_system:
+        return None
+    kw = np.atleast_1d(np.asarray(config.reference.kappa, dtype=float))
+    kv = config.filter.kappa_system
+    if not np.any(kw > kv):
+        return None
+    return (f"reference.kappa (up to {float(kw.max()):g}) is above filter.kappa_system "
+            f"({kv:g}): in the offset state the deflection's per-tick spread is κv's, so a "
+            f"tighter κw has no effect; set filter.kappa_system >= {float(kw.max()):g}")
+
+
 def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
                  run_time_s: float) -> dict[str, Any]:
     info = inputs.info
     warnings = list(inputs.warnings)
-    degenerate = degeneracy_warning(config, result)
-    if degenerate is not None:
-        warnings.append(degenerate)
+    for extra in (kappa_warning(config), degeneracy_warning(config, result)):
+        if extra is not None:
+            warnings.append(extra)
     return {
         "deflect": __version__,
         "versions": versions(),
