@@ -122,3 +122,48 @@ def test_finalizer_errors_after_a_ctrl_c_stay_quiet(monkeypatch: pytest.MonkeyPa
         entry._on_sigint(signal.SIGINT, None)
     entry._unraisable(failure)
     assert printed == [failure]  # quiet now
+
+
+def test_a_ctrl_c_inside_numba_waits_until_numba_returns() -> None:
+    # entry's handler: a SIGINT that arrives while a numba (or llvmlite) frame is on the stack
+    # raises nothing there (an exception inside numba's cache loader had aborted a process at
+    # exit with a double free), and arrives as KeyboardInterrupt right after numba returns
+    from deflect_cli import entry
+
+    ns: dict[str, object] = {"__name__": "numba.core.fake_loader", "signal": signal,
+                             "time": time}
+    exec("def load():\n"
+         "    signal.raise_signal(signal.SIGINT)\n"
+         "    time.sleep(0.1)  # numba still at work: the retries find it there\n"
+         "    return 'loaded'\n", ns)
+    previous = signal.signal(signal.SIGINT, entry._on_sigint)
+    try:
+        assert ns["load"]() == "loaded"  # type: ignore[operator]
+        with pytest.raises(KeyboardInterrupt):
+            time.sleep(2.0)  # out of numba: the deferred interrupt is raised within RETRY_S
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        entry._deferred = False
+
+
+def test_a_second_ctrl_c_inside_numba_does_not_wait() -> None:
+    # a kernel compiled from scratch can take a minute: the second Ctrl-C is raised at once
+    from deflect_cli import entry
+
+    ns: dict[str, object] = {"__name__": "numba.core.fake_compiler", "signal": signal,
+                             "time": time, "hits": []}
+    exec("def compile_():\n"
+         "    signal.raise_signal(signal.SIGINT)\n"
+         "    hits.append('first deferred')\n"
+         "    signal.raise_signal(signal.SIGINT)\n"
+         "    hits.append('second deferred too')\n", ns)
+    previous = signal.signal(signal.SIGINT, entry._on_sigint)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ns["compile_"]()  # type: ignore[operator]
+        assert ns["hits"] == ["first deferred"]
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        entry._deferred = False
