@@ -1,23 +1,86 @@
 """The ``deflect`` console script: the CLI imported under a Ctrl-C guard, so that an interrupt
-while Python loads the commands ends with one line and exit status 130, not a traceback; and
-after a Ctrl-C, the errors Python can only print from finalizers ("Exception ignored in ...": a
-half-built llvmlite object when the interrupt landed inside numba's code generation) stay
-quiet, since the command has already said what it did."""
+while Python loads the commands ends with one line and exit status 130, not a traceback.
+
+A Ctrl-C that arrives while the main thread is inside numba's dispatcher (compiling a kernel, or
+loading it from the on-disk cache) is raised when numba returns, not inside it: raised there it
+could leave numba's compiler lock held (a later call, or `compare`'s second filter thread, then
+waits forever) or half-built llvmlite objects that abort the process at exit ("free(): double
+free detected"); both seen in CI runs of tests/test_interrupts.py. A second Ctrl-C does not
+wait (a kernel compiled from scratch can take a minute). After a Ctrl-C, once the command has
+said what it did and closed its files, the process ends without the interpreter's finalizers,
+and the errors finalizers print before then ("Exception ignored in ...") stay quiet."""
 
 from __future__ import annotations
 
+import importlib.abc
+import importlib.util
+import os
 import signal
 import sys
+import threading
 from types import FrameType
 from typing import Any
 
 _interrupted = False
 
 
+_in_numba = 0  # the main thread's depth inside numba's dispatcher (_guard_numba)
+_pending = False  # a Ctrl-C waiting for numba to return
+
+
 def _on_sigint(signum: int, frame: FrameType | None) -> None:
-    global _interrupted
+    global _interrupted, _pending
     _interrupted = True
+    if _in_numba and not _pending:
+        _pending = True  # raised by _guard_numba's wrapper when numba returns
+        sys.stderr.write("deflect: stopping once numba has finished the kernel it is "
+                         "compiling or loading (Ctrl-C again to stop at once)\n")
+        return
     raise KeyboardInterrupt
+
+
+def _guard_numba(dispatcher: Any) -> None:
+    """Wrap numba's ``Dispatcher._compile_for_args`` (where a jitted function's first call
+    compiles or loads from the cache) so that a Ctrl-C in the main thread waits for it."""
+    original = dispatcher.Dispatcher._compile_for_args
+    main_thread = threading.main_thread()
+
+    def compile_for_args(self: Any, *args: Any, **kws: Any) -> Any:
+        global _in_numba, _pending
+        if threading.current_thread() is not main_thread:
+            return original(self, *args, **kws)
+        _in_numba += 1
+        try:
+            return original(self, *args, **kws)
+        finally:
+            _in_numba -= 1
+            if not _in_numba and _pending:
+                _pending = False
+                raise KeyboardInterrupt
+
+    dispatcher.Dispatcher._compile_for_args = compile_for_args
+
+
+class _NumbaHook(importlib.abc.MetaPathFinder):
+    """Applies :func:`_guard_numba` when ``numba.core.dispatcher`` is imported (numba itself
+    is imported only by the commands that need it: ``--help`` stays quick)."""
+
+    def find_spec(self, name: str, path: Any, target: Any = None) -> Any:
+        if name != "numba.core.dispatcher":
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.loader is None:
+            return spec
+        loader = spec.loader
+        exec_module = loader.exec_module
+
+        def exec_and_guard(module: Any) -> None:
+            exec_module(module)
+            _guard_numba(module)
+
+        loader.exec_module = exec_and_guard  # type: ignore[method-assign]
+        return spec
 
 
 def _unraisable(unraisable: Any) -> None:
@@ -29,9 +92,27 @@ def _unraisable(unraisable: Any) -> None:
 def main() -> None:
     signal.signal(signal.SIGINT, _on_sigint)
     sys.unraisablehook = _unraisable
+    sys.meta_path.insert(0, _NumbaHook())
     try:
         from deflect_cli.cli import main as cli
     except KeyboardInterrupt:
         sys.stderr.write("deflect: interrupted before the command started: nothing written\n")
-        raise SystemExit(130) from None
-    cli()
+        _end(130)
+    try:
+        cli()
+    except SystemExit as done:
+        if _interrupted or done.code == 130:
+            _end(130)
+        raise
+
+
+def _end(code: int) -> None:
+    """Leave now (after a Ctrl-C), the streams flushed, skipping the finalizers (module
+    docstring). Everything the command writes is closed by then (the atomic writers move or
+    remove their staged files before the exception leaves them)."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)

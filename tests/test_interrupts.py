@@ -13,6 +13,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -122,3 +123,65 @@ def test_finalizer_errors_after_a_ctrl_c_stay_quiet(monkeypatch: pytest.MonkeyPa
         entry._on_sigint(signal.SIGINT, None)
     entry._unraisable(failure)
     assert printed == [failure]  # quiet now
+
+
+def _fake_dispatcher(body: Any) -> Any:
+    import types
+
+    class Dispatcher:
+        def _compile_for_args(self, *args: Any) -> Any:
+            return body(*args)
+
+    return types.SimpleNamespace(Dispatcher=Dispatcher)
+
+
+def test_a_ctrl_c_inside_numbas_dispatcher_waits_until_it_returns(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # the console script's guard (entry._guard_numba, applied to numba's dispatcher when numba
+    # is imported): a SIGINT while the main thread compiles or loads a kernel lets the work
+    # finish (numba's locks released) and is raised right after; a second one does not wait
+    from deflect_cli import entry
+
+    done: list[str] = []
+
+    def compile_once(x: int) -> int:
+        signal.raise_signal(signal.SIGINT)
+        done.append("compiled")
+        return x + 1
+
+    fake = _fake_dispatcher(compile_once)
+    entry._guard_numba(fake)
+    monkeypatch.setattr(entry, "_pending", False)
+    previous = signal.signal(signal.SIGINT, entry._on_sigint)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            fake.Dispatcher()._compile_for_args(1)
+        assert done == ["compiled"] and not entry._pending and not entry._in_numba
+
+        def impatient(x: int) -> int:
+            signal.raise_signal(signal.SIGINT)
+            signal.raise_signal(signal.SIGINT)
+            done.append("not reached")
+            return x
+
+        fake2 = _fake_dispatcher(impatient)
+        entry._guard_numba(fake2)
+        with pytest.raises(KeyboardInterrupt):
+            fake2.Dispatcher()._compile_for_args(1)
+        assert done == ["compiled"] and not entry._in_numba
+        entry._pending = False
+        # outside the dispatcher a Ctrl-C is raised where it lands
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def test_the_import_hook_guards_numbas_dispatcher() -> None:
+    # the hook the console script installs: numba's dispatcher is guarded once imported
+    code = ("import sys; from deflect_cli import entry; sys.meta_path.insert(0, "
+            "entry._NumbaHook()); from numba.core import dispatcher; "
+            "print(dispatcher.Dispatcher._compile_for_args.__qualname__)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert "_guard_numba" in out
