@@ -22,8 +22,6 @@ from types import FrameType
 from typing import Any
 
 _interrupted = False
-
-
 _in_numba = 0  # the main thread's depth inside numba's dispatcher (_guard_numba)
 _pending = False  # a Ctrl-C waiting for numba to return
 

@@ -59,7 +59,7 @@ def test_usual_values_still_pass() -> None:
     assert np.asarray(_cov(full)).tolist() == full
 
 
-def test_an_encoder_kappa_above_the_system_noise_is_flagged(tmp_path) -> None:
+def test_an_encoder_kappa_above_the_system_noise_is_flagged() -> None:
     # offset state: κw > κv would be clipped to κv's spread (ρ = 0) without a word; the run's
     # summary.json says so, naming both keys, and the absolute state (where κw is the encoders'
     # own likelihood) is not flagged
