@@ -929,7 +929,7 @@ class _Problem:
             raise ValueError(f"{rname}.theta_ref: must be finite (encoder angles)")
         t0 = int(st[0])
         t = (st - np.int64(t0)).astype(np.float64) / _NS
-        g = np.array([self.robot.gravity(row) for row in th]).reshape(T, self.m)
+        g = self.robot.gravities(th).reshape(T, self.m)
         side, known = play.side(th)
         imus: list[_ImuObs] = []
         for imu in rec.imus:

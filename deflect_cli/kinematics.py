@@ -290,22 +290,16 @@ class RobotModel:
 
     def q_full(self, theta: Sequence[float] | FloatArray) -> FloatArray:
         """Pinocchio configuration (nq,) for state angles ``theta (m,)``."""
-        q = self.q_hold.copy()
-        for i, cont, value in zip(self._iq, self._continuous, theta, strict=True):
-            if cont:
-                q[i : i + 2] = (np.cos(value), np.sin(value))
-            else:
-                q[i] = value
-        return q
+        return self.configurations(np.asarray(theta, dtype=float).reshape(1, -1))[0]
 
     def velocity_full(self, dtheta: Sequence[float] | FloatArray) -> FloatArray:
         """Pinocchio velocity (nv,) for state joint rates ``dtheta (m,)``; held joints at rest."""
-        v = np.zeros(self.model.nv)
-        v[self._iv] = dtheta
-        return v
+        return self.velocities(np.asarray(dtheta, dtype=float).reshape(1, -1))[0]
 
     def configurations(self, theta: FloatArray) -> FloatArray:
-        """:meth:`q_full` for each row of ``theta (T, m)``: (T, nq), vectorised over rows."""
+        """Pinocchio configurations (T, nq) for the rows of state angles ``theta (T, m)``."""
+        if theta.shape[1] != self.m:
+            raise ValueError(f"expected {self.m} joint angles per row, got {theta.shape[1]}")
         q = np.tile(self.q_hold, (theta.shape[0], 1))
         for c, (i, cont) in enumerate(zip(self._iq, self._continuous, strict=True)):
             if cont:
@@ -315,7 +309,8 @@ class RobotModel:
         return q
 
     def velocities(self, dtheta: FloatArray) -> FloatArray:
-        """:meth:`velocity_full` for each row of ``dtheta (T, m)``: (T, nv)."""
+        """Pinocchio velocities (T, nv) for the rows of state joint rates ``dtheta (T, m)``;
+        held joints at rest."""
         v = np.zeros((dtheta.shape[0], self.model.nv))
         v[:, self._iv] = dtheta
         return v
@@ -334,8 +329,16 @@ class RobotModel:
 
     def gravity(self, theta: Sequence[float] | FloatArray) -> FloatArray:
         """Generalised gravity torque g(θ) of the state joints (N·m), Pinocchio's RNEA at rest."""
-        g = pin.computeGeneralizedGravity(self.model, self.data, self.q_full(theta))
-        return np.asarray(g[self._iv], dtype=float)
+        return self.gravities(np.asarray(theta, dtype=float).reshape(1, -1))[0]
+
+    def gravities(self, theta: FloatArray) -> FloatArray:
+        """:meth:`gravity` for each row of ``theta (T, m)``: (T, m)."""
+        theta = np.asarray(theta, dtype=float).reshape(-1, self.m)
+        out = np.empty(theta.shape)
+        model, data = self.model, self.data
+        for k, q in enumerate(self.configurations(theta)):
+            out[k] = pin.computeGeneralizedGravity(model, data, q)[self._iv]
+        return out
 
     def frame_acceleration(self, theta: FloatArray, dtheta: FloatArray, ddtheta: FloatArray,
                            frame: str) -> FloatArray:

@@ -602,7 +602,7 @@ def gravity_envelope(robot: RobotModel, trajectory: Trajectory, duration_s: floa
     starts = trajectory.start_s[trajectory.start_s <= duration_s]
     t = np.unique(np.concatenate([grid, starts, [duration_s]]))
     theta, _, _ = trajectory.evaluate(t)
-    return np.asarray(np.max(np.abs([robot.gravity(th) for th in theta]), axis=0), dtype=float)
+    return np.asarray(np.max(np.abs(robot.gravities(theta)), axis=0), dtype=float)
 
 
 def _gain(settings: SimulateSettings, g_max: FloatArray) -> float:
@@ -869,7 +869,7 @@ def simulate(
     js_stamps = _stamps(settings.start_ns, settings.duration_s, settings.joint_rate_hz, rng_js)
     t_js = _seconds(js_stamps, settings.start_ns)
     th, _, _ = traj.evaluate(t_js)
-    th_eff = (np.stack([t_ + c * robot.gravity(t_) for t_ in th]) + backlash(traj, t_js, play)[0]
+    th_eff = (th + c * robot.gravities(th) + backlash(traj, t_js, play)[0]
               if len(th) else th)
     enc = th + rng_js.normal(0.0, settings.encoder_noise_rad, size=th.shape)
     reference = JointStateSeries(js_stamps, names, wrap(th))
@@ -932,8 +932,8 @@ def simulate(
         rng = _rng(seed, "marker", mk.topic)
         st = _stamps(settings.start_ns, settings.duration_s, settings.marker_rate_hz, rng)
         ts = _seconds(st, settings.start_ns)
-        th_m = np.stack([t_ + c * robot.gravity(t_) for t_ in traj.evaluate(ts)[0]]) \
-            + backlash(traj, ts, play)[0]
+        th_t = traj.evaluate(ts)[0]
+        th_m = th_t + c * robot.gravities(th_t) + backlash(traj, ts, play)[0]
         poses = [robot.frame_pose(t_, mk.frame) for t_ in th_m]
         P = np.array([p for p, _ in poses]).reshape(-1, 3)
         Q = np.array([q for _, q in poses]).reshape(-1, 4)

@@ -168,15 +168,24 @@ def test_errors_name_the_joint():
         RobotModel(path, ["panda_finger_joint1"])
 
 
-def test_configurations_and_velocities_are_q_full_and_velocity_full_row_by_row(arm4):
+def test_configurations_velocities_and_gravities_row_by_row(arm4):
     rng = np.random.default_rng(8)
     theta = rng.uniform(-np.pi, np.pi, size=(20, arm4.m))
     rates = rng.normal(size=(20, arm4.m))
     q, v = arm4.configurations(theta), arm4.velocities(rates)
     assert q.shape == (20, arm4.model.nq) and v.shape == (20, arm4.model.nv)
+    # q_full is row 0 of configurations: checked through Pinocchio's own FK at each row against
+    # the compiled FK kernel (tested against Pinocchio elsewhere), and the gravity rows against
+    # the single-row gravity
+    fk = arm4.batched_fk(["grasp_point"])
+    p_kernel = fk(theta)[0][:, 0]
+    data = arm4.model.createData()
+    fid = arm4.model.getFrameId("grasp_point")
     for k in range(20):
-        np.testing.assert_allclose(q[k], arm4.q_full(theta[k]), rtol=0, atol=1e-15)
-        np.testing.assert_array_equal(v[k], arm4.velocity_full(rates[k]))
+        pin.framesForwardKinematics(arm4.model, data, q[k])
+        np.testing.assert_allclose(data.oMf[fid].translation, p_kernel[k], atol=1e-12)
+    np.testing.assert_allclose(arm4.gravities(theta),
+                               [arm4.gravity(th) for th in theta], rtol=0, atol=0)
     # the velocity index of each state joint, through the bindings (not the cached lists)
     for c, j in enumerate(arm4.joints):
         jm = arm4.model.joints[arm4.model.getJointId(j)]

@@ -57,7 +57,7 @@ class Inputs:
     def gravity(self) -> np.ndarray:
         """g(θref) per tick (T, m), Pinocchio's generalised gravity at the held reference:
         computed once, for every filter run on these inputs (compare's several)."""
-        return np.array([self.robot.gravity(th) for th in self.reference_held])
+        return self.robot.gravities(self.reference_held)
 
 
 def load_robot(config: Config) -> RobotModel:
