@@ -330,11 +330,13 @@ class ParticleFilter:
         # every row after the angles: its prior (initial) sd, ρ and step per tick
         self._x_sd = np.concatenate([self._e_sd, *state_sd])
         rho_s = np.concatenate([np.zeros(0), *state_rho])
-        self._x_rho = np.concatenate([np.ones(self._e_sd.size), rho_s])
+        # the compliance errors' ρ: the Liu–West shrinkage a = √(1 − h²) (filterloop.rejuvenate)
+        a = np.sqrt(1.0 - filterloop.E_H * filterloop.E_H)
+        self._x_rho = np.concatenate([np.full(self._e_sd.size, a), rho_s])
         self._e_noise = VonMisesNoise(1e4)
         self._e_z = np.zeros((self._x_sd.size, N))
         # the von Mises draws of κ = 1e4 are N(0, 0.01²): steps are scaled by 100
-        # the compliance errors' ρ, c and step are set per tick (filterloop.rejuvenate)
+        # the compliance errors' c and step are set per tick (filterloop.rejuvenate)
         self._e_step = np.concatenate([
             np.zeros(self._e_sd.size),
             100.0 * np.sqrt(np.clip(1.0 - rho_s**2, 0.0, 1.0)) * self._x_sd[self._e_sd.size:]])
@@ -441,7 +443,7 @@ class ParticleFilter:
         not exhaust them; then θeff and FK."""
         m, N = self.m, self.N
         if self._e_sd.size:
-            rejuvenate(self._x, self._w, m, self._e_sd, self._x_rho, self._e_step, self._e_c)
+            rejuvenate(self._x, self._w, m, self._e_sd, self._e_step, self._e_c)
         words = _random_words(self.rng, m * N).reshape(m, N)
         E = self._x_sd.size
         # N(0, 1) for the moves from the von Mises table of κ = 1e4 scaled by 100: Gaussian to

@@ -251,8 +251,8 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
                   e_step, e_rho, e_c, n0, n1):
     """Particles n0..n1−1: x ← wrap(ρ·x + v) on the m angle rows (offset: ρ per joint, else
     1), unresolved joints back to 0; the rows after them (the compliance errors, then the
-    terms' own state rows) x ← ρ_i·x + c_i + step_i·z (the compliance errors' ρ_i, c_i and
-    step_i from :func:`rejuvenate`; c_i = 0 for the terms' rows)."""
+    terms' own state rows) x ← ρ_i·x + c_i + step_i·z (the compliance errors' c_i and step_i
+    from :func:`rejuvenate`, their ρ_i its constant a; c_i = 0 for the terms' rows)."""
     if offset:
         for j in range(m):
             r = rho[j]
@@ -284,9 +284,10 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
 
 
 @numba.njit(cache=True)
-def rejuvenate(x, w, m, e_sd, e_rho, e_step, e_c):  # type: ignore[no-untyped-def]
+def rejuvenate(x, w, m, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
     """This tick's move of the compliance errors (rows m..m + len(e_sd) − 1 of x, weights w),
-    into their ρ, c and step of :func:`predict_block`: the Liu–West kernel (Liu & West 2001),
+    into their c and step of :func:`predict_block` (their ρ is the constant a, set by the
+    filter): the Liu–West kernel (Liu & West 2001),
     e ← a·e + (1 − a)·ē + s·z with a = √(1 − h²) and s² = v·(h² + growth) + walk², where ē,
     v are the cloud's weighted mean and variance, so the particles of a static parameter keep
     distinct values under resampling while the cloud keeps its spread; ``growth`` (E_GROW,
@@ -310,7 +311,6 @@ def rejuvenate(x, w, m, e_sd, e_rho, e_step, e_c):  # type: ignore[no-untyped-de
             v += w[n] * d * d
         s2 = e_sd[i] * e_sd[i]
         growth = E_GROW * min(max(1.0 - v / s2, 0.0), 1.0)
-        e_rho[i] = a
         e_c[i] = (1.0 - a) * mu
         # the draws are N(0, 0.01²) (filter.predict): steps scaled by 100
         e_step[i] = 100.0 * np.sqrt(v * (E_H * E_H + growth) + E_WALK * E_WALK * s2)
@@ -844,7 +844,7 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
         if e_sd.shape[0]:
-            rejuvenate(x, w, m, e_sd, e_rho, e_step, e_c)
+            rejuvenate(x, w, m, e_sd, e_step, e_c)
         draw_words(bitgen, words, m * N)
         if E:
             draw_words(bitgen, e_words, E * N)

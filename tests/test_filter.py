@@ -282,15 +282,15 @@ def test_the_compliance_errors_move_keeps_the_clouds_mean_and_spread():
     x[1] = -0.2 + 1.5 * rng.standard_normal(N)  # wider than the prior: no growth
     x[2] = 0.7  # collapsed onto one value
     w = np.full(N, 1.0 / N)
-    rho, step, c = np.zeros(3), np.zeros(3), np.zeros(3)
-    fl.rejuvenate(x, w, 0, sd_prior, rho, step, c)
+    step, c = np.zeros(3), np.zeros(3)
+    fl.rejuvenate(x, w, 0, sd_prior, step, c)
+    rho = np.full(3, np.sqrt(1.0 - fl.E_H**2))  # the filter's constant ρ for these rows
     moved = rho[:, None] * x + c[:, None] + (step[:, None] / 100.0) * rng.standard_normal((3, N))
     mean, var = x.mean(axis=1), x.var(axis=1)
     walk = (fl.E_WALK * sd_prior) ** 2
     expect = var * (1.0 + fl.E_GROW * np.clip(1.0 - var / sd_prior**2, 0.0, 1.0)) + walk
     assert np.all(np.abs(moved.mean(axis=1) - mean) < 5.0 * np.sqrt(expect / N))
     np.testing.assert_allclose(moved.var(axis=1), expect, rtol=0.004)
-    assert np.isclose(rho[0], np.sqrt(1.0 - fl.E_H**2))
     # each particle moves by about h of the spread (not the prior's scale)
     assert np.std(moved[0] - x[0]) < 2.0 * fl.E_H * np.sqrt(var[0])
     assert np.std(moved[2]) > 0.0
