@@ -11,6 +11,14 @@ the circle, Δ_t = ρ·Δ_{t−1} + v_t, v ~ VM(κv), with ρ = √(1 − κw/κ
 stationary spread is the prior's (≈ 1/√κw): a weakly observed joint is pulled back to μ
 instead of wandering, and the log evidence is that of the sensors alone.
 
+Static errors. In the offset state each sampled joint may also carry, in its particles, a
+compliance error e (θeff gains e·g: the bend follows the gravity torque through every posture)
+and a play error p (θeff gains p·s, s ∈ [−1, 1] the side of the joint's play from its encoder,
+:func:`deflect_cli.play.side`: a backlash the model does not know, or the part of one it does).
+Both are parameters, not processes: they move by the Liu–West kernel
+(:func:`~deflect_cli.filterloop.rejuvenate`), so the data of every tick add up in them, where
+the per-tick deviation Δ forgets them.
+
 Joints no term can see. In the offset state a joint whose value changes no sensor term's
 likelihood (:func:`resolved_joints`: e.g. a base yaw joint under axis-symmetric IMU terms, a
 wrist when the only marker is truth) is not sampled: its particles stay at Δ = 0, its estimate
@@ -24,7 +32,7 @@ steps), so that a likelihood far narrower than the initial spread does not colla
 onto one particle.
 
 Sensor states. A term may carry a nuisance of its own in the particles (:meth:`Term.state`:
-e.g. an IMU's slow tilt error, ``imu.NAME.tilt_bias_deg``): rows after the compliance errors,
+e.g. an IMU's slow tilt error, ``imu.NAME.tilt_bias_deg``): rows after the static errors,
 each a Gauss–Markov AR(1) per tick started at its stationary law, weighed only through its
 term.
 
@@ -177,6 +185,8 @@ class FilterResult:
     tempering_stages: int = 0  # likelihood steps of the first tick's tempered weighting
     # per joint carrying one: the compliance error's posterior mean and sd at the last tick
     compliance_error: dict[str, tuple[float, float]] = field(default_factory=dict)
+    # per joint carrying one: the play error's posterior mean and sd (rad) at the last tick
+    play_error: dict[str, tuple[float, float]] = field(default_factory=dict)
     steps: int = 0
     interrupted: bool = False  # stopped by the user: the arrays hold the first ``steps`` ticks
 
@@ -254,12 +264,17 @@ class ParticleFilter:
         error e (offset state): joints with a positive value carry e in their particles, and
         θeff = μ + Δ + e·g(θref), so the deflection follows the gravity torque as the posture
         changes (the gravity torques per tick are given to :meth:`run`)
+    play_sd : (m,) the prior standard deviation (rad) of each joint's play error p (offset
+        state): joints with a positive value carry p in their particles, and θeff gains p·s,
+        s the side of the joint's play (:func:`deflect_cli.play.side`, given to :meth:`run`),
+        so a backlash the model does not know is learnt over the ticks instead of being left
+        to the per-tick deviation Δ
     """
 
     def __init__(
         self, robot: RobotModel, terms: Sequence[Term], settings: FilterSettings,
         prior_kappa: FloatArray | None = None, resolved: NDArray[np.bool_] | None = None,
-        compliance_sd: FloatArray | None = None,
+        compliance_sd: FloatArray | None = None, play_sd: FloatArray | None = None,
     ) -> None:
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
@@ -309,12 +324,17 @@ class ParticleFilter:
         self._kappa0 = (np.broadcast_to(np.asarray(k0, dtype=float), (self.m,)).copy()
                         if k0 is not None else
                         (self.prior_kappa.copy() if self.offset else np.full(self.m, 0.1)))
-        # the compliance errors carried by the particles (offset state): rows m.. of x; the
+        # the static errors carried by the particles (offset state): rows m.. of x; the
         # terms' own state rows (Term.state) after them
         sd = np.zeros(self.m) if compliance_sd is None or not self.offset else \
             np.asarray(compliance_sd, dtype=float)
-        self._e_joint = np.flatnonzero((sd > 0) & self.resolved).astype(np.int64)
-        self._e_sd = sd[self._e_joint]
+        psd = np.zeros(self.m) if play_sd is None or not self.offset else \
+            np.asarray(play_sd, dtype=float)
+        # the static errors: each row's joint, prior sd and regressor (e·g, then p·s)
+        self._c_joint = np.flatnonzero((sd > 0) & self.resolved).astype(np.int64)
+        self._p_joint = np.flatnonzero((psd > 0) & self.resolved).astype(np.int64)
+        self._e_joint = np.concatenate([self._c_joint, self._p_joint])
+        self._e_sd = np.concatenate([sd[self._c_joint], psd[self._p_joint]])
         # then the terms' own state rows (Term.state: a sensor's slow error), AR(1) per tick
         row = self.m + self._e_joint.shape[0]
         state_sd, state_rho = [], []
@@ -330,18 +350,18 @@ class ParticleFilter:
         # every row after the angles: its prior (initial) sd, ρ and step per tick
         self._x_sd = np.concatenate([self._e_sd, *state_sd])
         rho_s = np.concatenate([np.zeros(0), *state_rho])
-        # the compliance errors' ρ: the Liu–West shrinkage a = √(1 − h²) (filterloop.rejuvenate)
+        # the static errors' ρ: the Liu–West shrinkage a = √(1 − h²) (filterloop.rejuvenate)
         a = np.sqrt(1.0 - filterloop.E_H * filterloop.E_H)
         self._x_rho = np.concatenate([np.full(self._e_sd.size, a), rho_s])
         self._e_noise = VonMisesNoise(1e4)
         self._e_z = np.zeros((self._x_sd.size, N))
         # the von Mises draws of κ = 1e4 are N(0, 0.01²): steps are scaled by 100
-        # the compliance errors' c and step are set per tick (filterloop.rejuvenate)
+        # the static errors' c and step are set per tick (filterloop.rejuvenate)
         self._e_step = np.concatenate([
             np.zeros(self._e_sd.size),
             100.0 * np.sqrt(np.clip(1.0 - rho_s**2, 0.0, 1.0)) * self._x_sd[self._e_sd.size:]])
         self._e_c = np.zeros(self._x_sd.size)
-        self._g = np.zeros(self.m)  # this tick's gravity torque
+        self._g = np.zeros(self._e_joint.size)  # this tick's regressors: g_j, then s_j
         rows = row
         self._x = np.zeros((rows, N))
         self._x_spare = np.empty((rows, N))
@@ -373,11 +393,33 @@ class ParticleFilter:
     def compliance_error(self) -> dict[int, tuple[float, float]]:
         """Per joint carrying one: the weighted mean and standard deviation of its compliance
         error e (rad per N·m) in the current particles."""
+        return self._error_moments(0, self._c_joint)
+
+    @property
+    def play_error(self) -> dict[int, tuple[float, float]]:
+        """Per joint carrying one: the weighted mean and standard deviation of its play error
+        p (rad) in the current particles."""
+        return self._error_moments(self._c_joint.size, self._p_joint)
+
+    def _error_moments(self, first: int, joints: NDArray[np.int64]
+                       ) -> dict[int, tuple[float, float]]:
         out = {}
-        for i, j in enumerate(self._e_joint):
-            e = self._x[self.m + i]
+        for i, j in enumerate(joints):
+            e = self._x[self.m + first + i]
             mean = float(np.sum(self._w * e))
             out[int(j)] = (mean, float(np.sqrt(max(np.sum(self._w * (e - mean) ** 2), 0.0))))
+        return out
+
+    def _coefficients(self, gravity: FloatArray | None, side: FloatArray | None,
+                      T: int) -> FloatArray:
+        """The static errors' regressors (T, E) from the gravity torques and the plays' sides
+        (T, m) (either None: 0)."""
+        out = np.zeros((T, self._e_joint.size))
+        nc = self._c_joint.size
+        if gravity is not None and nc:
+            out[:, :nc] = np.asarray(gravity, dtype=float).reshape(T, self.m)[:, self._c_joint]
+        if side is not None and self._p_joint.size:
+            out[:, nc:] = np.asarray(side, dtype=float).reshape(T, self.m)[:, self._p_joint]
         return out
 
     @property
@@ -385,17 +427,22 @@ class ParticleFilter:
         return self._w
 
     def step(self, reference: FloatArray, observations: Sequence[FloatArray | None],
-             gravity: FloatArray | None = None) -> StepResult:
+             gravity: FloatArray | None = None, side: FloatArray | None = None) -> StepResult:
         """One tick: predict, weigh by every observed term, summarise, resample.
 
         reference : (m,) μ at this tick (θref, plus c·g(θref) with a compliance model), NaN for
             joints without a fresh value
         observations : one per term (same order), None or containing NaN when missing
         gravity : (m,) g(θref) at this tick (for the compliance errors; None: unchanged)
+        side : (m,) the side of each joint's play at this tick (for the play errors; None:
+            unchanged)
         """
         self._take_reference(reference)
+        nc = self._c_joint.size
         if gravity is not None:
-            self._g[...] = gravity
+            self._g[:nc] = np.asarray(gravity, dtype=float)[self._c_joint]
+        if side is not None:
+            self._g[nc:] = np.asarray(side, dtype=float)[self._p_joint]
         if not self._started:
             self._start()
             inc, ess, collapsed = self.weigh_tempered(observations)
@@ -438,7 +485,7 @@ class ParticleFilter:
 
     def predict(self) -> None:
         """x ← wrap(ρ·x + v), v ~ VM(κv, 0)^m (paper, Sec. IV-A, "Our Settings": ρ = 1; the
-        offset state's ρ < 1 reverts to the prior); the compliance errors e move by the
+        offset state's ρ < 1 reverts to the prior); the static errors (e, p) move by the
         Liu–West kernel (:func:`~deflect_cli.filterloop.rejuvenate`) so that resampling does
         not exhaust them; then θeff and FK."""
         m, N = self.m, self.N
@@ -483,7 +530,7 @@ class ParticleFilter:
 
     def _log_prior0(self, x: FloatArray) -> FloatArray:
         """log of the initial particles' density (N,), up to a constant: VM(κ0) per joint and
-        N(0, sd²) per compliance error (the tempering's moves target prior × likelihood^β)."""
+        N(0, sd²) per static error (the tempering's moves target prior × likelihood^β)."""
         m = self.m
         centre = np.zeros(m) if self.offset else self._ref0
         d = x[:m] - centre[:, None]
@@ -552,7 +599,7 @@ class ParticleFilter:
 
     def _spread(self) -> FloatArray:
         """Per state row, a scale for the Metropolis moves: half the particles' spread (the
-        circular one for angles, the standard deviation for compliance errors)."""
+        circular one for angles, the standard deviation for the other rows)."""
         m = self.m
         x = self._x
         R = np.hypot(np.mean(np.cos(x[:m]), axis=1), np.mean(np.sin(x[:m]), axis=1))
@@ -599,6 +646,7 @@ class ParticleFilter:
         keep_on_interrupt: bool = False,
         gravity: FloatArray | None = None,
         stop: threading.Event | None = None,
+        side: FloatArray | None = None,
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
@@ -612,6 +660,7 @@ class ParticleFilter:
             missing)
         observations : one (T, k) array per term, NaN rows where missing
         gravity : (T, m) g(θref) per tick, for the compliance errors (see :meth:`step`)
+        side : (T, m) the side of each joint's play per tick, for the play errors
         progress : called with the number of steps done, every 100 steps
         keep_on_interrupt : on Ctrl-C, return the steps done so far (``interrupted`` set,
             arrays cut to ``steps`` rows) instead of raising KeyboardInterrupt
@@ -626,14 +675,15 @@ class ParticleFilter:
             resolved=tuple(bool(r) for r in self.resolved),
         )
         specs = self.kernel_specs() if self.settings.compiled else None
+        coef = (self._coefficients(gravity, side, T)
+                if gravity is not None or side is not None else None)
         interrupted = False
         with _sigint_flag(stop) as flag:
             try:
                 if specs is None:
-                    self._run_steps(reference, observations, gravity, res, 0, T, progress,
-                                    flag)
+                    self._run_steps(reference, observations, coef, res, 0, T, progress, flag)
                 else:
-                    self._run_compiled(specs, reference, observations, gravity, res, progress,
+                    self._run_compiled(specs, reference, observations, coef, res, progress,
                                        flag)
             except KeyboardInterrupt:  # without our handler (not the main thread)
                 interrupted = True
@@ -651,15 +701,18 @@ class ParticleFilter:
         res.dropped_terms = dict(self.dropped_terms)
         res.tempering_stages = self.tempering_stages
         res.compliance_error = {self.robot.joints[j]: v for j, v in self.compliance_error.items()}
+        res.play_error = {self.robot.joints[j]: v for j, v in self.play_error.items()}
         return res
 
     def _run_steps(self, reference: FloatArray, observations: Sequence[FloatArray],
-                   gravity: FloatArray | None, res: FilterResult, t0: int, t1: int,
+                   coef: FloatArray | None, res: FilterResult, t0: int, t1: int,
                    progress: Callable[[int], None] | None, flag: threading.Event) -> None:
-        """Ticks t0..t1−1 by :meth:`step`, stopping early once ``flag`` is set."""
+        """Ticks t0..t1−1 by :meth:`step`, stopping early once ``flag`` is set; ``coef``:
+        the static errors' regressors (T, E) (:meth:`_coefficients`), None: unchanged."""
         for t in range(t0, t1):
-            r = self.step(reference[t], [o[t] for o in observations],
-                          None if gravity is None else gravity[t])
+            if coef is not None:
+                self._g[...] = coef[t]
+            r = self.step(reference[t], [o[t] for o in observations])
             res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
             res.ess[t] = r.ess
             res.log_evidence_step[t] = r.log_evidence_step
@@ -672,22 +725,21 @@ class ParticleFilter:
                 return
 
     def _run_compiled(self, specs: list[KernelSpec], reference: FloatArray,
-                      observations: Sequence[FloatArray], gravity: FloatArray | None,
+                      observations: Sequence[FloatArray], coef: FloatArray | None,
                       res: FilterResult, progress: Callable[[int], None] | None,
                       flag: threading.Event) -> None:
         T = reference.shape[0]
         t = 0
         if not self._started:  # the tempered first tick, in Python
-            self._run_steps(reference, observations, gravity, res, 0, min(1, T), progress,
-                            flag)
+            self._run_steps(reference, observations, coef, res, 0, min(1, T), progress, flag)
             t = res.steps
         if t >= T or flag.is_set():
             return
         state = filterloop.pcg_state(self.rng)
         if state is None:  # not numpy's PCG64: the stream is numpy's to draw
-            self._run_steps(reference, observations, gravity, res, t, T, progress, flag)
+            self._run_steps(reference, observations, coef, res, t, T, progress, flag)
             return
-        args = self._chunk_args(specs, reference, observations, gravity)
+        args = self._chunk_args(specs, reference, observations, coef)
         parallel = self._parallel
         chunk = chunk_ticks(self.N)
         counts = np.zeros(2 + len(self.terms), dtype=np.int64)
@@ -713,7 +765,7 @@ class ParticleFilter:
             self.dropped_terms[term.name] += int(counts[2 + k])
 
     def _chunk_args(self, specs: list[KernelSpec], reference: FloatArray,
-                    observations: Sequence[FloatArray], gravity: FloatArray | None) -> list[Any]:
+                    observations: Sequence[FloatArray], coef: FloatArray | None) -> list[Any]:
         """:func:`filterloop.run_chunk`'s arguments after ``T1`` and before the outputs: the
         inputs packed for the run (the terms' kernel observations side by side, which terms
         have data at each tick), the state (in place), the terms' packed parameters and the
@@ -756,9 +808,10 @@ class ParticleFilter:
             fk_args = (i0, i0, i0, f2, np.zeros((0, 4)), f2, b0, i0, np.zeros((0, 4)), f2, b0,
                        b0, b0)
             work = np.zeros((nb, 1))
-        has_g = gravity is not None
-        grav = np.ascontiguousarray(gravity, dtype=float) if has_g else np.zeros((1, m))
-        E = self._x_sd.size  # rows after the angles: compliance errors, terms' states
+        has_g = coef is not None
+        grav = (np.ascontiguousarray(coef, dtype=float) if has_g
+                else np.zeros((1, self._e_joint.size)))
+        E = self._x_sd.size  # rows after the angles: compliance and play errors, terms' states
         sc = self._scratch
         return [np.ascontiguousarray(reference, dtype=float), grav, has_g, obs, active,
                 self._x, self._x_spare, self._w, self._logw, self._theta, self._pos,

@@ -329,8 +329,9 @@ def _shift_wrap(x, ref, out, n0, n1):  # type: ignore[no-untyped-def]
 
 @numba.njit(cache=True, fastmath=FLAGS)
 def _shift_wrap_e(x, e_joint, ref, g, out, n0, n1):  # type: ignore[no-untyped-def]
-    """θ = wrap(Δ + μ + e·g): rows 0..m−1 of x are Δ, row m + i the compliance error e of joint
-    e_joint[i]; g the gravity torque of this tick."""
+    """θ = wrap(Δ + μ + Σ e·g): rows 0..m−1 of x are Δ, row m + i a static error e of joint
+    e_joint[i] (a compliance error, then the play errors) and g[i] its regressor at this tick
+    (the joint's gravity torque, or the side of its play)."""
     m = out.shape[0]
     for j in range(m):
         r = ref[j]
@@ -340,7 +341,7 @@ def _shift_wrap_e(x, e_joint, ref, g, out, n0, n1):  # type: ignore[no-untyped-d
             o[i] = xr[i] + r
     for k in range(e_joint.shape[0]):
         j = e_joint[k]
-        gj = g[j]
+        gj = g[k]
         er = x[m + k, n0:n1]
         o = out[j, n0:n1]
         for i in range(o.shape[0]):
@@ -353,7 +354,8 @@ def _shift_wrap_e(x, e_joint, ref, g, out, n0, n1):  # type: ignore[no-untyped-d
 
 @numba.njit(cache=True)
 def theta_block(x, offset, e_joint, ref, g, theta, n0, n1):  # type: ignore[no-untyped-def]
-    """θeff of particles n0..n1−1: the offset state adds μ (and e·g), the absolute copies."""
+    """θeff of particles n0..n1−1: the offset state adds μ (and the static errors' e·g), the
+    absolute copies."""
     if e_joint.shape[0]:
         _shift_wrap_e(x, e_joint, ref, g, theta, n0, n1)
     elif offset:
@@ -801,7 +803,7 @@ def _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart):  # type: ign
 
 
 @numba.njit(cache=True, parallel=True, nogil=True)
-def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, active,  # type: ignore[no-untyped-def]
+def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active,  # type: ignore[no-untyped-def]
               x, x_spare, w, logw, theta, pos, quat, ll, tmp, ref, ref0, g,
               m, offset, rho, resolved, prior_half, body, tail, e_joint, e_body, e_tail,
               e_step, e_rho, e_c, e_sd, e_z, has_fk, fk_args, work, kid, obs_off, frames, srow,
@@ -809,8 +811,8 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
               w_uniform, logw_uniform, words, e_words, U, rcum, rup, ridx, d, bins, finite,
               bmax, btot, bss, tpart, cpart, dmin, dmax, hist, qbuf, out_mean, out_lo, out_hi,
               out_ess, out_inc, out_loglik, counts):
-    """Ticks T0..T1−1 (rows of ``reference``, ``gravity``, ``obs``, ``active``) in one call,
-    drawing from ``bitgen`` (:func:`pcg_state`, advanced in place);
+    """Ticks T0..T1−1 (rows of ``reference``, ``coef`` (the static errors' regressors), ``obs``,
+    ``active``) in one call, drawing from ``bitgen`` (:func:`pcg_state`, advanced in place);
     the rows go to ``out_*[t − T0]``. ``counts``: low-ESS ticks, collapsed ticks, then each
     term's dropped ticks, added to. Returns whether the particles now live in ``x_spare``
     (the caller swaps its two buffers then). Everything else: ParticleFilter's state, packed
@@ -838,9 +840,9 @@ def run_chunk(parallel, bitgen, T0, T1, reference, gravity, has_gravity, obs, ac
             if v == v:
                 ref[j] = v
                 ref0[j] = v
-        if has_gravity:
-            for j in range(m):
-                g[j] = gravity[t, j]
+        if has_coef:
+            for k in range(g.shape[0]):
+                g[k] = coef[t, k]
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
         if e_sd.shape[0]:

@@ -6,7 +6,9 @@ estimate in the message, instead of a ``MemoryError`` (or the kernel's OOM kille
 
 The estimate, in float64 words per particle, follows :class:`deflect_cli.filter.ParticleFilter`
 and :class:`deflect_cli.kinematics.BatchedFK`: the state and its spare copy and the θ scratch
-(3m), the system noise draws (m), the FK work arrays (7 per chain joint plus the root) and the
+(3m), the system noise draws (m), the static errors the offset state carries (a compliance and
+a play error per joint at most, each in the state, its spare copy and its draws: 4 per row,
+8m), the FK work arrays (7 per chain joint plus the root) and the
 frames' positions and orientations (7 per frame), one log-likelihood row per term, weights and
 log weights, the summary's and the resampler's scratch (about 6): then doubled for numpy's
 temporaries. It is an estimate of the filter alone; reading the recording is not counted.
@@ -34,7 +36,7 @@ def filter_bytes(particles: int, m: int, frames: int, terms: int,
     chain_joints : joints on the FK chains (default: m + frames, a bound for serial arms)
     """
     chain = m + frames if chain_joints is None else chain_joints
-    words = 3 * m + m + 7 * (chain + 1) + 7 * frames + terms + 2 + 6
+    words = 3 * m + m + 8 * m + 7 * (chain + 1) + 7 * frames + terms + 2 + 6
     return int(SAFETY * 8 * words * max(int(particles), 0))
 
 

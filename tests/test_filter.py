@@ -294,3 +294,42 @@ def test_the_compliance_errors_move_keeps_the_clouds_mean_and_spread():
     # each particle moves by about h of the spread (not the prior's scale)
     assert np.std(moved[0] - x[0]) < 2.0 * fl.E_H * np.sqrt(var[0])
     assert np.std(moved[2]) > 0.0
+
+
+def test_the_play_errors_learn_a_backlash_the_model_does_not_know(arm4):
+    # known truth: link2's pitch joint swings ±10° and lags its encoder by a play of b = 0.3°
+    # on the side it last moved towards (θeff = θref + b·s, s from deflect_cli.play); an IMU on
+    # link2 sees the truth with ~0.6° of noise per tick. The filter's play error for that
+    # joint converges to b, and the joint's estimate is far better than with the per-tick
+    # deviation Δ alone, which the 0.18° prior shrinks towards θref.
+    from deflect_cli import play
+
+    T, b = 600, np.radians(0.3)
+    t = np.arange(T) * 0.02
+    ref = np.tile(np.radians([30.0, 60.0, 20.0, -10.0]), (T, 1))
+    ref[:, 1] += np.radians(10.0) * np.sin(2 * np.pi * t / 4.0)
+    side, known = play.side(ref)
+    truth = ref.copy()
+    truth[:, 1] += b * side[:, 1]
+    rng = np.random.default_rng(5)
+    noise = bingham_sample(np.eye(4), LAM, T, rng)
+    obs = np.array([quat.mul(noise[k], arm4.frame_pose(truth[k], "link2_imu")[1])
+                    for k in range(T)])
+    resolved = np.array([True, True, False, False])
+
+    def run(play_sd):
+        pf = ParticleFilter(arm4, [ReferenceAngles(4, 1e5), FrameOrientation("imu2", "link2_imu",
+                                                                             LAM)],
+                            FilterSettings(particles=1024, seed=0), resolved=resolved,
+                            play_sd=play_sd)
+        return pf.run(ref, [ref, obs], side=side)
+
+    with_play = run(np.array([0.0, np.radians(0.5), 0.0, 0.0]))
+    without = run(None)
+    mean, sd = with_play.play_error["link2_pitch_joint"]
+    assert abs(mean - b) < np.radians(0.05) and sd < np.radians(0.1), np.degrees([mean, sd])
+    assert list(with_play.play_error) == ["link2_pitch_joint"] and not without.play_error
+    late = known[:, 1] & (t > 4.0)
+    rms = [np.degrees(np.sqrt(np.mean((r.mean[late, 1] - truth[late, 1]) ** 2)))
+           for r in (with_play, without)]
+    assert rms[0] < 0.5 * rms[1] and rms[0] < 0.1, rms

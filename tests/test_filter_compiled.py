@@ -64,6 +64,7 @@ def _assert_same(a: FilterResult, b: FilterResult) -> None:
         (b.steps, b.collapsed_steps, b.low_ess_steps, b.tempering_stages)
     assert a.dropped_terms == b.dropped_terms
     assert a.compliance_error == b.compliance_error
+    assert a.play_error == b.play_error
 
 
 CASES = {
@@ -77,6 +78,7 @@ CASES = {
     "pose marker": ["filter.particles=300",
                     "marker.ee.orientation_bingham=[-400.0, -400.0, -400.0, 0.0]"],
     "odd N": ["filter.particles=301", "filter.seed=7"],
+    "play errors": ["filter.particles=300", "filter.prior_play_deg=0.1"],
     "imu tilt error states": ["filter.particles=300", "imu.link2.tilt_bias_deg=0.1",
                               "imu.link3.tilt_bias_deg=0.2", "imu.link3.tilt_bias_time=0.5"],
 }
@@ -90,6 +92,8 @@ def test_compiled_loop_equals_the_python_steps(recording, monkeypatch, case):
     _assert_same(compiled, steps)
     if case == "unresolved yaw":
         assert compiled.resolved[0] is False
+    if case == "play errors":  # both kinds of static error rows are exercised
+        assert compiled.compliance_error and compiled.play_error
 
 
 def test_threads_change_nothing(recording, monkeypatch):

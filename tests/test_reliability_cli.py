@@ -303,8 +303,8 @@ def test_particle_estimate_against_the_filter() -> None:
     from deflect_cli.resources import SAFETY, check_particles_fit, filter_bytes
 
     # the arrays a real filter holds (the sample config: 4 joints, 3 frames, 4 terms, with
-    # compliance errors, at N = 8192: several blocks) fit in the estimate before its safety
-    # factor, with the threads' scratch too; one thread holds one quantile buffer, not m
+    # compliance and play errors, at N = 8192: several blocks) fit in the estimate before its
+    # safety factor, with the threads' scratch too; one thread holds one quantile buffer, not m
     cfg = load_config(CONFIG)
     robot = RobotModel(cfg.robot.urdf, cfg.robot.joints)
     built = build_terms(cfg, robot)
@@ -313,7 +313,7 @@ def test_particle_estimate_against_the_filter() -> None:
     for threads in (1, 2):
         pf = ParticleFilter(robot, built, dataclasses.replace(filter_settings(cfg), particles=n,
                                                               threads=threads),
-                            compliance_sd=np.full(m, 0.01))
+                            compliance_sd=np.full(m, 0.01), play_sd=np.full(m, 0.001))
         held[threads] = sum(_particle_arrays_bytes(pf, n).values())
         assert held[threads] > 8 * n * (3 * m + 7 * frames)  # the walk found state, FK, …
         assert held[threads] <= filter_bytes(n, m, frames, terms) / SAFETY

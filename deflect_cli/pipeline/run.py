@@ -89,6 +89,20 @@ def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> 
     return np.asarray(sd)
 
 
+def play_prior(config: Config, known: np.ndarray, joints: tuple[str, ...]) -> np.ndarray:
+    """Per joint, the prior spread (rad) of its play error p (offset state, with
+    ``filter.prior_play_deg`` > 0): a play of that size (1σ) where the model has none, a quarter
+    of the play where ``robot.backlash`` gives one; none for a joint whose side is never known
+    (it never moves through its play: ``known`` (T, m), :func:`deflect_cli.play.side`)."""
+    sd = np.full(len(joints), np.radians(config.filter.prior_play_deg))
+    for k, j in enumerate(joints):
+        b = config.robot.backlash.get(j)
+        if b is not None:
+            sd[k] = 0.25 * abs(b)
+    moved = known.any(axis=0) if known.size else np.zeros(len(joints), dtype=np.bool_)
+    return np.where(moved, sd, 0.0)
+
+
 def temper_reused(terms: list[Term], inputs: Inputs) -> dict[str, float]:
     """A sensor slower than the ticks is seen again on the ticks between its samples (the
     latest sample, or the interpolation of two): its likelihood is raised to the power
@@ -142,18 +156,22 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
     g = inputs.gravity if offset or config.robot.compliance else None
     mu = model_mean(config, inputs, g)
     observations = [table.obs[t.name] for t in terms]
-    resolved = e_sd = None
+    resolved = e_sd = p_sd = side = None
     if offset:
         assert g is not None
         mu0 = np.where(np.isnan(mu[0]), inputs.reference_held[0], mu[0])
         resolved = resolved_joints(robot, terms, mu0, _first_rows(observations),
                                    np.random.default_rng(settings.seed))
         e_sd = compliance_prior(config, g, robot.joints)
-    pf = ParticleFilter(robot, terms, settings, resolved=resolved, compliance_sd=e_sd)
+        if config.filter.prior_play_deg > 0:  # the side costs a pass over the ticks
+            side, known = play.side(table.reference)
+            p_sd = play_prior(config, known, robot.joints)
+    pf = ParticleFilter(robot, terms, settings, resolved=resolved, compliance_sd=e_sd,
+                        play_sd=p_sd)
     T = table.stamp_ns.shape[0]
     cb = None if progress is None else (lambda k: progress(k, T))
     return pf.run(mu, observations, progress=cb, keep_on_interrupt=keep_on_interrupt,
-                  gravity=g, stop=stop)
+                  gravity=g, stop=stop, side=side)
 
 
 def estimate_columns(config: Config, inputs: Inputs, result: FilterResult
@@ -277,6 +295,8 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         # the end of the recording: mean and standard deviation
         "compliance_error": {j: {"mean": m, "sd": sd}
                              for j, (m, sd) in result.compliance_error.items()},
+        # and of each sampled joint's play error (rad; on top of robot.backlash)
+        "play_error": {j: {"mean": m, "sd": sd} for j, (m, sd) in result.play_error.items()},
         "dropped_terms": result.dropped_terms,
         "log_evidence": result.log_evidence,
         # each fused term's share: Σ over ticks of its posterior-weighted mean log-likelihood
