@@ -333,3 +333,34 @@ def test_the_play_errors_learn_a_backlash_the_model_does_not_know(arm4):
     rms = [np.degrees(np.sqrt(np.mean((r.mean[late, 1] - truth[late, 1]) ** 2)))
            for r in (with_play, without)]
     assert rms[0] < 0.5 * rms[1] and rms[0] < 0.1, rms
+
+
+def test_a_step_given_its_side_equals_the_run(arm4):
+    # the per-tick API (step with this tick's side) and a whole run (the side per tick, the
+    # compiled chunks) give the same bits with play errors in the state
+    from deflect_cli import play
+
+    T = 60
+    t = np.arange(T) * 0.02
+    ref = np.tile(np.radians([30.0, 60.0, 20.0, -10.0]), (T, 1))
+    ref[:, 1] += np.radians(10.0) * np.sin(2 * np.pi * t / 0.8)
+    side, _ = play.side(ref)
+    rng = np.random.default_rng(6)
+    noise = bingham_sample(np.eye(4), LAM, T, rng)
+    obs = np.array([quat.mul(noise[k], arm4.frame_pose(ref[k], "link2_imu")[1])
+                    for k in range(T)])
+
+    def make():
+        return ParticleFilter(arm4, [ReferenceAngles(4, 1e5), FrameOrientation("imu2",
+                                                                             "link2_imu", LAM)],
+                              FilterSettings(particles=256, seed=1),
+                              resolved=np.array([True, True, False, False]),
+                              play_sd=np.radians([0.0, 0.2, 0.0, 0.0]))
+
+    whole = make().run(ref, [ref, obs], side=side)
+    pf = make()
+    for k in range(T):
+        r = pf.step(ref[k], [ref[k], obs[k]], side=side[k])
+        np.testing.assert_array_equal(r.mean, whole.mean[k])
+        np.testing.assert_array_equal([r.lo, r.hi], [whole.lo[k], whole.hi[k]])
+    assert np.any(side[:, 1] != 0) and pf.play_error.keys() == {1}
