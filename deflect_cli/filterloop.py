@@ -80,14 +80,15 @@ BLOCK = 2048
 HIST_BINS = 256
 #: the ESS fraction below which a tick counts as degenerate (filter.LOW_ESS)
 LOW_ESS = 0.01
-#: the compliance errors' move per tick (:func:`rejuvenate`): the Liu–West kernel's h (each
-#: particle moves by h of the cloud's spread, shrunk towards the mean so that the spread stays),
-#: the spread's growth per tick towards the prior's (forgetting: ~1/E_GROW ticks), and a random
-#: walk of E_WALK of the prior's sd per tick (keeps a cloud that collapsed onto one value
-#: moving, and follows an error that drifts with the posture). Measured against the previous
-#: move (a walk of 0.02 of the prior alone) on arm4, UR5 and Panda: see the README's accuracy
-#: section; E_WALK = 0.001 left a calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01
-#: without the growth gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
+#: the static errors' move per tick (compliance and play errors, :func:`rejuvenate`; measured on
+#: the compliance errors): the Liu–West kernel's h (each particle moves by h of the cloud's
+#: spread, shrunk towards the mean so that the spread stays), the spread's growth per tick
+#: towards the prior's (forgetting: ~1/E_GROW ticks), and a random walk of E_WALK of the prior's
+#: sd per tick (keeps a cloud that collapsed onto one value moving, and follows an error that
+#: drifts with the posture). Measured against the previous move (a walk of 0.02 of the prior
+#: alone) on arm4, UR5 and Panda: see the README's accuracy section; E_WALK = 0.001 left a
+#: calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01 without the growth gave back the
+#: marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
 E_H = 0.1
 E_GROW = 0.002
 E_WALK = 0.005
@@ -250,8 +251,8 @@ def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
 def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, e_body, e_tail,  # type: ignore[no-untyped-def]
                   e_step, e_rho, e_c, n0, n1):
     """Particles n0..n1−1: x ← wrap(ρ·x + v) on the m angle rows (offset: ρ per joint, else
-    1), unresolved joints back to 0; the rows after them (the compliance errors, then the
-    terms' own state rows) x ← ρ_i·x + c_i + step_i·z (the compliance errors' c_i and step_i
+    1), unresolved joints back to 0; the rows after them (the static errors, then the
+    terms' own state rows) x ← ρ_i·x + c_i + step_i·z (the static errors' c_i and step_i
     from :func:`rejuvenate`, their ρ_i its constant a; c_i = 0 for the terms' rows)."""
     if offset:
         for j in range(m):
@@ -285,7 +286,8 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
 
 @numba.njit(cache=True)
 def rejuvenate(x, w, m, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
-    """This tick's move of the compliance errors (rows m..m + len(e_sd) − 1 of x, weights w),
+    """This tick's move of the static errors (the compliance errors, then the play errors: rows
+    m..m + len(e_sd) − 1 of x, weights w),
     into their c and step of :func:`predict_block` (their ρ is the constant a, set by the
     filter): the Liu–West kernel (Liu & West 2001),
     e ← a·e + (1 − a)·ē + s·z with a = √(1 − h²) and s² = v·(h² + growth) + walk², where ē,

@@ -175,8 +175,9 @@ def test_configurations_velocities_and_gravities_row_by_row(arm4):
     q, v = arm4.configurations(theta), arm4.velocities(rates)
     assert q.shape == (20, arm4.model.nq) and v.shape == (20, arm4.model.nv)
     # q_full is row 0 of configurations: checked through Pinocchio's own FK at each row against
-    # the compiled FK kernel (tested against Pinocchio elsewhere), and the gravity rows against
-    # the single-row gravity
+    # the compiled FK kernel (tested against Pinocchio elsewhere); the gravity rows against
+    # Pinocchio's inverse dynamics at rest (RNEA with zero rates and accelerations, another of
+    # its algorithms than computeGeneralizedGravity), read at each joint's own velocity index
     fk = arm4.batched_fk(["grasp_point"])
     p_kernel = fk(theta)[0][:, 0]
     data = arm4.model.createData()
@@ -184,8 +185,12 @@ def test_configurations_velocities_and_gravities_row_by_row(arm4):
     for k in range(20):
         pin.framesForwardKinematics(arm4.model, data, q[k])
         np.testing.assert_allclose(data.oMf[fid].translation, p_kernel[k], atol=1e-12)
-    np.testing.assert_allclose(arm4.gravities(theta),
-                               [arm4.gravity(th) for th in theta], rtol=0, atol=0)
+    iv = [arm4.model.joints[arm4.model.getJointId(j)].idx_v for j in arm4.joints]
+    zero = np.zeros(arm4.model.nv)
+    rnea = [pin.rnea(arm4.model, data, q[k], zero, zero)[iv] for k in range(20)]
+    np.testing.assert_allclose(arm4.gravities(theta), rnea, rtol=1e-12, atol=1e-12)
+    assert np.abs(rnea).max() > 1.0  # loaded postures: a test of something
+    np.testing.assert_array_equal(arm4.gravity(theta[3]), arm4.gravities(theta)[3])
     # the velocity index of each state joint, through the bindings (not the cached lists)
     for c, j in enumerate(arm4.joints):
         jm = arm4.model.joints[arm4.model.getJointId(j)]

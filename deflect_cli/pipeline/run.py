@@ -55,11 +55,12 @@ def filter_settings(config: Config) -> FilterSettings:
         raise ConfigError(f"filter: {err}") from err
 
 
-def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> np.ndarray:
+def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
+               side: np.ndarray | None = None) -> np.ndarray:
     """μ per tick (T, m): θref, plus c·g(θref) where ``robot.compliance`` gives a joint's
     compliance c (rad/N·m; g the gravity torque at the held reference), plus b·s where
     ``robot.backlash`` gives its play b (rad; s the side, :func:`deflect_cli.play.side` of
-    θref). NaN where θref is."""
+    θref, computed here unless given). NaN where θref is."""
     ref = inputs.table.reference
     joints = inputs.robot.joints
     c = np.array([config.robot.compliance.get(j, 0.0) for j in joints])
@@ -69,7 +70,7 @@ def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None) -> n
         g = inputs.gravity if g is None else g
         mu = mu + c * g
     if b.any():
-        mu = mu + b * play.side(ref)[0]
+        mu = mu + b * (play.side(ref)[0] if side is None else side)
     return np.asarray(mu)
 
 
@@ -99,8 +100,7 @@ def play_prior(config: Config, known: np.ndarray, joints: tuple[str, ...]) -> np
         b = config.robot.backlash.get(j)
         if b is not None:
             sd[k] = 0.25 * abs(b)
-    moved = known.any(axis=0) if known.size else np.zeros(len(joints), dtype=np.bool_)
-    return np.where(moved, sd, 0.0)
+    return np.where(known.any(axis=0), sd, 0.0)
 
 
 def temper_reused(terms: list[Term], inputs: Inputs) -> dict[str, float]:
@@ -154,17 +154,21 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
     settings = filter_settings(config)
     offset = settings.state == "offset"
     g = inputs.gravity if offset or config.robot.compliance else None
-    mu = model_mean(config, inputs, g)
+    # the plays' sides (a pass over the ticks), for the play errors and a backlash model alike
+    side = known = None
+    if (offset and config.filter.prior_play_deg > 0) or config.robot.backlash:
+        side, known = play.side(table.reference)
+    mu = model_mean(config, inputs, g, side)
     observations = [table.obs[t.name] for t in terms]
-    resolved = e_sd = p_sd = side = None
+    resolved = e_sd = p_sd = None
     if offset:
         assert g is not None
         mu0 = np.where(np.isnan(mu[0]), inputs.reference_held[0], mu[0])
         resolved = resolved_joints(robot, terms, mu0, _first_rows(observations),
                                    np.random.default_rng(settings.seed))
         e_sd = compliance_prior(config, g, robot.joints)
-        if config.filter.prior_play_deg > 0:  # the side costs a pass over the ticks
-            side, known = play.side(table.reference)
+        if config.filter.prior_play_deg > 0:
+            assert known is not None
             p_sd = play_prior(config, known, robot.joints)
     pf = ParticleFilter(robot, terms, settings, resolved=resolved, compliance_sd=e_sd,
                         play_sd=p_sd)
