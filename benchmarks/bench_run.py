@@ -33,8 +33,20 @@ SAMPLE = ROOT / "sample_logs" / "arm4.mcap"
 _PROBE = (
     "import resource, subprocess, sys, time\n"
     "t0 = time.perf_counter()\n"
-    "subprocess.run(sys.argv[1:], check=True, capture_output=True)\n"
-    "print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)\n"
+    "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+    "anon = 0\n"
+    "while p.poll() is None:\n"
+    "    try:\n"
+    "        with open(f'/proc/{p.pid}/status') as f:\n"
+    "            for line in f:\n"
+    "                if line.startswith('RssAnon:'):\n"
+    "                    anon = max(anon, int(line.split()[1]))\n"
+    "    except OSError:\n"
+    "        pass\n"
+    "    time.sleep(0.01)\n"
+    "assert p.returncode == 0, p.returncode\n"
+    "print(time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, "
+    "anon)\n"
 )
 
 
@@ -43,28 +55,34 @@ _PROBE = (
 ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
 
 
-def timed(args: list[str]) -> tuple[float, float]:
-    """Wall time (s) and peak RSS (MB) of one process: run from a fresh probe process, whose
-    only child it is (ru_maxrss of the children is the largest child's so far)."""
+def timed(args: list[str]) -> tuple[float, float, float]:
+    """Wall time (s), peak RSS (MB) and peak anonymous memory (MB) of one process: run from a
+    fresh probe process, whose only child it is (ru_maxrss of the children is the largest
+    child's so far). The RSS also counts the shared libraries' pages mapped from the page
+    cache (file-backed, shared, reclaimable: libllvmlite.so alone maps 20–75 MB of its 180 MB,
+    depending on how the kernel cached the file); the anonymous memory (RssAnon, sampled every
+    10 ms) is the process's own."""
     res = subprocess.run([sys.executable, "-c", _PROBE, *args], check=True,
                          capture_output=True, text=True, env=ENV)
-    wall, kb = res.stdout.split()
-    return float(wall), float(kb) / 1024.0
+    wall, kb, anon = res.stdout.split()
+    return float(wall), float(kb) / 1024.0, float(anon) / 1024.0
 
 
 def figure(label: str, args: list[str], repeat: int, target_s: float | None = None,
            target_mb: float | None = None) -> None:
     subprocess.run(args, check=True, capture_output=True, env=ENV)  # warm: caches, kernels
     runs = [timed(args) for _ in range(repeat)]
-    walls = [w for w, _ in runs]
-    rss = max(m for _, m in runs)
+    walls = [w for w, _, _ in runs]
+    rss = max(m for _, m, _ in runs)
+    anon = max(a for _, _, a in runs)
     goal = []
     if target_s is not None:
         goal.append(f"target <= {target_s:g} s")
     if target_mb is not None:
         goal.append(f"<= {target_mb:g} MB")
     print(f"  {label:44s} {statistics.median(walls):6.2f} s median "
-          f"({min(walls):.2f}-{max(walls):.2f}), peak RSS <= {rss:5.0f} MB"
+          f"({min(walls):.2f}-{max(walls):.2f}), peak RSS <= {rss:5.0f} MB "
+          f"(anonymous {anon:4.0f} MB)"
           f"{'   (' + ', '.join(goal) + ')' if goal else ''}", flush=True)
 
 

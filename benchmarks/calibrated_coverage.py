@@ -1,0 +1,114 @@
+"""Do the 95 % intervals of a calibrated run mean 95 %? (issue 10: between 90 % and 99 % of the
+ticks for each fused-observed joint, 5 simulated seeds.)
+
+For each robot of ``accuracy.py`` and each seed: simulate a recording whose IMUs sit
+``--mount-deg`` off their frames about random axes and whose IMU clock lags ``--offset-s``
+(the config not knowing either), with an end-effector marker of ``--marker-mm`` fused; fit
+`deflect calibrate`'s fragment from that recording (mounts, time offsets, compliances, plays,
+and the noise levels: each IMU's Bingham λ and the marker's covariance); run the filter with the
+fragment overlaid; score each joint the filter samples against the simulator's true θeff:
+RMS error, the interval's mean half-width, and how often the interval holds the truth.
+
+    .venv/bin/python benchmarks/calibrated_coverage.py [--seeds 5] [--robots arm4,ur5,panda]
+        [--marker-mm 3] [--set KEY=VALUE ...]
+
+``--set`` overrides are applied to the calibrated run (the same keys as `deflect run --set`).
+Prints a table per robot and the worst and best coverage over every seed and joint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import multiprocessing
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from accuracy import config_tree
+
+
+def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s: float,
+             duration: float, overrides: list[str], folder: str) -> dict[str, Any]:
+    """One seed of one robot: simulate, calibrate, run, score (a process-pool job)."""
+    import tomli_w
+
+    from deflect_cli import pipeline
+    from deflect_cli.angles import wrap
+    from deflect_cli.config import build_config, load_config
+    from deflect_cli.pipeline.calibrate import calibrate_logs
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+    from deflect_cli.report.calibration import write_calibration
+
+    tree = config_tree(name, marker_mm, duration)
+    tree["marker"][0]["role"] = "observe"
+    tree["report"] = {"plots": False, "mcap": False}
+    work = Path(folder) / f"{name}_{seed}"
+    work.mkdir()
+    bad = dict(tree, simulate=dict(tree["simulate"], imu_mount_error_deg=mount_deg,
+                                   imu_time_offset_s=offset_s))
+    log = work / "rec.mcap"
+    write_simulation(simulate(build_config(bad), seed=seed), log)
+    (work / "config.toml").write_text(tomli_w.dumps(tree))
+    calibrated = calibrate_logs(load_config(work / "config.toml"), [str(log)])
+    write_calibration(calibrated, work / "cal", plots=False, fmt="png")
+    cfg = load_config(work / "config.toml", overrides=overrides,
+                      calibration=work / "cal" / "calibration.toml")
+    inputs = pipeline.prepare(cfg, log, truth=True)
+    res = pipeline.run_filter(cfg, inputs)
+    truth = inputs.truth_joints
+    assert truth is not None
+    sampled = np.asarray(res.resolved)
+    inside = np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
+    return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
+            "sampled": sampled,
+            "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
+            "half_width_deg": np.degrees(np.mean(res.hi - res.lo, axis=0)) / 2,
+            "coverage": inside.mean(axis=0)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--robots", default="arm4,ur5,panda")
+    ap.add_argument("--marker-mm", type=float, default=3.0)
+    ap.add_argument("--mount-deg", type=float, default=5.0)
+    ap.add_argument("--offset-s", type=float, default=0.02)
+    ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    args = ap.parse_args()
+    robots = args.robots.split(",")
+    jobs = [(r, s) for r in robots for s in range(1, args.seeds + 1)]
+    rows: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=ctx) as pool:
+            futures = [pool.submit(evaluate, r, s, args.marker_mm, args.mount_deg,
+                                   args.offset_s, args.duration, args.overrides, tmp)
+                       for r, s in jobs]
+            for f in concurrent.futures.as_completed(futures):
+                rows.append(f.result())
+    print(f"{args.mount_deg:g}° mounts, {args.offset_s * 1e3:g} ms IMU offset, "
+          f"{args.marker_mm:g} mm marker fused, calibrated from the recording itself; "
+          f"{args.seeds} seeds x {args.duration:g} s; settings: {args.overrides or 'defaults'}")
+    every = []
+    for robot in robots:
+        mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
+        joints = mine[0]["joints"]
+        print(f"\n{robot}: per sampled joint, coverage of the 95 % interval (RMS error, "
+              "interval half-width, deg)")
+        for r in mine:
+            cells = [f"{j}: {r['coverage'][k]:.3f} ({r['rms_deg'][k]:.2f}, "
+                     f"{r['half_width_deg'][k]:.2f})"
+                     for k, j in enumerate(joints) if r["sampled"][k]]
+            every += [float(r["coverage"][k]) for k in range(len(joints)) if r["sampled"][k]]
+            print(f"  seed {r['seed']}  " + "; ".join(cells))
+    inband = sum(0.90 <= c <= 0.99 for c in every)
+    print(f"\ncoverage over every seed and sampled joint: worst {min(every):.3f}, best "
+          f"{max(every):.3f}; {inband} of {len(every)} within 90–99 %")
+
+
+if __name__ == "__main__":
+    main()
