@@ -12,7 +12,8 @@ RMS error, the interval's mean half-width, and how often the interval holds the 
     .venv/bin/python benchmarks/calibrated_coverage.py [--seeds 5] [--robots arm4,ur5,panda]
         [--marker-mm 3] [--set KEY=VALUE ...]
 
-``--set`` overrides are applied to the calibrated run (the same keys as `deflect run --set`).
+``--set`` overrides are applied to the calibrated run (the same keys as `deflect run --set`);
+``--imu-set KEY=VALUE`` sets an ``[[imu]]`` key for every IMU of the robot.
 Prints a table per robot and the worst and best coverage over every seed and joint.
 """
 
@@ -53,6 +54,8 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     (work / "config.toml").write_text(tomli_w.dumps(tree))
     calibrated = calibrate_logs(load_config(work / "config.toml"), [str(log)])
     write_calibration(calibrated, work / "cal", plots=False, fmt="png")
+    overrides = [o.replace("imu.*.", f"imu.{i['name']}.") for o in overrides
+                 for i in (tree["imu"] if o.startswith("imu.*.") else tree["imu"][:1])]
     cfg = load_config(work / "config.toml", overrides=overrides,
                       calibration=work / "cal" / "calibration.toml")
     inputs = pipeline.prepare(cfg, log, truth=True)
@@ -78,6 +81,9 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--imu-set", dest="imu_overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="set an [[imu]] key for every IMU, e.g. "
+                    "tilt_bias_deg=0.1")
     args = ap.parse_args()
     robots = args.robots.split(",")
     jobs = [(r, s) for r in robots for s in range(1, args.seeds + 1)]
@@ -86,13 +92,16 @@ def main() -> None:
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=ctx) as pool:
             futures = [pool.submit(evaluate, r, s, args.marker_mm, args.mount_deg,
-                                   args.offset_s, args.duration, args.overrides, tmp)
+                                   args.offset_s, args.duration,
+                                   args.overrides + [f"imu.*.{o}" for o in args.imu_overrides],
+                                   tmp)
                        for r, s in jobs]
             for f in concurrent.futures.as_completed(futures):
                 rows.append(f.result())
     print(f"{args.mount_deg:g}° mounts, {args.offset_s * 1e3:g} ms IMU offset, "
           f"{args.marker_mm:g} mm marker fused, calibrated from the recording itself; "
-          f"{args.seeds} seeds x {args.duration:g} s; settings: {args.overrides or 'defaults'}")
+          f"{args.seeds} seeds x {args.duration:g} s; settings: "
+          f"{args.overrides + args.imu_overrides or 'defaults'}")
     every = []
     for robot in robots:
         mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
