@@ -39,7 +39,7 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     from deflect_cli.angles import wrap
     from deflect_cli.config import build_config, load_config
     from deflect_cli.pipeline.calibrate import calibrate_logs
-    from deflect_cli.pipeline.simulate import simulate, write_simulation
+    from deflect_cli.pipeline.simulate import read_truth, simulate, write_simulation
     from deflect_cli.report.calibration import write_calibration
 
     tree = config_tree(name, marker_mm, duration)
@@ -63,12 +63,25 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     truth = inputs.truth_joints
     assert truth is not None
     sampled = np.asarray(res.resolved)
+    # the calibration's own errors: each mount against the true one (deg), each fitted
+    # compliance against the truth (ratio)
+    from scipy.spatial.transform import Rotation
+
+    true = read_truth(log)
+    assert true is not None
+    fit = calibrated.result
+    mount_err = {n: float(np.degrees((Rotation.from_quat(t["mount_quat_xyzw"]).inv()
+                                      * Rotation.from_quat(fit.mount[n])).magnitude()))
+                 for n, t in true["imus"].items()}
+    compliance = {j: fit.compliance[j] / true["compliance"][j] for j in fit.compliance
+                  if fit.is_determined(f"robot.compliance.{j}") and true["compliance"].get(j)}
     inside = np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
             "sampled": sampled,
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
             "half_width_deg": np.degrees(np.mean(res.hi - res.lo, axis=0)) / 2,
-            "coverage": inside.mean(axis=0)}
+            "coverage": inside.mean(axis=0), "mount_err_deg": mount_err,
+            "compliance_ratio": compliance}
 
 
 def main() -> None:
@@ -114,6 +127,10 @@ def main() -> None:
                      for k, j in enumerate(joints) if r["sampled"][k]]
             every += [float(r["coverage"][k]) for k in range(len(joints)) if r["sampled"][k]]
             print(f"  seed {r['seed']}  " + "; ".join(cells))
+            print("          calibration: mounts off by "
+                  + ", ".join(f"{n} {e:.2f}°" for n, e in r["mount_err_deg"].items())
+                  + "; fitted/true compliance "
+                  + ", ".join(f"{j} {c:.2f}" for j, c in r["compliance_ratio"].items()))
     inband = sum(0.90 <= c <= 0.99 for c in every)
     print(f"\ncoverage over every seed and sampled joint: worst {min(every):.3f}, best "
           f"{max(every):.3f}; {inband} of {len(every)} within 90–99 %")
