@@ -263,7 +263,9 @@ class _Collector:
                 offs = np.cumsum([0] + [x[0].shape[0] for x in q[:-1]]).tolist()
                 buf = np.concatenate([x[0] for x in q])
             starts = np.concatenate([x[1] + o for x, o in zip(q, offs, strict=True)])
-            sizes, key, time = (np.concatenate([x[i] for x in q]) for i in (2, 3, 4))
+            sizes = np.concatenate([x[2] for x in q])
+            key = np.concatenate([x[3] for x in q])
+            time = np.concatenate([x[4] for x in q])
         counts = np.bincount(key)
         one = int(np.count_nonzero(counts)) == 1
         for k in np.flatnonzero(counts).tolist():
