@@ -1439,7 +1439,14 @@ def _basis(P: int, fixed: Sequence[FloatArray]) -> FloatArray:
     D = np.array(fixed).T  # (P, k)
     U, s, _ = np.linalg.svd(D, full_matrices=True)
     rank = int(np.sum(s > 1e-9))
-    return np.asarray(U[:, rank:])
+    B = np.array(U[:, rank:])
+    # a fixed single parameter stays exactly at its value: its row of the complement is zero
+    # in exact arithmetic, ~1e-17 from the SVD (which LAPACK build decides)
+    for d in fixed:
+        nz = np.flatnonzero(d)
+        if nz.size == 1:
+            B[nz[0]] = 0.0
+    return B
 
 
 def _inverse(H: FloatArray) -> FloatArray:
