@@ -28,6 +28,9 @@ the same commit and says why, here:
 * a39bf2c9…: the compliance errors move by the Liu–West kernel (h = 0.1 of the cloud's
   spread, a growth of 0.2 % per tick, a walk of 0.5 % of the prior) instead of a jitter of 2 %
   of the prior per tick (filterloop.rejuvenate).
+* bc240867…: the same code in a fresh install (numba 0.68.1 with llvmlite 0.50, numpy 2.4.6,
+  scipy 1.17.1, vqf 2.1.2, pin 4.1.0): the versions now pinned in constraints.txt, which
+  ``make install`` uses, so that a new release cannot move the pin unseen.
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "a39bf2c925d86be1b96eb63a475844dae7ae22fb1df61f9dd38fa146ef89f128"
+PINNED_SHA256 = "bc2408675cdfe1f4010cb3914e76896c54833d935a0ff5c4a06f87843e41bc43"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():
