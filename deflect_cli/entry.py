@@ -81,6 +81,12 @@ class _NumbaHook(importlib.abc.MetaPathFinder):
         return spec
 
 
+def interrupted() -> bool:
+    """Whether the console script has seen a Ctrl-C (False when not run through :func:`main`,
+    as under click's test runner)."""
+    return _interrupted
+
+
 def _unraisable(unraisable: Any) -> None:
     if _interrupted or isinstance(unraisable.exc_value, KeyboardInterrupt):
         return

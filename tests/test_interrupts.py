@@ -185,3 +185,25 @@ def test_the_import_hook_guards_numbas_dispatcher() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert "_guard_numba" in out
+
+
+def test_an_error_raised_by_a_ctrl_c_is_an_interrupt(monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    # numba's C extensions turn a KeyboardInterrupt raised while they import into an
+    # ImportError ("numba._devicearray failed to import", seen in this file's random moments):
+    # after a Ctrl-C that is an interrupt (130, one line), before one an internal error (1)
+    from deflect_cli import entry
+    from deflect_cli.commands.common import guarded
+
+    @guarded
+    def command(debug: bool = False) -> None:
+        raise ImportError("numba._devicearray failed to import")
+
+    monkeypatch.setattr(entry, "_interrupted", False)
+    with pytest.raises(SystemExit) as done:
+        command()
+    assert done.value.code == 1 and "internal error: ImportError" in capsys.readouterr().err
+    monkeypatch.setattr(entry, "_interrupted", True)
+    with pytest.raises(SystemExit) as done:
+        command()
+    assert done.value.code == 130 and capsys.readouterr().err == "deflect: interrupted\n"

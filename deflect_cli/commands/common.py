@@ -80,6 +80,12 @@ def guarded(fn: F) -> F:
         except Exception as err:  # noqa: BLE001 - the last line of defence, one line
             if debug:
                 raise
+            from deflect_cli.entry import interrupted
+
+            if interrupted():  # a Ctrl-C turned into another error: numba's C extensions
+                # replace a KeyboardInterrupt raised in their import with an ImportError
+                click.echo("deflect: interrupted", err=True)
+                sys.exit(130)
             fail(f"internal error: {type(err).__name__}: {err} (rerun with --debug)", 1)
 
     return wrapper  # type: ignore[return-value]
