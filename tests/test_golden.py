@@ -31,6 +31,9 @@ the same commit and says why, here:
 * bc240867…: the same code in a fresh install (numba 0.68.1 with llvmlite 0.50, numpy 2.4.6,
   scipy 1.17.1, vqf 2.1.2, pin 4.1.0): the versions now pinned in constraints.txt, which
   ``make install`` uses, so that a new release cannot move the pin unseen.
+* f1b1727b…: the encoders smoothed in the offset state's centre (``reference.smooth_s``,
+  default 0.2 s); with ``reference.smooth_s = 0`` the code gives bc240867… still (the
+  Savitzky–Golay filter moved from attitude/motion.py to smoothing.py unchanged).
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "bc2408675cdfe1f4010cb3914e76896c54833d935a0ff5c4a06f87843e41bc43"
+PINNED_SHA256 = "f1b1727b66d5db6144e0a8c49bd417008c828969a8a315583ea2ad8c5172a6fe"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

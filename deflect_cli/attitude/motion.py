@@ -28,17 +28,16 @@ and 0.6 s measured the same; 0.1 s let the encoder noise through (UR5 wrist_2 0.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
 from deflect_cli import quat
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.series import ImuSeries, JointStateSeries
+from deflect_cli.smoothing import savgol
 
 __all__ = ["MotionSettings", "ReferenceMotion", "compensated", "frame_acceleration",
            "reference_motion", "savgol"]
@@ -73,33 +72,6 @@ class ReferenceMotion:
     ``(stamp_ns (K,), theta (K, m), dtheta (K, m), ddtheta (K, m))`` each."""
 
     segments: tuple[tuple[IntArray, FloatArray, FloatArray, FloatArray], ...]
-
-
-def savgol(y: FloatArray, n: int, polyorder: int, dt: float
-           ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Savitzky–Golay smoothing of ``y`` (K, m) along its rows, sampled every ``dt``: the value,
-    first and second derivative of the degree-``polyorder`` least-squares polynomial over the
-    ``n`` (odd) samples centred on each row; the first and last n // 2 rows from the first and
-    last window's polynomial (scipy's ``mode="interp"``).
-
-    Written here, not imported: ``scipy.signal`` takes ~1 s to import, more than a whole run
-    of the sample log spends filtering."""
-    h = n // 2
-    x = np.arange(-h, h + 1, dtype=np.float64)
-    P = np.linalg.pinv(np.vander(x, polyorder + 1, increasing=True))  # window -> coefficients
-    c = sliding_window_view(y, n, axis=0) @ P.T  # (K − n + 1, m, polyorder + 1), about x = 0
-    edges = np.concatenate([x[:h], x[h + 1:]])  # where the first / last window's fit is used
-    k = np.arange(polyorder + 1)
-    out = []
-    for d in range(3):
-        # d-th derivative of Σ c_k x^k: Σ k!/(k−d)! c_k x^(k−d), per sample dt^d
-        fac = np.array([math.perm(int(i), d) for i in k], dtype=np.float64)
-        mid = c[..., d] * math.factorial(d) if d <= polyorder else np.zeros(c.shape[:2])
-        pw = fac * edges[:, None] ** np.maximum(k - d, 0)  # (2h, polyorder + 1)
-        head = pw[:h] @ c[0].T
-        tail = pw[h:] @ c[-1].T
-        out.append(np.concatenate([head, mid, tail]) / dt ** d)
-    return out[0], out[1], out[2]
 
 
 def _stretches(stamp_ns: IntArray, valid: BoolArray, max_gap_ns: int) -> list[NDArray[np.int64]]:
@@ -139,7 +111,8 @@ def reference_motion(ref: JointStateSeries, joints: Sequence[str],
         if keep[-1] != n_grid - 1:
             keep = np.append(keep, n_grid - 1)
         stamps = ref.stamp_ns[rows[0]] + np.round(grid[keep] * 1e9).astype(np.int64)
-        segments.append((stamps, *(f[keep] for f in fits)))
+        value, rate, accel = fits
+        segments.append((stamps, value[keep], rate[keep], accel[keep]))
     return ReferenceMotion(tuple(segments))
 
 

@@ -29,6 +29,7 @@ from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import Inputs, prepare
 from deflect_cli.pipeline.threads import Beside
 from deflect_cli.sensors.base import Term
+from deflect_cli.smoothing import half_window, smooth_angles
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -57,19 +58,24 @@ def filter_settings(config: Config) -> FilterSettings:
 
 def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
                side: np.ndarray | None = None) -> np.ndarray:
-    """μ per tick (T, m): θref, plus c·g(θref) where ``robot.compliance`` gives a joint's
-    compliance c (rad/N·m; g the gravity torque at the held reference), plus b·s where
-    ``robot.backlash`` gives its play b (rad; s the side, :func:`deflect_cli.play.side` of
-    θref, computed here unless given). NaN where θref is."""
+    """μ per tick (T, m): θref, smoothed over ``reference.smooth_s`` (a centred local cubic,
+    :mod:`deflect_cli.smoothing`: the encoders' white noise out of the prior), plus c·g(θref)
+    where ``robot.compliance`` gives a joint's compliance c (rad/N·m; g the gravity torque at
+    the held reference), plus b·s where ``robot.backlash`` gives its play b (rad; s the side,
+    :func:`deflect_cli.play.side` of θref, computed here unless given). NaN where θref is."""
     ref = inputs.table.reference
+    stamps = inputs.table.stamp_ns
+    mu = ref
+    if config.reference.smooth_s > 0 and stamps.shape[0] > 1:
+        period = float(np.median(np.diff(stamps))) * 1e-9
+        mu = smooth_angles(ref, half_window(config.reference.smooth_s, period))
     joints = inputs.robot.joints
     c = np.array([config.robot.compliance.get(j, 0.0) for j in joints])
     b = np.array([config.robot.backlash.get(j, 0.0) for j in joints])
-    mu = ref
     if c.any():
         g = inputs.gravity if g is None else g
         mu = mu + c * g
-    if b.any():
+    if b.any():  # the side from the encoders as read (its dead band is far above their noise)
         mu = mu + b * (play.side(ref)[0] if side is None else side)
     return np.asarray(mu)
 

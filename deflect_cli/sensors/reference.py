@@ -34,11 +34,13 @@ from deflect_cli.series import JointStateSeries
 
 @dataclass(frozen=True, kw_only=True)
 class ReferenceSettings:
-    """``[reference]``: the encoder topic and κw (one value, or one per state joint)."""
+    """``[reference]``: the encoder topic, κw (one value, or one per state joint), and the
+    window of the encoders' smoothing in the offset state's centre (s; 0: none)."""
 
     topic: str = key(string())
     kappa: float | tuple[float, ...] = key(number_or_numbers, 1e5)
     max_age: float | None = key(optional(number(0.0, lo_open=True)), None)
+    smooth_s: float = key(number(0.0, 10.0), 0.2)
 
 
 class ReferenceAngles(Term):

@@ -1,0 +1,101 @@
+"""The encoders' smoothing (deflect_cli.smoothing.smooth_angles) against
+scipy.signal.savgol_filter (its Savitzky–Golay core with derivatives: test_attitude_motion), its
+handling of gaps and of a continuous joint crossing ±π, and what it does to a simulated
+recording: the offset state's centre closer to the truth, the filter's joints too."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.signal import savgol_filter
+
+from deflect_cli.angles import wrap
+from deflect_cli.smoothing import ORDER, half_window, smooth_angles
+
+
+@pytest.mark.parametrize("half", [2, 5, 9])
+def test_equals_scipy_savgol_filter(half: int) -> None:
+    x = np.random.default_rng(half).normal(size=80).cumsum()
+    ref = savgol_filter(x, 2 * half + 1, ORDER, mode="interp")
+    assert np.allclose(smooth_angles(x[:, None], half)[:, 0], ref, atol=1e-12, rtol=0)
+
+
+def test_a_cubic_passes_unchanged_and_white_noise_shrinks_by_the_centre_coefficient() -> None:
+    t = np.linspace(-1, 1, 200)
+    cubic = 0.3 + t - 2 * t**2 + 0.5 * t**3
+    assert np.allclose(smooth_angles(cubic[:, None], 5)[:, 0], cubic, atol=1e-12)
+    noise = np.random.default_rng(1).normal(0.0, 0.01, 200_000)  # rad
+    # an 11-tick cubic's centre coefficient is 89/429: the part of white noise's variance left
+    left = np.var(smooth_angles(noise[:, None], 5)[5:-5, 0]) / np.var(noise)
+    assert left == pytest.approx(89 / 429, rel=0.02)
+
+
+def test_gaps_split_the_runs_and_short_runs_are_left_as_they_are() -> None:
+    rng = np.random.default_rng(2)
+    x = np.cumsum(rng.normal(0, 0.01, (60, 2)), axis=0)
+    x[20:23, 0] = np.nan  # a gap in joint 0: runs 0..19 and 23..59
+    x[50:, 1] = np.nan
+    x[:46, 1] = np.nan  # joint 1: one run of 4 ticks, shorter than the window
+    out = smooth_angles(x, 3)
+    assert np.array_equal(np.isnan(out), np.isnan(x))
+    assert np.allclose(out[:20, 0], savgol_filter(x[:20, 0], 7, ORDER, mode="interp"))
+    assert np.allclose(out[23:, 0], savgol_filter(x[23:, 0], 7, ORDER, mode="interp"))
+    assert np.array_equal(out[46:50, 1], x[46:50, 1])
+
+
+def test_a_continuous_joint_crossing_pi_is_smoothed_on_its_own_branch() -> None:
+    t = np.linspace(0, 1, 100)
+    truth = np.pi - 0.2 + 0.4 * t  # crosses +π at t = 0.5
+    noisy = truth + np.random.default_rng(3).normal(0, 1e-3, t.shape)
+    out = smooth_angles(wrap(noisy)[:, None], 5)[:, 0]
+    # on the input's branch (wrapped as it was), and closer to the truth than the samples
+    assert np.all(np.abs(out - wrap(noisy)) < 0.01)
+    err_in = np.sqrt(np.mean(wrap(noisy - truth) ** 2))
+    err_out = np.sqrt(np.mean(wrap(out - truth) ** 2))
+    assert err_out < 0.6 * err_in
+
+
+def test_the_window_in_ticks() -> None:
+    assert half_window(0.2, 0.02) == 5  # 11 ticks at 50 Hz
+    assert half_window(0.2, 0.005) == 20
+    assert half_window(0.05, 0.02) == 0  # 3 ticks: too few for a cubic to smooth
+    assert half_window(0.0, 0.02) == 0
+
+
+@pytest.mark.slow
+def test_the_offset_centre_and_the_joints_come_closer_to_the_truth(tmp_path) -> None:
+    # arm4 at the simulator's defaults (encoders with 0.029° white noise): the model's centre μ
+    # with the smoothing against the truth, and the filter's joints, against smooth_s = 0
+    from deflect_cli import pipeline
+    from deflect_cli.config import build_config
+    from deflect_cli.pipeline.run import model_mean
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+
+    from .conftest import ARM4_JOINTS
+
+    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"}
+                    for n in ("link2", "link3")],
+            "marker": [{"name": "ee", "topic": "/marker/ee", "frame": "grasp_point",
+                        "role": "truth"}],
+            "report": {"plots": False, "mcap": False},
+            "simulate": {"duration_s": 20.0, "max_bend_deg": 0.0, "backlash_deg": 0.0}}
+    log = tmp_path / "rec.mcap"
+    write_simulation(simulate(build_config(tree), seed=4), log)
+    rms = {}
+    for s in (0.0, 0.2):
+        cfg = build_config(tree, overrides=[("reference.smooth_s", s)])
+        inputs = pipeline.prepare(cfg, log, truth=True)
+        assert inputs.truth_joints is not None
+        mu = model_mean(cfg, inputs)
+        d_mu = wrap(mu - inputs.truth_joints)
+        res = pipeline.run_filter(cfg, inputs)
+        d = wrap(res.mean - inputs.truth_joints)
+        rms[s] = (np.degrees(np.sqrt(np.nanmean(d_mu**2, axis=0))),
+                  np.degrees(np.sqrt(np.nanmean(d**2, axis=0))))
+    # no bend and no play: θeff is θref's truth, so μ's error is the encoders' noise (0.029°),
+    # which 11 ticks cut to ~0.46 of it (measured: 0.029 -> 0.013-0.014°)
+    assert np.all(rms[0.0][0] > 0.025) and np.all(rms[0.2][0] < 0.6 * rms[0.0][0]), rms
+    # the filter's joints follow (the IMU-observed ones pull towards their sensors too)
+    assert np.all(rms[0.2][1] < rms[0.0][1]), rms
