@@ -69,23 +69,31 @@ def savgol(y: FloatArray, n: int, polyorder: int, dt: float
     return out[0], out[1], out[2]
 
 
-def smooth_angles(theta: FloatArray, half: int, order: int = ORDER) -> FloatArray:
+def smooth_angles(theta: FloatArray, half: int, order: int = ORDER,
+                  stamp_ns: NDArray[np.int64] | None = None) -> FloatArray:
     """Each joint's runs of finite samples of ``theta`` (T, m) smoothed by :func:`savgol`
     over 2·half + 1 ticks (unwrapped, returned on the input's branch; a run shorter than that
-    as it is); NaN stays NaN."""
+    as it is); NaN stays NaN. With the ticks' ``stamp_ns`` (T,), a run also ends where the
+    stamps jump by more than 1.5 times their median step (the filter assumes even ticks)."""
     th = np.asarray(theta, dtype=float)
     if th.ndim != 2:
         raise ValueError(f"'theta' must have shape (T, m), got {th.shape}")
     out = th.copy()
     if half <= 0:
         return out
+    cut = np.zeros(th.shape[0], dtype=bool)  # a run may not go on from tick i − 1 to tick i
+    if stamp_ns is not None and th.shape[0] > 1:
+        step = np.diff(np.asarray(stamp_ns, dtype=np.int64))
+        cut[1:] = step > 1.5 * np.median(step)
     for j in range(th.shape[1]):
         ok = np.isfinite(th[:, j])
         if not ok.any():
             continue
-        # runs of consecutive finite samples: [starts[i], ends[i])
-        edges = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
-        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+        # runs of consecutive finite samples, split at the jumps: [start, end)
+        prev = np.concatenate([[False], ok[:-1]]) & ~cut
+        after = np.concatenate([ok[1:] & ~cut[1:], [False]])
+        starts, ends = np.flatnonzero(ok & ~prev), np.flatnonzero(ok & ~after) + 1
+        for a, b in zip(starts, ends, strict=True):
             raw = th[a:b, j]
             un = np.unwrap(raw)
             if un.shape[0] >= 2 * half + 1:

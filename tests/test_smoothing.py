@@ -43,6 +43,16 @@ def test_gaps_split_the_runs_and_short_runs_are_left_as_they_are() -> None:
     assert np.array_equal(out[46:50, 1], x[46:50, 1])
 
 
+def test_a_jump_in_the_stamps_splits_a_run() -> None:
+    # ticks 20 ms apart with a 2 s pause after tick 29: each side smoothed on its own
+    stamps = np.concatenate([np.arange(30), 130 + np.arange(30)]).astype(np.int64) * 20_000_000
+    x = np.cumsum(np.random.default_rng(4).normal(0, 0.01, (60, 1)), axis=0)
+    out = smooth_angles(x, 3, stamp_ns=stamps)
+    for part in (slice(0, 30), slice(30, 60)):
+        assert np.allclose(out[part, 0], savgol_filter(x[part, 0], 7, ORDER, mode="interp"))
+    assert not np.allclose(out[:, 0], smooth_angles(x, 3)[:, 0])
+
+
 def test_a_continuous_joint_crossing_pi_is_smoothed_on_its_own_branch() -> None:
     t = np.linspace(0, 1, 100)
     truth = np.pi - 0.2 + 0.4 * t  # crosses +π at t = 0.5

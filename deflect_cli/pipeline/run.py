@@ -68,7 +68,8 @@ def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
     mu = ref
     if config.reference.smooth_s > 0 and stamps.shape[0] > 1:
         period = float(np.median(np.diff(stamps))) * 1e-9
-        mu = smooth_angles(ref, half_window(config.reference.smooth_s, period))
+        mu = smooth_angles(ref, half_window(config.reference.smooth_s, period),
+                           stamp_ns=stamps)
     joints = inputs.robot.joints
     c = np.array([config.robot.compliance.get(j, 0.0) for j in joints])
     b = np.array([config.robot.backlash.get(j, 0.0) for j in joints])
