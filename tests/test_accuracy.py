@@ -112,8 +112,10 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "not met yet (issue 10): on arm4 seed 2 the 10 mm marker moves the marker-only link4 from "
-    "0.16° to 0.20° RMS and link2 from 0.047° to 0.084°. With the IMU orientations replaced by "
+    "not met yet (issue 10): on arm4 seed 2 (with the smoothed encoders) a 3 mm marker moves "
+    "link2 from 0.038° to 0.076° RMS, a 10 mm one the marker-only link4 from 0.16° to 0.24° "
+    "(without the smoothing: 0.047 -> 0.075° and 0.16 -> 0.20°). With the IMU orientations "
+    "replaced by "
     "truth + white 0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error "
     "is what the marker's residual takes up; no λ, no Gauss-Markov tilt state "
     "(imu.NAME.tilt_bias_deg) and no move of the compliance errors fixed it: see the README's "
