@@ -65,6 +65,22 @@ def test_a_continuous_joint_crossing_pi_is_smoothed_on_its_own_branch() -> None:
     assert err_out < 0.6 * err_in
 
 
+def test_the_run_reports_its_window() -> None:
+    # the sample log's ticks are 50 Hz: 0.2 s is 11 ticks; 0.05 s too few (no smoothing)
+    from deflect_cli import pipeline
+    from deflect_cli.config import load_config
+    from deflect_cli.pipeline.run import model_mean, reference_smoothing
+
+    from .conftest import ROOT
+
+    cfg = load_config(ROOT / "configs" / "arm4_imu_ee.toml")
+    inputs = pipeline.prepare(cfg, ROOT / "sample_logs" / "arm4.mcap")
+    assert reference_smoothing(cfg, inputs) == 5
+    short = load_config(ROOT / "configs" / "arm4_imu_ee.toml", ["reference.smooth_s=0.05"])
+    assert reference_smoothing(short, inputs) == 0
+    np.testing.assert_array_equal(model_mean(short, inputs), inputs.table.reference)
+
+
 def test_the_window_in_ticks() -> None:
     assert half_window(0.2, 0.02) == 5  # 11 ticks at 50 Hz
     assert half_window(0.2, 0.005) == 20

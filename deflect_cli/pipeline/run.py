@@ -56,6 +56,15 @@ def filter_settings(config: Config) -> FilterSettings:
         raise ConfigError(f"filter: {err}") from err
 
 
+def reference_smoothing(config: Config, inputs: Inputs) -> int:
+    """h of the encoders' smoothing window (2h + 1 ticks) on these ticks: ``reference.smooth_s``
+    at their median step; 0 when off or too few ticks to a window."""
+    stamps = inputs.table.stamp_ns
+    if config.reference.smooth_s <= 0 or stamps.shape[0] < 2:
+        return 0
+    return half_window(config.reference.smooth_s, float(np.median(np.diff(stamps))) * 1e-9)
+
+
 def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
                side: np.ndarray | None = None) -> np.ndarray:
     """μ per tick (T, m): θref, smoothed over ``reference.smooth_s`` (a centred local cubic,
@@ -64,12 +73,10 @@ def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
     the held reference), plus b·s where ``robot.backlash`` gives its play b (rad; s the side,
     :func:`deflect_cli.play.side` of θref, computed here unless given). NaN where θref is."""
     ref = inputs.table.reference
-    stamps = inputs.table.stamp_ns
     mu = ref
-    if config.reference.smooth_s > 0 and stamps.shape[0] > 1:
-        period = float(np.median(np.diff(stamps))) * 1e-9
-        mu = smooth_angles(ref, half_window(config.reference.smooth_s, period),
-                           stamp_ns=stamps)
+    half = reference_smoothing(config, inputs)
+    if half:
+        mu = smooth_angles(ref, half, stamp_ns=inputs.table.stamp_ns)
     joints = inputs.robot.joints
     c = np.array([config.robot.compliance.get(j, 0.0) for j in joints])
     b = np.array([config.robot.backlash.get(j, 0.0) for j in joints])
@@ -299,6 +306,9 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         "low_ess_steps": result.low_ess_steps,
         "collapsed_steps": result.collapsed_steps,
         "tempering_stages": result.tempering_stages,
+        # the encoders' smoothing window in the offset state's centre (ticks; 0: none)
+        "reference_smoothing_ticks": (2 * h + 1 if (h := reference_smoothing(config, inputs))
+                                      else 0),
         # joints no fused sensor resolves: held at θref + c·g(θref), interval the prior's
         "unresolved_joints": [j for j, r in zip(inputs.robot.joints, result.resolved,
                                                 strict=True) if not r],
