@@ -75,7 +75,8 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
                  for n, t in true["imus"].items()}
     compliance = {j: fit.compliance[j] / true["compliance"][j] for j in fit.compliance
                   if fit.is_determined(f"robot.compliance.{j}") and true["compliance"].get(j)}
-    inside = np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
+    ok = np.isfinite(truth).all(axis=1)  # ticks with a true value to score
+    inside = (np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12)[ok]
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
             "sampled": sampled,
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
