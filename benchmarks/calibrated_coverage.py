@@ -54,8 +54,13 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     (work / "config.toml").write_text(tomli_w.dumps(tree))
     calibrated = calibrate_logs(load_config(work / "config.toml"), [str(log)])
     write_calibration(calibrated, work / "cal", plots=False, fmt="png")
-    overrides = [o.replace("imu.*.", f"imu.{i['name']}.") for o in overrides
-                 for i in (tree["imu"] if o.startswith("imu.*.") else tree["imu"][:1])]
+    expanded = []  # "imu.*.KEY=V": the key for every IMU of this robot
+    for o in overrides:
+        if o.startswith("imu.*."):
+            expanded += [o.replace("imu.*.", f"imu.{i['name']}.", 1) for i in tree["imu"]]
+        else:
+            expanded.append(o)
+    overrides = expanded
     cfg = load_config(work / "config.toml", overrides=overrides,
                       calibration=work / "cal" / "calibration.toml")
     inputs = pipeline.prepare(cfg, log, truth=True)
