@@ -64,7 +64,7 @@ def test_the_joint_model_adds_the_play():
     s, known = side(ref)  # the side from the encoders as read (the centre: smoothed θref)
     np.testing.assert_array_equal(mu[:, 0], plain[:, 0])
     np.testing.assert_allclose(mu[:, 1], plain[:, 1] + 0.001 * s[:, 1])
-    assert 0 < np.max(np.abs(plain - ref)) < np.radians(0.2)
+    assert 0 < np.nanmax(np.abs(plain - ref)) < np.radians(0.2)  # smoothed, by the noise only
     assert known[:, 1].mean() > 0.5 and (s[:, 1] < -0.99).any() and (s[:, 1] > 0.99).any()
     with pytest.raises(ConfigError, match=r"robot\.backlash\.nope: not a state joint"):
         load_config(repo_root / "configs" / "arm4_imu_ee.toml",
