@@ -8,10 +8,13 @@ waits forever) or half-built llvmlite objects that abort the process at exit ("f
 free detected"); both seen in CI runs of tests/test_interrupts.py. A second Ctrl-C does not
 wait (a kernel compiled from scratch can take a minute). After a Ctrl-C, once the command has
 said what it did and closed its files, the process ends without the interpreter's finalizers,
-and the errors finalizers print before then ("Exception ignored in ...") stay quiet."""
+and the errors finalizers print before then ("Exception ignored in ...") stay quiet. Every
+other ending skips only the module teardown (:func:`_leave`)."""
 
 from __future__ import annotations
 
+import atexit
+import gc
 import importlib.abc
 import importlib.util
 import os
@@ -94,6 +97,10 @@ def _unraisable(unraisable: Any) -> None:
 
 
 def main() -> None:
+    # Collect cyclic garbage less often: importing numba, scipy and pinocchio creates a few
+    # hundred thousand objects that the default thresholds traverse again and again (the
+    # sample log's run 0.1-0.2 s quicker; its peak memory unchanged).
+    gc.set_threshold(20_000, 20, 20)
     signal.signal(signal.SIGINT, _on_sigint)
     sys.unraisablehook = _unraisable
     sys.meta_path.insert(0, _NumbaHook())
@@ -107,7 +114,27 @@ def main() -> None:
     except SystemExit as done:
         if _interrupted or done.code == 130:
             _end(130)
-        raise
+        code = done.code
+    else:
+        code = 0
+    _leave(code)
+
+
+def _leave(code: object) -> None:
+    """Leave as the interpreter would (the non-daemon threads joined, the atexit handlers run,
+    the streams flushed) but without its module teardown: a command's files are all closed by
+    then, and the teardown's garbage collection of numba's and scipy's objects took 0.3 s of
+    the sample log's 1.9 s run."""
+    if code is None:
+        code = 0
+    elif not isinstance(code, int):  # sys.exit("message"): printed, status 1
+        sys.stderr.write(f"{code}\n")
+        code = 1
+    shutdown = getattr(threading, "_shutdown", None)  # what Py_Finalize calls first
+    if shutdown is not None:
+        shutdown()
+    atexit._run_exitfuncs()
+    _end(code)
 
 
 def _end(code: int) -> None:

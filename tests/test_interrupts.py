@@ -207,3 +207,23 @@ def test_an_error_raised_by_a_ctrl_c_is_an_interrupt(monkeypatch: pytest.MonkeyP
     with pytest.raises(SystemExit) as done:
         command()
     assert done.value.code == 130 and capsys.readouterr().err == "deflect: interrupted\n"
+
+
+@pytest.mark.parametrize(("code", "status", "err"), [(None, 0, ""), (0, 0, ""), (2, 2, ""),
+                                                     ("bad things", 1, "bad things\n")])
+def test_an_ordinary_ending_still_joins_threads_and_runs_atexit(code: object, status: int,
+                                                                 err: str) -> None:
+    # the console script ends without the module teardown (entry._leave), but as the
+    # interpreter would otherwise: a non-daemon thread finishes, atexit handlers run after it,
+    # the buffered output is flushed, sys.exit's code (or message) becomes the status
+    script = ("import atexit, sys, threading, time\n"
+              "from deflect_cli import entry\n"
+              "atexit.register(lambda: print('atexit', end=''))\n"
+              "t = threading.Thread(target=lambda: (time.sleep(0.3), print('thread', end=' ')))\n"
+              "t.start()\n"
+              "sys.stdout.write('buffered ')\n"
+              f"entry._leave({code!r})\n"
+              "print('not reached')\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60)
+    assert (done.returncode, done.stdout, done.stderr) == (status, "buffered thread atexit", err)
