@@ -1,6 +1,7 @@
 """Filter steps per second on the sample arm: 2 orientation sensors, 1 position sensor, the
 reference term; N = 256, 2048, 16384. Two ways: ``ParticleFilter.run`` over a recording (the
-compiled tick loop, what ``deflect run`` uses; one thread, and two at N = 16384) and
+compiled tick loop, what ``deflect run`` uses; one thread, and two at N = 16384; the steps
+after the first, whose tempered weighting is timed apart) and
 ``ParticleFilter.step`` tick by tick (the Python step loop a term without a compiled kernel
 gets). In the same run, the same work done the straightforward way (a per-particle loop over
 pinocchio.framesForwardKinematics, numpy for the rest) at N = 2048.
@@ -80,21 +81,26 @@ def _terms() -> list:
 
 
 def bench_compiled(robot: RobotModel, N: int, threads: int, ticks: int,
-                   repeats: int) -> tuple[float, float]:
-    """Ticks per second of ParticleFilter.run over ``ticks`` ticks (best, median of
-    ``repeats``; the first, tempered tick included)."""
+                   repeats: int) -> tuple[float, float, float]:
+    """Steps per second of ParticleFilter.run over ``ticks`` ticks after the first (best,
+    median of ``repeats``), and the first tick's time (median, s): the first tick's tempered
+    weighting is a Python step of its own (~6 likelihood stages with 3 moves each), paid once a
+    recording, which would otherwise weigh on a short run as ~90 steps at N = 16384."""
     obs = observations(robot)
-    reference = np.tile(obs[0], (ticks, 1))
-    rows = [np.tile(o, (ticks, 1)) for o in obs]
+    reference = np.tile(obs[0], (ticks + 1, 1))
+    rows = [np.tile(o, (ticks + 1, 1)) for o in obs]
     settings = FilterSettings(particles=N, seed=0, threads=threads)
     ParticleFilter(robot, _terms(), settings).run(reference[:50], [r[:50] for r in rows])
-    rates = []
+    rates, first = [], []
     for _ in range(repeats):
         pf = ParticleFilter(robot, _terms(), settings)
         t0 = time.perf_counter()
-        pf.run(reference, rows)
-        rates.append(ticks / (time.perf_counter() - t0))
-    return float(np.max(rates)), float(np.median(rates))
+        pf.run(reference[:1], [r[:1] for r in rows])
+        t1 = time.perf_counter()
+        pf.run(reference[1:], [r[1:] for r in rows])
+        rates.append(ticks / (time.perf_counter() - t1))
+        first.append(t1 - t0)
+    return float(np.max(rates)), float(np.median(rates)), float(np.median(first))
 
 
 class LoopFilter:
@@ -157,14 +163,15 @@ def main() -> None:
     print("deflect ParticleFilter.run (compiled tick loop), arm4, 2 Bingham + 1 Gaussian + "
           "reference terms")
     compiled = {}
-    for N, threads, ticks in ((256, 1, 4000), (2048, 1, 2000), (16384, 1, 400),
-                              (16384, 2, 400)):
+    for N, threads, ticks in ((256, 1, 4000), (2048, 1, 2000), (16384, 1, 1000),
+                              (16384, 2, 1000)):
         if threads > (os.cpu_count() or 1):
             continue
-        best, median = bench_compiled(robot, N, threads, ticks, args.repeats)
+        best, median, first = bench_compiled(robot, N, threads, ticks, args.repeats)
         compiled[N, threads] = median
         print(f"  N = {N:6d}, {threads} thread{'s' if threads > 1 else ' '}: {median:9.0f} "
-              f"steps/s median, {best:9.0f} best ({1e6 / median:8.1f} µs/step)")
+              f"steps/s median, {best:9.0f} best ({1e6 / median:8.1f} µs/step; the first, "
+              f"tempered tick {1e3 * first:.1f} ms)")
     if (16384, 2) in compiled:
         print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one")
     print("deflect ParticleFilter.step (Python step loop), same terms")
