@@ -226,6 +226,39 @@ def test_what_runs_beside_the_filter_hands_back_its_result_or_its_error(recordin
         Beside(lambda: 1 / 0).result()
 
 
+def test_the_mount_check_reads_only_the_imu_samples_around_its_ticks(recording,
+                                                                     monkeypatch):
+    # run's check thins the ticks (to 400 by default; 50 here); each IMU then keeps only the
+    # samples near those ticks, and its statistics are the same numbers as with every sample
+    import dataclasses
+
+    from deflect_cli.pipeline import calibrate as cal
+
+    cfg = load_config(IMUS, overrides=["filter.particles=64",
+                                       "imu.link2.mount=[0.0, 0.05, 0.0, 0.99875]"])
+    inputs = pipeline.prepare(cfg, recording, truth=True, truth_optional=True)
+    seen: dict[bool, list[int]] = {}
+    stats = {}
+    for thin in (True, False):
+        if not thin:
+            monkeypatch.setattr(cal, "_near_ticks", lambda *a, **k: slice(None))
+        T = len(inputs.table.stamp_ns)
+        rec = cal.recording_from(cfg, inputs, "run", priors=False, decimate=-(-T // 50))
+        seen[thin] = [len(i.stamp_ns) for i in rec.imus]
+        stats[thin] = cal.imu_residual_statistics(
+            inputs.robot, [rec], cal._parameters(cfg, applied=True),
+            settings=cal.CalibrationSettings(jackknife_block_s=None))
+    n_all = [len(inputs.observations[i.name].stamp_ns) for i in cfg.imu]
+    assert seen[False] == n_all
+    assert all(0 < a < 0.7 * b for a, b in zip(seen[True], n_all, strict=True))
+    assert stats[True]["link2"].mis_mounted and not stats[True]["link3"].mis_mounted
+    for name in stats[False]:
+        a, b = dataclasses.asdict(stats[True][name]), dataclasses.asdict(stats[False][name])
+        for f in a:
+            np.testing.assert_allclose(np.asarray(a[f], float), np.asarray(b[f], float),
+                                       rtol=1e-9, atol=1e-12, err_msg=f"{name}.{f}")
+
+
 def test_compare_runs_its_filters_side_by_side_with_the_same_results(recording):
     # two filters at a time (threads; each its own seed): the same methods in the same order,
     # bit for bit, a progress count over all of them that only rises, and a stop that ends

@@ -64,10 +64,13 @@ def recording_from(config: Config, inputs: Inputs, name: str, priors: bool = Tru
     imus = []
     for i in config.imu:
         obs = inputs.observations[i.name]
+        offset = i.time_offset if priors else 0.0
+        keep = (_near_ticks(obs.stamp_ns, table.stamp_ns[ticks], offset) if decimate > 1
+                else slice(None))
         imus.append(ImuRecording(
-            i.name, i.frame, obs.stamp_ns, obs.values,
+            i.name, i.frame, obs.stamp_ns[keep], obs.values[keep],
             mount=i.mount if priors else (0.0, 0.0, 0.0, 1.0),
-            time_offset_s=i.time_offset if priors else 0.0, bingham=i.bingham))
+            time_offset_s=offset, bingham=i.bingham))
     markers = []
     for m in config.marker:
         if m.role != "observe" or m.name not in table.obs:
@@ -77,6 +80,29 @@ def recording_from(config: Config, inputs: Inputs, name: str, priors: bool = Tru
             m.name, m.frame, v[:, :3], v[:, 3:7] if m.orientation_bingham is not None else None,
             covariance=_covariance(m.covariance)))
     return Recording(table.stamp_ns[ticks], inputs.reference_held[ticks], imus, markers, name)
+
+
+def _near_ticks(stamp_ns: np.ndarray, tick_ns: np.ndarray, offset_s: float,
+                window_s: float | None = None) -> np.ndarray:
+    """Which of an IMU's samples the residuals at the kept ticks read: those within
+    ``window_s`` (default: the calibration's ``max_gap_s``, so that every tick keeps the two
+    samples around it whenever they are close enough to count) of a tick on the IMU's clock
+    (tick − offset), and the first and last (which set where the series begins and ends). With
+    the ticks thinned (``deflect run``'s check keeps 400) the rest would only be carried: on a
+    1-hour recording ~98 % of them; on the 5-minute one of bench_run.py 74 % (-6 MB at the
+    run's peak)."""
+    stamps = np.asarray(stamp_ns, dtype=np.int64)
+    keep = np.zeros(stamps.shape[0], dtype=bool)
+    if keep.size == 0 or len(tick_ns) == 0:
+        return keep | True
+    w = int(round((CalibrationSettings().max_gap_s if window_s is None else window_s) * 1e9))
+    at = np.asarray(tick_ns, dtype=np.int64) - np.int64(round(offset_s * 1e9))  # ascending
+    k = np.searchsorted(at, stamps)
+    before = np.abs(stamps - at[np.clip(k - 1, 0, len(at) - 1)])
+    after = np.abs(at[np.clip(k, 0, len(at) - 1)] - stamps)
+    keep = np.minimum(before, after) <= w
+    keep[0] = keep[-1] = True
+    return keep
 
 
 @dataclass
