@@ -22,7 +22,7 @@ from pathlib import Path
 
 from deflect_cli.errors import ConfigError
 
-__all__ = ["available_bytes", "check_particles_fit", "filter_bytes"]
+__all__ = ["available_bytes", "check_particles_fit", "filter_bytes", "release_freed_memory"]
 
 #: numpy temporaries and fragmentation on top of the arrays the filter holds
 SAFETY = 2.0
@@ -83,6 +83,26 @@ def _vm_size() -> int:
     except (OSError, ValueError, IndexError):
         pass
     return 0
+
+
+def release_freed_memory() -> bool:
+    """Hand the memory that malloc holds free back to the system (glibc's ``malloc_trim``);
+    False where there is no such call (another C library).
+
+    Why: reading a recording and its attitude stages frees tens of MB of temporaries, which
+    glibc keeps (its mmap threshold rises to the size of the largest block freed, so later
+    blocks come from the heap and stay there); a run whose kernels and filter come next then
+    peaks that much higher. Dask's workers trim for the same reason. ``deflect run`` trims after
+    reading and after filtering: peak RSS on a 20-minute recording 372 -> 361 MB, on the
+    5-minute one of bench_run.py 304 -> 302 MiB (farm-bench medians)."""
+    import ctypes
+
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):
+        return False
+    trim(0)
+    return True
 
 
 def _gib(n: float) -> str:

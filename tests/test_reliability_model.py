@@ -78,3 +78,35 @@ def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
     assert "\n" not in str(e.value)
     # the config skeleton does not offer it either
     assert revolute_joints(urdf) == ["j1", "finger1"]
+
+
+def test_freed_memory_is_handed_back_where_the_c_library_can():
+    # glibc's malloc_trim: 64 MB freed in blocks that malloc keeps in its heap (not blocks it
+    # maps itself, since the mmap threshold rose past them) leave the resident set once trimmed
+    import ctypes
+    import subprocess
+    import sys
+
+    if not hasattr(ctypes.CDLL(None), "malloc_trim"):
+        pytest.skip("no malloc_trim in this C library")
+    script = (
+        "import ctypes\n"
+        "from deflect_cli.resources import release_freed_memory\n"
+        "def rss():\n"
+        "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
+        "libc = ctypes.CDLL(None)\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        "libc.free(ctypes.c_void_p(libc.malloc(16 << 20)))  # the threshold rises to 16 MB\n"
+        "blocks, kept = [], []\n"
+        "for _ in range(64):  # each freed block between two kept ones: only a trim frees it\n"
+        "    blocks.append(libc.malloc(1 << 20))\n"
+        "    ctypes.memset(blocks[-1], 1, 1 << 20)\n"
+        "    kept.append(libc.malloc(4096))\n"
+        "for b in blocks:\n"
+        "    libc.free(ctypes.c_void_p(b))\n"
+        "before = rss()\n"
+        "assert release_freed_memory()\n"
+        "print(before - rss())\n")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         check=True).stdout
+    assert int(out) >= 48, out

@@ -28,6 +28,7 @@ from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import Inputs, prepare
 from deflect_cli.pipeline.threads import Beside
+from deflect_cli.resources import release_freed_memory
 from deflect_cli.sensors.base import Term
 from deflect_cli.smoothing import half_window, smooth_angles
 
@@ -383,6 +384,7 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     filter runs."""
     t0 = time.perf_counter()
     inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
+    release_freed_memory()  # the reading's temporaries, before the kernels and the filter
     # The mount check's fit and the imports in ``warm`` run on the second core while the
     # filter runs (its compiled loop holds no GIL); started only now, since everything before
     # needs the GIL too. Sample log, paired against running them after: 0.90× wall, with
@@ -393,6 +395,7 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     result = run_filter(config, inputs, progress, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt
+    release_freed_memory()  # and the filter's, before the report
     est = estimate_columns(config, inputs, result)
     check_finite(est, "estimate.csv")
     mounts = check.result() if not result.interrupted else []
