@@ -149,6 +149,39 @@ def test_a_first_run_says_the_kernels_are_compiling(recording, tmp_path, monkeyp
     assert code == 0 and COMPILING not in err  # --quiet says nothing
 
 
+def test_a_second_process_loads_every_kernel_and_compiles_none(recording, tmp_path):
+    # the kernels a run calls come from numba's on-disk cache in a later process: a run in a
+    # fresh process (the cache warm from the one before it) compiles nothing, while a function
+    # outside the cache still counts, so the count is live
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "import numba\n"
+            "from numba.core import compiler\n"
+            "compiled = []\n"
+            "original = compiler.compile_extra\n"
+            "def counting(*args, **kw):\n"
+            "    compiled.append(args[2].__qualname__)\n"
+            "    return original(*args, **kw)\n"
+            "compiler.compile_extra = counting\n"
+            "from deflect_cli.cli import main\n"
+            "try:\n    main(sys.argv[1:])\n"
+            "except SystemExit as e:\n    assert not e.code, e.code\n"
+            "print(compiled)\n"
+            "numba.njit(lambda x: x + 1)(1)\n"
+            "print(len(compiled))\n")
+    args = ["run", str(IMUS), str(recording), "-q", "--set", "filter.particles=64", "--end",
+            "2", "--force", "-o"]
+    outs = []
+    for k in range(2):
+        res = subprocess.run([sys.executable, "-c", code, *args, str(tmp_path / f"r{k}")],
+                             capture_output=True, text=True, check=False)
+        assert res.returncode == 0, res.stderr
+        outs.append(res.stdout.split("\n"))
+    assert outs[1][0] == "[]" and outs[1][1] == "1", outs[1]
+
+
 def test_compare_refuses_a_truth_that_overlaps_no_tick(recording, tmp_path):
     # a truth marker looked up within 0.1 µs of the ticks finds nothing: blank metrics would be
     # a silent success, so it is an error that names the marker (and nothing is written)
