@@ -103,6 +103,9 @@ class FilterConfig:
     # offset state: each sampled joint's play (backlash) the model does not know (1σ, degrees);
     # 0 (the default): no play errors carried (README: measured on and off)
     prior_play_deg: float = key(number(0.0, 10.0), 0.0)
+    # the estimate's per-tick deviation from its posture-dependent part (μ, and the learnt
+    # compliance and play errors) smoothed over this window (s, centred; 0: off, as the paper)
+    smooth_s: float = key(number(0.0, 60.0), 1.0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,7 +130,7 @@ class VariantConfig:
 
 
 PAPER_PRESET = {"kappa_initial": 0.1, "kappa_system": 5.0, "state": "absolute",
-                "particles": 2048, "resample_below": 1.0}
+                "particles": 2048, "resample_below": 1.0, "smooth_s": 0.0}
 #: the sensors' keys of the paper's Table I, per section (its κw, λ and Σ), which the paper
 #: preset fills where a config leaves them unset
 PAPER_SENSORS: dict[str, dict[str, Any]] = {

@@ -1,10 +1,14 @@
-"""Smoothing the encoders' angles: a Savitzky–Golay filter over each joint's runs of samples.
+"""Smoothing angles over time: a Savitzky–Golay filter over each joint's runs of samples.
 
-Role: the offset state's centre μ = θref + c·g + b·s takes θref tick by tick, so an encoder's
-white noise enters every tick's prior; deflect runs offline and can afford a centred filter
-(``reference.smooth_s``, :func:`deflect_cli.pipeline.run.model_mean`). A local cubic over a
-window of 2h + 1 ticks keeps a smooth motion (a cubic exactly) and cuts white noise to √c₀
-of it (c₀ the centre coefficient, the filter being a projection: 0.46 for 11 ticks).
+Role: deflect runs offline and can afford centred filters. The offset state's centre
+μ = θref + c·g + b·s takes θref tick by tick, so an encoder's white noise would enter every
+tick's prior (``reference.smooth_s``, :func:`deflect_cli.pipeline.run.model_mean`); and the
+filter's estimate deviates from its posture-dependent part (μ plus the learnt compliance and
+play errors) by a per-tick deviation that the filter draws afresh every tick, so a marker's
+white noise lands in it tick by tick (``filter.smooth_s``, :func:`smooth_deviation`). A local
+cubic over a window of 2h + 1 ticks keeps a smooth motion (a cubic exactly) and cuts white
+noise to √c₀ of it (c₀ the centre coefficient, the filter being a projection: 0.46 for 11
+ticks, 0.21 for 51).
 
 Conventions: angles in rad, (T, m) tick-major as the reference table; NaN where a joint has
 no sample. Each run of consecutive finite samples of a joint is smoothed on its own, unwrapped
@@ -100,3 +104,20 @@ def smooth_angles(theta: FloatArray, half: int, order: int = ORDER,
                 out[a:b, j] = raw + wrap(savgol(un[:, None], 2 * half + 1, order, 1.0)[0][:, 0]
                                          - un)
     return out
+
+
+def smooth_deviation(mean: FloatArray, lo: FloatArray, hi: FloatArray, centre: FloatArray,
+                     half: int, stamp_ns: NDArray[np.int64] | None = None
+                     ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The estimate ``mean`` (T, m) with its deviation from ``centre`` (T, m: what the
+    estimate owes to the posture, μ plus the learnt static errors) smoothed by
+    :func:`smooth_angles` over 2·half + 1 ticks, and the interval [lo, hi] moved with it (its
+    width is the tick's posterior's). Where the centre is NaN the tick keeps its estimate."""
+    mean = np.asarray(mean, dtype=float)
+    if half <= 0 or mean.shape[0] == 0:
+        return mean.copy(), np.array(lo, dtype=float), np.array(hi, dtype=float)
+    d = smooth_angles(wrap(mean - centre), half, stamp_ns=stamp_ns)
+    shift = np.where(np.isfinite(d), wrap(centre + d - mean), 0.0)
+    moved = wrap(mean + shift)  # on [-π, π) as the filter's means; the interval follows it
+    shift = moved - mean
+    return moved, np.asarray(lo + shift), np.asarray(hi + shift)

@@ -112,14 +112,13 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "not met yet (issue 10): on arm4 seed 2 (with the smoothed encoders) a 3 mm marker moves "
-    "link2 from 0.038° to 0.076° RMS, a 10 mm one the marker-only link4 from 0.16° to 0.24° "
-    "(without the smoothing: 0.047 -> 0.075° and 0.16 -> 0.20°). With the IMU orientations "
-    "replaced by "
-    "truth + white 0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error "
-    "is what the marker's residual takes up; no λ, no Gauss-Markov tilt state "
-    "(imu.NAME.tilt_bias_deg) and no move of the compliance errors fixed it: see the README's "
-    "Limitations"))
+    "not met yet (issue 10): on arm4 seed 2 (the smoothed encoders and estimate) a 3 mm marker "
+    "now does no harm, but a 10 mm one moves link2 from 0.036° to 0.071° RMS and the "
+    "marker-only link4 from 0.16° to 0.24° (without the estimate's smoothing the 3 mm marker "
+    "also harmed: link2 0.038 -> 0.076°). With the IMU orientations replaced by truth + white "
+    "0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error is what the "
+    "marker's residual takes up; no λ, no Gauss-Markov tilt state (imu.NAME.tilt_bias_deg) and "
+    "no move of the compliance errors fixed it: see the README's Limitations"))
 def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
     # per joint: RMS with the marker fused <= without it (within the Monte-Carlo noise of one
     # run, 10 % or 0.03°), at 3 mm and 10 mm markers

@@ -453,10 +453,18 @@ def test_interrupted_run_keeps_the_ticks_it_finished(recording, tmp_path):
     assert len(est) == 300 and np.isfinite(est.to_numpy(dtype=float)).all()
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["interrupted"] and summary["ticks_done"] == 300 and summary["ticks"] > 300
-    # the ticks it did are the same as in a full run
+    # the ticks it did are the same as in a full run; the estimate's smoothing (its centred
+    # window, filter.smooth_s) ends with the ticks it has, so without it, bit for bit
     report.write_run(pipeline.run(cfg, recording), report.prepare_out(tmp_path / "full", False))
     full = pd.read_csv(tmp_path / "full" / "estimate.csv")
-    pd.testing.assert_frame_equal(est, full.iloc[:300])
+    joints = [c for c in est.columns if c.endswith("_joint")]
+    assert np.degrees(np.abs(est[joints] - full[joints].iloc[:300]).to_numpy()).max() < 0.05
+    raw = cfg.with_overrides([("filter.smooth_s", 0.0)])
+    cut = pipeline.run(raw, recording, progress=interrupt_at_300)
+    report.write_run(cut, report.prepare_out(tmp_path / "o0", False))
+    report.write_run(pipeline.run(raw, recording), report.prepare_out(tmp_path / "f0", False))
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "o0" / "estimate.csv"),
+                                  pd.read_csv(tmp_path / "f0" / "estimate.csv").iloc[:300])
 
 
 def test_compare_variants_that_change_reading_are_read_again(recording, tmp_path):

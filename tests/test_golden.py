@@ -34,6 +34,9 @@ the same commit and says why, here:
 * f1b1727b…: the encoders smoothed in the offset state's centre (``reference.smooth_s``,
   default 0.2 s); with ``reference.smooth_s = 0`` the code gives bc240867… still (the
   Savitzky–Golay filter moved from attitude/motion.py to smoothing.py unchanged).
+* fe2012e2…: the estimate's per-tick deviation from its posture-dependent part smoothed
+  (``filter.smooth_s``, default 1 s); with ``filter.smooth_s = 0`` the code gives f1b1727b…
+  still.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "f1b1727b66d5db6144e0a8c49bd417008c828969a8a315583ea2ad8c5172a6fe"
+PINNED_SHA256 = "fe2012e2e33d7b72ebb6a9094cef5f68935f96e723c99bccb6de0c66553f1c5d"
 
 
 def test_estimate_is_bit_identical_to_the_pinned_one():

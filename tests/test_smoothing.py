@@ -1,7 +1,10 @@
-"""The encoders' smoothing (deflect_cli.smoothing.smooth_angles) against
+"""The smoothing over time (deflect_cli.smoothing): smooth_angles against
 scipy.signal.savgol_filter (its Savitzky–Golay core with derivatives: test_attitude_motion), its
 handling of gaps and of a continuous joint crossing ±π, and what it does to a simulated
-recording: the offset state's centre closer to the truth, the filter's joints too."""
+recording: the offset state's centre closer to the truth, the filter's joints too; and the
+estimate's deviation from its posture-dependent part smoothed (smooth_deviation,
+``filter.smooth_s``): the posture's part kept to the bit, white noise cut, the interval moved
+with the estimate, the joints closer to a simulated truth."""
 
 from __future__ import annotations
 
@@ -10,7 +13,7 @@ import pytest
 from scipy.signal import savgol_filter
 
 from deflect_cli.angles import wrap
-from deflect_cli.smoothing import ORDER, half_window, smooth_angles
+from deflect_cli.smoothing import ORDER, half_window, smooth_angles, smooth_deviation
 
 
 @pytest.mark.parametrize("half", [2, 5, 9])
@@ -125,3 +128,76 @@ def test_the_offset_centre_and_the_joints_come_closer_to_the_truth(tmp_path) -> 
     assert np.all(rms[0.0][0] > 0.025) and np.all(rms[0.2][0] < 0.6 * rms[0.0][0]), rms
     # the filter's joints follow (the IMU-observed ones pull towards their sensors too)
     assert np.all(rms[0.2][1] < rms[0.0][1]), rms
+
+
+def test_the_deviation_is_smoothed_and_the_posture_part_kept() -> None:
+    # centre: a move with a step (a play changing side) and a joint crossing ±π; the estimate
+    # = centre + white noise (0.1°) + a slow deviation (a sine over 4 s)
+    rng = np.random.default_rng(5)
+    T, half = 2000, 25
+    t = np.arange(T) * 0.02
+    centre = np.stack([0.5 * np.sin(0.7 * t) + 0.01 * (t > 20.0),
+                       np.pi - 0.3 + 0.1 * t], axis=1)  # the second runs across +π
+    slow = np.radians(0.05) * np.sin(2 * np.pi * t / 4.0)[:, None]
+    noise = np.radians(0.1) * rng.standard_normal((T, 2))
+    mean = wrap(centre + slow + noise)
+    lo, hi = mean - 0.01, mean + 0.02
+    centre[700, 0] = np.nan  # a tick without a centre keeps its estimate
+    m2, lo2, hi2 = smooth_deviation(mean, lo, hi, centre, half)
+    err0 = np.degrees(np.sqrt(np.mean(wrap(mean - centre - slow)[800:] ** 2, axis=0)))
+    err1 = np.degrees(np.sqrt(np.mean(wrap(m2 - centre - slow)[800:] ** 2, axis=0)))
+    # a cubic over 51 ticks: white noise to √c₀ ≈ 0.21 of it; the slow deviation kept
+    assert np.all(err1 < 0.3 * err0) and np.all(err0 > 0.09), (err0, err1)
+    assert m2[700, 0] == mean[700, 0]
+    # the interval moves with the estimate, on the estimate's branch (within [-π, π))
+    np.testing.assert_allclose(m2 - lo2, mean - lo, atol=1e-12)
+    np.testing.assert_allclose(hi2 - m2, hi - mean, atol=1e-12)
+    assert np.all((m2 >= -np.pi) & (m2 < np.pi))
+    # off: the same arrays
+    same = smooth_deviation(mean, lo, hi, centre, 0)
+    for a, b in zip(same, (mean, lo, hi), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow
+def test_a_fused_markers_noise_is_smoothed_out_of_the_joints(tmp_path) -> None:
+    # arm4 with a 3 mm end-effector marker fused, the simulator's defaults (bends, play,
+    # BMI088-like IMUs): filter.smooth_s = 1 s against 0, against the true joints and the
+    # true end effector; the intervals still cover the truth
+    from deflect_cli import pipeline
+    from deflect_cli.config import build_config
+    from deflect_cli.pipeline.run import estimate_smoothing
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+
+    from .conftest import ARM4_JOINTS
+
+    var = 0.003 ** 2
+    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"}
+                    for n in ("link2", "link3")],
+            "marker": [{"name": "ee", "topic": "/marker/ee", "frame": "grasp_point",
+                        "covariance": [var, var, var]}],
+            "report": {"plots": False, "mcap": False},
+            "simulate": {"duration_s": 30.0, "marker_position_noise": 0.003}}
+    log = tmp_path / "rec.mcap"
+    write_simulation(simulate(build_config(tree), seed=3), log)
+    got = {}
+    for s in (0.0, 1.0):
+        cfg = build_config(tree, overrides=[("filter.smooth_s", s)])
+        inputs = pipeline.prepare(cfg, log, truth=True)
+        assert estimate_smoothing(cfg, inputs) == (25 if s else 0)  # 51 ticks at 50 Hz
+        res = pipeline.run_filter(cfg, inputs)
+        truth = inputs.truth_joints
+        assert truth is not None
+        fk = inputs.robot.batched_fk(["grasp_point"])
+        ok = np.isfinite(truth).all(axis=1)
+        ee = np.linalg.norm(fk(wrap(res.mean[ok]))[0][:, 0] - fk(truth[ok])[0][:, 0], axis=1)
+        inside = np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
+        got[s] = (np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
+                  float(ee.mean()), inside.mean(axis=0))
+    # measured: joints 0.062 0.084 0.091 0.059 -> 0.042 0.064 0.087 0.058°, end effector
+    # 1.24 -> 0.78 mm (the marker's noise in each tick's deviation, averaged over 51 ticks)
+    assert np.all(got[1.0][0] <= got[0.0][0] + 0.005), got
+    assert got[1.0][1] < 0.8 * got[0.0][1], got
+    assert np.all(got[1.0][2] >= 0.9), got

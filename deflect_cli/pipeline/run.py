@@ -30,7 +30,7 @@ from deflect_cli.pipeline.inputs import Inputs, prepare
 from deflect_cli.pipeline.threads import Beside
 from deflect_cli.resources import release_freed_memory
 from deflect_cli.sensors.base import Term
-from deflect_cli.smoothing import half_window, smooth_angles
+from deflect_cli.smoothing import half_window, smooth_angles, smooth_deviation
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -60,10 +60,20 @@ def filter_settings(config: Config) -> FilterSettings:
 def reference_smoothing(config: Config, inputs: Inputs) -> int:
     """h of the encoders' smoothing window (2h + 1 ticks) on these ticks: ``reference.smooth_s``
     at their median step; 0 when off or too few ticks to a window."""
+    return _half(config.reference.smooth_s, inputs)
+
+
+def estimate_smoothing(config: Config, inputs: Inputs) -> int:
+    """h of the estimate's smoothing window (2h + 1 ticks): ``filter.smooth_s`` on these
+    ticks (:func:`deflect_cli.smoothing.smooth_deviation`); 0 when off."""
+    return _half(config.filter.smooth_s, inputs)
+
+
+def _half(window_s: float, inputs: Inputs) -> int:
     stamps = inputs.table.stamp_ns
-    if config.reference.smooth_s <= 0 or stamps.shape[0] < 2:
+    if window_s <= 0 or stamps.shape[0] < 2:
         return 0
-    return half_window(config.reference.smooth_s, float(np.median(np.diff(stamps))) * 1e-9)
+    return half_window(window_s, float(np.median(np.diff(stamps))) * 1e-9)
 
 
 def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
@@ -189,8 +199,29 @@ def run_filter(config: Config, inputs: Inputs, progress: Progress | None = None,
                         play_sd=p_sd)
     T = table.stamp_ns.shape[0]
     cb = None if progress is None else (lambda k: progress(k, T))
-    return pf.run(mu, observations, progress=cb, keep_on_interrupt=keep_on_interrupt,
-                  gravity=g, stop=stop, side=side)
+    res = pf.run(mu, observations, progress=cb, keep_on_interrupt=keep_on_interrupt,
+                 gravity=g, stop=stop, side=side)
+    half = estimate_smoothing(config, inputs)
+    if half:
+        k = res.steps  # the ticks done (all, or those before an interrupt)
+        res.mean, res.lo, res.hi = smooth_deviation(
+            res.mean, res.lo, res.hi, _posture_part(inputs, res, mu, g, side)[:k], half,
+            stamp_ns=table.stamp_ns[:k])
+    return res
+
+
+def _posture_part(inputs: Inputs, result: FilterResult, mu: np.ndarray, g: np.ndarray | None,
+                  side: np.ndarray | None) -> np.ndarray:
+    """What the estimate owes to the posture at each tick: μ plus the learnt compliance and
+    play errors (their posterior means at the last tick: static parameters) times their
+    regressors; the rest is the per-tick deviation that ``filter.smooth_s`` smooths."""
+    part = np.array(mu, dtype=float)
+    for k, j in enumerate(inputs.robot.joints):
+        if g is not None and j in result.compliance_error:
+            part[:, k] += result.compliance_error[j][0] * g[:, k]
+        if side is not None and j in result.play_error:
+            part[:, k] += result.play_error[j][0] * side[:, k]
+    return part
 
 
 def estimate_columns(config: Config, inputs: Inputs, result: FilterResult
@@ -310,6 +341,9 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         # the encoders' smoothing window in the offset state's centre (ticks; 0: none)
         "reference_smoothing_ticks": (2 * h + 1 if (h := reference_smoothing(config, inputs))
                                       else 0),
+        # the estimate's smoothing window around its posture-dependent part (ticks; 0: none)
+        "estimate_smoothing_ticks": (2 * h + 1 if (h := estimate_smoothing(config, inputs))
+                                     else 0),
         # joints no fused sensor resolves: held at θref + c·g(θref), interval the prior's
         "unresolved_joints": [j for j, r in zip(inputs.robot.joints, result.resolved,
                                                 strict=True) if not r],
