@@ -76,6 +76,8 @@ def test_run_writes_the_contract(recording, tmp_path):
         assert (est[f"{j}_lo"] <= est[j]).all() and (est[j] <= est[f"{j}_hi"]).all()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ticks"] == len(est)
+    # the smoothing windows at 50 Hz ticks: the encoders' 0.2 s, the estimate's 1 s
+    assert (summary["reference_smoothing_ticks"], summary["estimate_smoothing_ticks"]) == (11, 51)
     # each fused sensor's share: 0 exactly where it had no data (the marker's dropouts)
     for name in ("reference", "link2", "link3", "ee"):
         assert (est[f"loglik_{name}"] == 0.0).sum() == summary["streams"][name]["missing_at_tick"]

@@ -81,8 +81,8 @@ def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
 
 
 def test_freed_memory_is_handed_back_where_the_c_library_can():
-    # glibc's malloc_trim: 64 MB freed in blocks that malloc keeps in its heap (not blocks it
-    # maps itself, since the mmap threshold rose past them) leave the resident set once trimmed
+    # glibc's malloc_trim: 64 MB freed into malloc's heap (mallopt: blocks from the heap, not
+    # mapped apart, and no trimming by free itself) leave the resident set once trimmed
     import ctypes
     import subprocess
     import sys
@@ -96,19 +96,16 @@ def test_freed_memory_is_handed_back_where_the_c_library_can():
         "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
         "libc = ctypes.CDLL(None)\n"
         "libc.malloc.restype = ctypes.c_void_p\n"
-        "libc.free(ctypes.c_void_p(libc.malloc(16 << 20)))  # the threshold rises to 16 MB\n"
-        "blocks, kept = [], []\n"
-        "for _ in range(64):  # each freed block between two kept ones: only a trim frees it\n"
-        "    blocks.append(libc.malloc(1 << 20))\n"
-        "    ctypes.memset(blocks[-1], 1, 1 << 20)\n"
-        "    kept.append(libc.malloc(256 << 10))  # from the heap's top, not an old free chunk\n"
-        "order = [a for pair in zip(blocks, kept) for a in pair]\n"
-        "assert order == sorted(order), 'not laid out one after the other'\n"
+        "assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)  # M_MMAP_, M_TRIM_\n"
+        "blocks = [libc.malloc(1 << 20) for _ in range(64)]\n"
+        "for b in blocks:\n"
+        "    ctypes.memset(b, 1, 1 << 20)\n"
         "for b in blocks:\n"
         "    libc.free(ctypes.c_void_p(b))\n"
         "before = rss()\n"
         "assert release_freed_memory()\n"
         "print(before - rss())\n")
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         check=True).stdout
-    assert int(out) >= 48, out
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout) >= 48, done.stdout
