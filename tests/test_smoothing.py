@@ -8,6 +8,10 @@ with the estimate, the joints closer to a simulated truth."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 from scipy.signal import savgol_filter
@@ -91,35 +95,47 @@ def test_the_window_in_ticks() -> None:
     assert half_window(0.0, 0.02) == 0
 
 
+def _arm4(marker: dict, **simulate: float) -> dict:
+    """The sample arm's config tree: IMUs on link2 and link3, an end-effector marker (``marker``
+    its role or covariance), no plots; ``simulate`` its simulation keys."""
+    from .conftest import ARM4_JOINTS
+
+    return {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"}
+                    for n in ("link2", "link3")],
+            "marker": [{"name": "ee", "topic": "/marker/ee", "frame": "grasp_point", **marker}],
+            "report": {"plots": False, "mcap": False}, "simulate": simulate}
+
+
+def _runs(folder: Path, tree: dict, seed: int, key: str,
+          values: tuple[float, ...]) -> Iterator[tuple[float, Any, Any, Any]]:
+    """One simulated recording of ``tree``, filtered with ``key`` at each of ``values``: yields
+    (value, config, inputs with the truth, the filter's result)."""
+    from deflect_cli import pipeline
+    from deflect_cli.config import build_config
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+
+    log = folder / "rec.mcap"
+    write_simulation(simulate(build_config(tree), seed=seed), log)
+    for v in values:
+        cfg = build_config(tree, overrides=[(key, v)])
+        inputs = pipeline.prepare(cfg, log, truth=True)
+        assert inputs.truth_joints is not None
+        yield v, cfg, inputs, pipeline.run_filter(cfg, inputs)
+
+
 @pytest.mark.slow
 def test_the_offset_centre_and_the_joints_come_closer_to_the_truth(tmp_path) -> None:
     # arm4 at the simulator's defaults (encoders with 0.029° white noise): the model's centre μ
     # with the smoothing against the truth, and the filter's joints, against smooth_s = 0
-    from deflect_cli import pipeline
-    from deflect_cli.config import build_config
     from deflect_cli.pipeline.run import model_mean
-    from deflect_cli.pipeline.simulate import simulate, write_simulation
 
-    from .conftest import ARM4_JOINTS
-
-    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
-            "reference": {"topic": "/joint_states"},
-            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"}
-                    for n in ("link2", "link3")],
-            "marker": [{"name": "ee", "topic": "/marker/ee", "frame": "grasp_point",
-                        "role": "truth"}],
-            "report": {"plots": False, "mcap": False},
-            "simulate": {"duration_s": 20.0, "max_bend_deg": 0.0, "backlash_deg": 0.0}}
-    log = tmp_path / "rec.mcap"
-    write_simulation(simulate(build_config(tree), seed=4), log)
+    tree = _arm4({"role": "truth"}, duration_s=20.0, max_bend_deg=0.0, backlash_deg=0.0)
     rms = {}
-    for s in (0.0, 0.2):
-        cfg = build_config(tree, overrides=[("reference.smooth_s", s)])
-        inputs = pipeline.prepare(cfg, log, truth=True)
-        assert inputs.truth_joints is not None
+    for s, cfg, inputs, res in _runs(tmp_path, tree, 4, "reference.smooth_s", (0.0, 0.2)):
         mu = model_mean(cfg, inputs)
         d_mu = wrap(mu - inputs.truth_joints)
-        res = pipeline.run_filter(cfg, inputs)
         d = wrap(res.mean - inputs.truth_joints)
         rms[s] = (np.degrees(np.sqrt(np.nanmean(d_mu**2, axis=0))),
                   np.degrees(np.sqrt(np.nanmean(d**2, axis=0))))
@@ -164,32 +180,14 @@ def test_a_fused_markers_noise_is_smoothed_out_of_the_joints(tmp_path) -> None:
     # arm4 with a 3 mm end-effector marker fused, the simulator's defaults (bends, play,
     # BMI088-like IMUs): filter.smooth_s = 1 s against 0, against the true joints and the
     # true end effector; the intervals still cover the truth
-    from deflect_cli import pipeline
-    from deflect_cli.config import build_config
     from deflect_cli.pipeline.run import estimate_smoothing
-    from deflect_cli.pipeline.simulate import simulate, write_simulation
-
-    from .conftest import ARM4_JOINTS
 
     var = 0.003 ** 2
-    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
-            "reference": {"topic": "/joint_states"},
-            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f"{n}_imu"}
-                    for n in ("link2", "link3")],
-            "marker": [{"name": "ee", "topic": "/marker/ee", "frame": "grasp_point",
-                        "covariance": [var, var, var]}],
-            "report": {"plots": False, "mcap": False},
-            "simulate": {"duration_s": 30.0, "marker_position_noise": 0.003}}
-    log = tmp_path / "rec.mcap"
-    write_simulation(simulate(build_config(tree), seed=3), log)
+    tree = _arm4({"covariance": [var, var, var]}, duration_s=30.0, marker_position_noise=0.003)
     got = {}
-    for s in (0.0, 1.0):
-        cfg = build_config(tree, overrides=[("filter.smooth_s", s)])
-        inputs = pipeline.prepare(cfg, log, truth=True)
+    for s, cfg, inputs, res in _runs(tmp_path, tree, 3, "filter.smooth_s", (0.0, 1.0)):
         assert estimate_smoothing(cfg, inputs) == (25 if s else 0)  # 51 ticks at 50 Hz
-        res = pipeline.run_filter(cfg, inputs)
         truth = inputs.truth_joints
-        assert truth is not None
         fk = inputs.robot.batched_fk(["grasp_point"])
         ok = np.isfinite(truth).all(axis=1)
         ee = np.linalg.norm(fk(wrap(res.mean[ok]))[0][:, 0] - fk(truth[ok])[0][:, 0], axis=1)
