@@ -417,12 +417,16 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     ``warm``: modules the caller will need after the run (its report's), imported while the
     filter runs."""
     t0 = time.perf_counter()
+    # The mount check's modules (scipy.optimize: ~0.2 s) are imported on a second thread while
+    # the recording is read (zstd and the file reads leave the GIL): paired, 0.94× wall on the
+    # sample log and on a 5-minute recording.
+    if config.imu:
+        Beside(_import_all, ("deflect_cli.pipeline.calibrate",))
     inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
     release_freed_memory()  # the reading's temporaries, before the kernels and the filter
     # The mount check's fit and the imports in ``warm`` run on the second core while the
-    # filter runs (its compiled loop holds no GIL); started only now, since everything before
-    # needs the GIL too. Sample log, paired against running them after: 0.90× wall, with
-    # plots 0.91×.
+    # filter runs (its compiled loop holds no GIL); started only now, since they need the
+    # inputs. Sample log, paired against running them after: 0.90× wall, with plots 0.91×.
     check = Beside(_mount_check, config, inputs)
     if warm:
         Beside(_import_all, warm)  # a later import of these waits for this one's
