@@ -456,11 +456,14 @@ def test_interrupted_run_keeps_the_ticks_it_finished(recording, tmp_path):
     summary = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert summary["interrupted"] and summary["ticks_done"] == 300 and summary["ticks"] > 300
     # the ticks it did are the same as in a full run; the estimate's smoothing (its centred
-    # window, filter.smooth_s) ends with the ticks it has, so without it, bit for bit
+    # window, filter.smooth_s: 51 ticks) ends with the ticks it has, so only the last window
+    # moves (0.06° at most, measured), the rows before it by the learnt errors' final values
+    # only (< 0.001°); without the smoothing, bit for bit
     report.write_run(pipeline.run(cfg, recording), report.prepare_out(tmp_path / "full", False))
     full = pd.read_csv(tmp_path / "full" / "estimate.csv")
     joints = [c for c in est.columns if c.endswith("_joint")]
-    assert np.degrees(np.abs(est[joints] - full[joints].iloc[:300]).to_numpy()).max() < 0.05
+    diff = np.degrees(np.abs(est[joints] - full[joints].iloc[:300]).to_numpy())
+    assert diff[:300 - 51].max() < 0.005 and diff.max() < 0.2, diff.max(axis=0)
     raw = cfg.with_overrides([("filter.smooth_s", 0.0)])
     cut = pipeline.run(raw, recording, progress=interrupt_at_300)
     report.write_run(cut, report.prepare_out(tmp_path / "o0", False))
