@@ -101,6 +101,9 @@ def main() -> None:
     # hundred thousand objects that the default thresholds traverse again and again (the
     # sample log's run 0.1-0.2 s quicker; its peak memory unchanged).
     gc.set_threshold(20_000, 20, 20)
+    from deflect_cli.resources import map_large_blocks
+
+    map_large_blocks()  # a freed large array leaves the resident set (resources.py: why)
     signal.signal(signal.SIGINT, _on_sigint)
     sys.unraisablehook = _unraisable
     sys.meta_path.insert(0, _NumbaHook())

@@ -22,7 +22,8 @@ from pathlib import Path
 
 from deflect_cli.errors import ConfigError
 
-__all__ = ["available_bytes", "check_particles_fit", "filter_bytes", "release_freed_memory"]
+__all__ = ["available_bytes", "check_particles_fit", "filter_bytes", "map_large_blocks",
+           "release_freed_memory"]
 
 #: numpy temporaries and fragmentation on top of the arrays the filter holds
 SAFETY = 2.0
@@ -103,6 +104,32 @@ def release_freed_memory() -> bool:
         return False
     trim(0)
     return True
+
+
+#: :func:`map_large_blocks`' threshold: blocks of this size or more are mapped apart
+MMAP_THRESHOLD = 1 << 20
+
+
+def map_large_blocks(threshold: int = MMAP_THRESHOLD) -> bool:
+    """Have malloc map every block of ``threshold`` bytes or more on its own, and unmap it when
+    freed (glibc's ``mallopt(M_MMAP_THRESHOLD)``, which also ends glibc's raising of that
+    threshold); False where there is no such call (another C library). For the console
+    script: a process-wide policy, not a library's to set.
+
+    Why: glibc raises its threshold to the largest block freed so far (up to 32 MB), so after
+    the reader's first large temporaries every numpy array of up to that size comes from the
+    heap, and the heap keeps the pages of whichever of them die between long-lived small
+    objects (estimate.mcap's writer, a MB chunk at a time, left 12 MB resident on a 5-minute
+    recording). Measured on that recording's run (farm-bench, 7 runs): peak RSS 300.7 ->
+    292.5 MB, wall 0.99x, 0.1 s more system time (fresh pages); 256 KiB: 292 MB, 1.08x wall,
+    +0.23 s system; 4 MiB: 294.5 MB."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    return bool(mallopt(-3, int(threshold)))  # M_MMAP_THRESHOLD
 
 
 def _gib(n: float) -> str:

@@ -80,6 +80,46 @@ def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
     assert revolute_joints(urdf) == ["j1", "finger1"]
 
 
+@pytest.mark.parametrize("mapped", [False, True])
+def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
+    # glibc: after a 4 MB block is freed, 1 MB blocks come from the heap, and the 128 KB
+    # blocks allocated between them keep their pages resident once they are freed; with
+    # map_large_blocks they are mapped apart and leave the resident set when freed
+    import ctypes
+    import subprocess
+    import sys
+
+    if not hasattr(ctypes.CDLL(None), "mallopt"):
+        pytest.skip("no mallopt in this C library")
+    script = (
+        "import ctypes\n"
+        "from deflect_cli.resources import map_large_blocks\n"
+        "def rss():\n"
+        "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
+        "libc = ctypes.CDLL(None)\n"
+        "libc.malloc.restype = ctypes.c_void_p\n"
+        f"assert map_large_blocks() if {mapped} else True\n"
+        "big = libc.malloc(4 << 20)\n"
+        "ctypes.memset(big, 1, 4 << 20)\n"
+        "libc.free(ctypes.c_void_p(big))\n"
+        "blocks, small = [], []\n"
+        "for _ in range(48):\n"
+        "    blocks.append(libc.malloc(1 << 20))\n"
+        "    ctypes.memset(blocks[-1], 1, 1 << 20)\n"
+        "    small.append(libc.malloc(128 << 10))\n"
+        "before = rss()\n"
+        "for b in blocks:\n"
+        "    libc.free(ctypes.c_void_p(b))\n"
+        "print(before - rss())\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    if mapped:
+        assert int(done.stdout) >= 40, done.stdout
+    else:  # the behaviour the call is there for (if a C library stops doing this, drop it)
+        assert int(done.stdout) <= 8, done.stdout
+
+
 def test_freed_memory_is_handed_back_where_the_c_library_can():
     # glibc's malloc_trim: 64 MB freed into malloc's heap (mallopt: blocks from the heap, not
     # mapped apart, and no trimming by free itself) leave the resident set once trimmed
