@@ -16,3 +16,11 @@ __version__ = "0.1.0"
 # package imports it lazily); the particle loops have their own setting, filter.threads.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
+
+# numba's cache of the kernels in a directory of this version's kernel sources: numba alone
+# would load a kernel compiled against another version of the kernels it calls
+# (deflect_cli/kernelcache.py)
+from deflect_cli.kernelcache import use_versioned_cache as _use_versioned_cache  # noqa: E402
+
+_use_versioned_cache()
+
