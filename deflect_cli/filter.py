@@ -536,7 +536,8 @@ class ParticleFilter:
         d = x[:m] - centre[:, None]
         lp = np.sum(self._kappa0[:, None] * np.cos(d), axis=0)
         if self._x_sd.size:
-            z = x[m:] / self._x_sd[:, None]
+            live = self._x_sd > 0  # a row of sd 0 (a mount axis no fit determined) stays 0
+            z = x[m:][live] / self._x_sd[live, None]
             lp = lp - 0.5 * np.sum(z * z, axis=0)
         return np.asarray(lp)
 
@@ -571,7 +572,7 @@ class ParticleFilter:
             self._x = self._x[:, idx].copy()
             total, lp = total[idx], lp[idx]
             spread = self._spread() + 1e-9
-            fixed = np.concatenate([~self.resolved, np.zeros(self._x_sd.size, dtype=bool)])
+            fixed = np.concatenate([~self.resolved, self._x_sd <= 0])
             for _ in range(moves):
                 prop = self._x + spread[:, None] * self.rng.standard_normal(self._x.shape)
                 prop[fixed] = self._x[fixed]
@@ -794,8 +795,12 @@ class ParticleFilter:
         for k, sp in enumerate(specs):
             if sp.kappa is not None and sp.log_norm is not None:
                 kappa[k], vm_norm[k] = sp.kappa, sp.log_norm
+            # the (K, 3, 3) slot holds a Gaussian's Linv or a mount error's rotation (a term
+            # has one of them at most)
             if sp.Linv is not None:
                 Linv[k] = sp.Linv
+            elif sp.mount_R is not None:
+                Linv[k] = sp.mount_R
             if sp.A is not None:
                 A[k] = sp.A
             g_norm[k], b_norm[k] = sp.gauss_log_norm, sp.bingham_log_norm

@@ -81,6 +81,10 @@ CASES = {
     "play errors": ["filter.particles=300", "filter.prior_play_deg=0.1"],
     "imu tilt error states": ["filter.particles=300", "imu.link2.tilt_bias_deg=0.1",
                               "imu.link3.tilt_bias_deg=0.2", "imu.link3.tilt_bias_time=0.5"],
+    "imu mount error states": ["filter.particles=300", "imu.link2.mount_sd_deg=[0.1,0.2,0.3]",
+                               "imu.link2.mount=[0.0,0.0,0.0998,0.995]",
+                               "imu.link3.mount_sd_deg=[0.3,0.0,0.1]",
+                               "imu.link3.mount_error_time=5"],
 }
 
 

@@ -127,6 +127,47 @@ def test_tilt_error_state_rotates_the_residual_back():
     assert FrameOrientation("p", "f", lam).state() is None
 
 
+def test_mount_error_state_turns_the_observation_back_about_the_imus_axes():
+    # an IMU term with a mount error state: the Bingham of (q_obs ⊙ conj(e)) ⊙ Rot(F; x)⁻¹,
+    # e the rotation by R·ε (first order: e = (Rε/2, w)), ε about the IMU's axes each particle
+    # carries, R the configured mount's rotation
+    rng = np.random.default_rng(26)
+    ctx = _ctx(rng)
+    lam = np.array([-3000.0, -3000.0, 0.0, 0.0])
+    q_obs = _unit(rng, 1)[0]
+    mount = _unit(rng, 1)[0]
+    term = FrameOrientation("imu", "f", lam, mount_sd_rad=np.radians([0.1, 0.2, 0.3]),
+                            mount=mount, mount_time_s=100.0)
+    term.bind({"f": 0})
+    term.ticks_at(0.02)
+    sd, rho = term.state()
+    np.testing.assert_allclose(sd, np.radians([0.1, 0.2, 0.3]))
+    np.testing.assert_allclose(rho, np.exp(-0.0002))
+    term.bind_state(4)
+    x = np.zeros((7, N))
+    x[4:] = rng.normal(0.0, 0.01, size=(3, N))
+    ctx.x = x
+    out = np.empty(N)
+    term.loglik(ctx, q_obs, out)
+    v = quat.rotate(mount, x[4:].T) / 2  # R ε / 2, per particle
+    e = np.concatenate([v, np.sqrt(1 - np.sum(v * v, axis=1))[:, None]], axis=1)
+    r = quat.mul(quat.mul(q_obs, quat.conj(e)), quat.conj(ctx.quat[0].T))
+    want = bingham_logpdf(r, np.eye(4), lam)
+    np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+    # ε = 0: the plain term
+    x[4:] = 0.0
+    term.loglik(ctx, q_obs, out)
+    plain = np.empty(N)
+    ref = FrameOrientation("p", "f", lam)
+    ref.bind({"f": 0})
+    ref.loglik(ctx, q_obs, plain)
+    np.testing.assert_allclose(out, plain, rtol=1e-12)
+    with pytest.raises(ValueError, match="cannot be combined"):
+        FrameOrientation("p", "f", lam, tilt_bias_rad=0.001, mount_sd_rad=[0.0, 0.0, 0.001])
+    with pytest.raises(ValueError, match="'mount_sd'"):
+        FrameOrientation("p", "f", lam, mount_sd_rad=[0.0, -1.0, 0.0])
+
+
 def test_full_pose_term_is_gaussian_plus_bingham():
     rng = np.random.default_rng(30)
     ctx = _ctx(rng, frames=1)

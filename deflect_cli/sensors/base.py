@@ -86,7 +86,10 @@ class KernelSpec:
       ``bingham_log_norm``; reads the unit quaternion (4,) xyzw;
     * ``"pose"``: both of the last two; reads the position, then the unit quaternion (7,);
     * ``"bingham_tilt"``: ``"bingham"`` with the observation's slow tilt error carried by the
-      particles, rows ``state_row`` and ``state_row + 1`` (:meth:`Term.state`).
+      particles, rows ``state_row`` and ``state_row + 1`` (:meth:`Term.state`);
+    * ``"bingham_mount"``: ``"bingham"`` with the IMU mount's error carried by the particles,
+      rows ``state_row`` .. ``state_row + 2`` about the IMU's axes, ``mount_R`` (3, 3) the
+      configured mount's rotation.
 
     Frames are indices in the filter's FK, as :meth:`Term.bind` learns them.
     """
@@ -101,6 +104,7 @@ class KernelSpec:
     A: FloatArray | None = None
     bingham_log_norm: float = 0.0
     state_row: int = -1
+    mount_R: FloatArray | None = None
 
 
 class Term(ABC):

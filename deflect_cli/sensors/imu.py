@@ -58,7 +58,7 @@ from deflect_cli.sensors.base import (
     drops,
     unit_rows,
 )
-from deflect_cli.sensors.kernels import bingham_kernel, bingham_tilt_kernel
+from deflect_cli.sensors.kernels import bingham_kernel, bingham_mount_kernel, bingham_tilt_kernel
 from deflect_cli.series import ImuSeries, JointStateSeries, PoseSeries, StreamCounts, TimeSource
 
 #: attitude stages on raw gyro + accelerometer, by ``imu.NAME.orientation``
@@ -102,6 +102,11 @@ class ImuSettings:
     # and correlation time (s)
     tilt_bias_deg: float = key(number(0.0, 10.0), 0.0)
     tilt_bias_time: float = key(number(0.0, lo_open=True), 2.0)
+    # the mount's own error carried by the particles: a rotation about the IMU's x, y, z of
+    # this standard deviation each (deg; 0: none; `deflect calibrate` writes half its fit's
+    # standard errors), a Gauss-Markov process of this correlation time (s: a near-constant)
+    mount_sd_deg: tuple[float, ...] = key(numbers(3, lo=0.0, hi=10.0), (0.0, 0.0, 0.0))
+    mount_error_time: float = key(number(0.0, lo_open=True), 600.0)
 
 
 def _right_product_matrix(c: FloatArray) -> FloatArray:
@@ -120,7 +125,8 @@ class FrameOrientation(Term):
 
     def __init__(self, name: str, frame: str, lam: ArrayLike, M: ArrayLike | None = None,
                  world_from_base: ArrayLike | None = None, tilt_bias_rad: float = 0.0,
-                 tilt_bias_time_s: float = 2.0) -> None:
+                 tilt_bias_time_s: float = 2.0, mount_sd_rad: ArrayLike | None = None,
+                 mount: ArrayLike | None = None, mount_time_s: float = 600.0) -> None:
         lam_arr = np.asarray(lam, dtype=float)
         if lam_arr.shape != (4,) or not np.all(np.isfinite(lam_arr)):
             raise ValueError("'lam' must be 4 finite values (xyzw order)")
@@ -145,13 +151,33 @@ class FrameOrientation(Term):
             raise ValueError("'tilt_bias_time_s' must be a finite number > 0")
         self.tilt_bias_rad = float(tilt_bias_rad)
         self.tilt_bias_time_s = float(tilt_bias_time_s)
+        sd = np.zeros(3) if mount_sd_rad is None else np.asarray(mount_sd_rad, dtype=float)
+        if sd.shape != (3,) or not np.all(np.isfinite(sd) & (sd >= 0)):
+            raise ValueError("'mount_sd' must be 3 finite numbers >= 0")
+        if not (np.isfinite(mount_time_s) and mount_time_s > 0):
+            raise ValueError("'mount_error_time' must be a finite number > 0")
+        if sd.any() and self.tilt_bias_rad > 0:
+            raise ValueError("a mount error state (mount_sd_deg) and a tilt error state "
+                             "(tilt_bias_deg) cannot be combined: set one of them to 0")
+        self.mount_sd = sd
+        self.mount_time_s = float(mount_time_s)
+        # the configured mount's rotation (the IMU's axes to the frame's): the error state is
+        # about the IMU's axes, the kernel rotates it into the frame's
+        mq = np.array([0.0, 0.0, 0.0, 1.0]) if mount is None else np.asarray(mount, float)
+        self._mount_R = np.ascontiguousarray(quat.to_matrix(quat.normalize(mq)))
         self._tick_s = 0.02  # until ticks_at: 50 Hz
 
     def state(self) -> tuple[FloatArray, FloatArray] | None:
         """The tilt error b about the world's x and y (rad), when ``tilt_bias_rad`` > 0: a
         Gauss-Markov process of that standard deviation and correlation time, ρ = exp(−Δt/τ)
         per tick. The observation is then b ⊙ q_true ⊙ (white noise): λ describes the white
-        part only."""
+        part only. Or the mount's error ε about the IMU's x, y, z (rad), when ``mount_sd`` has
+        a non-zero entry: the same process (of ``mount_time_s``); the observation is then the
+        frame's orientation ⊙ exp(R ε) (R the configured mount's rotation) — the fitted mount
+        is off by the fit's own error, which the particles carry instead of the joints."""
+        if self.mount_sd.any():
+            rho = float(np.exp(-self._tick_s / self.mount_time_s))
+            return self.mount_sd.copy(), np.full(3, rho)
         if self.tilt_bias_rad <= 0:
             return None
         rho = float(np.exp(-self._tick_s / self.tilt_bias_time_s))
@@ -168,6 +194,10 @@ class FrameOrientation(Term):
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
         q = obs / np.sqrt(obs @ obs)
+        if self.mount_sd.any() and ctx.x is not None:
+            bingham_mount_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, ctx.x,
+                                 self._state_row, self._mount_R, out, 0, out.shape[0])
+            return
         if self.tilt_bias_rad > 0 and ctx.x is not None:  # else (no particles yet): b = 0
             bingham_tilt_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, ctx.x,
                                 self._state_row, out, 0, out.shape[0])
@@ -176,6 +206,10 @@ class FrameOrientation(Term):
                        out.shape[0])
 
     def kernel(self) -> KernelSpec:
+        if self.mount_sd.any():
+            return KernelSpec("bingham_mount", orientation_frame=self._fidx[0], A=self._A,
+                              bingham_log_norm=self._log_norm, state_row=self._state_row,
+                              mount_R=self._mount_R)
         if self.tilt_bias_rad > 0:
             return KernelSpec("bingham_tilt", orientation_frame=self._fidx[0], A=self._A,
                               bingham_log_norm=self._log_norm, state_row=self._state_row)
@@ -284,6 +318,8 @@ class ImuKind(SensorKind):
             return [FrameOrientation(item.name, item.frame, item.bingham, M,
                                      world_from_base=robot.base_rotation(),
                                      tilt_bias_rad=float(np.radians(item.tilt_bias_deg)),
-                                     tilt_bias_time_s=item.tilt_bias_time)]
+                                     tilt_bias_time_s=item.tilt_bias_time,
+                                     mount_sd_rad=np.radians(item.mount_sd_deg),
+                                     mount=item.mount, mount_time_s=item.mount_error_time)]
         except ValueError as err:
             raise ConfigError(f"imu.{item.name}: {err}") from err

@@ -25,9 +25,9 @@ import numpy as np
 from deflect_cli.fastmath import FLAGS, sincos_half
 
 #: the compiled loop's likelihood kernels, by id (``KernelSpec.kernel``)
-VON_MISES, GAUSSIAN3, BINGHAM, POSE, BINGHAM_TILT = 0, 1, 2, 3, 4
+VON_MISES, GAUSSIAN3, BINGHAM, POSE, BINGHAM_TILT, BINGHAM_MOUNT = 0, 1, 2, 3, 4, 5
 KERNELS = {"von_mises": VON_MISES, "gaussian3": GAUSSIAN3, "bingham": BINGHAM, "pose": POSE,
-           "bingham_tilt": BINGHAM_TILT}
+           "bingham_tilt": BINGHAM_TILT, "bingham_mount": BINGHAM_MOUNT}
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -126,6 +126,33 @@ def bingham_tilt_kernel(quat, f, q, A, log_norm, x, row, out, n0, n1):  # type: 
         o[i] = _quadratic(A, r0, r1, r2, r3) - log_norm
 
 
+@numba.njit(cache=True)  # no fast-math: the same bits standalone and inlined in the loop
+def bingham_mount_kernel(quat, f, q, A, log_norm, x, row, R, out, n0, n1):  # type: ignore[no-untyped-def]
+    """:func:`bingham_kernel` with the IMU's mount error carried by each particle: ε, a
+    rotation vector in the IMU's axes (rad; rows ``row`` .. ``row + 2`` of x), R (3, 3) the
+    configured mount's rotation (IMU axes to the frame's): the observation is the frame's
+    orientation times e = exp(R ε) (first order in ε), so r = (q ⊙ conj(e)) ⊙ conj(quat[f])."""
+    ex = quat[f, 0, n0:n1]
+    ey = quat[f, 1, n0:n1]
+    ez = quat[f, 2, n0:n1]
+    ew = quat[f, 3, n0:n1]
+    e0r = x[row, n0:n1]
+    e1r = x[row + 1, n0:n1]
+    e2r = x[row + 2, n0:n1]
+    o = out[n0:n1]
+    qx, qy, qz, qw = q[0], q[1], q[2], q[3]
+    for i in range(o.shape[0]):
+        a0, a1, a2 = e0r[i], e1r[i], e2r[i]
+        vx = 0.5 * (R[0, 0] * a0 + R[0, 1] * a1 + R[0, 2] * a2)
+        vy = 0.5 * (R[1, 0] * a0 + R[1, 1] * a1 + R[1, 2] * a2)
+        vz = 0.5 * (R[2, 0] * a0 + R[2, 1] * a1 + R[2, 2] * a2)
+        vw = np.sqrt(1.0 - vx * vx - vy * vy - vz * vz)
+        # t = q ⊙ conj(v)
+        tx, ty, tz, tw = _residual(qx, qy, qz, qw, vx, vy, vz, vw)
+        r0, r1, r2, r3 = _residual(tx, ty, tz, tw, ex[i], ey[i], ez[i], ew[i])
+        o[i] = _quadratic(A, r0, r1, r2, r3) - log_norm
+
+
 @numba.njit(cache=True, fastmath=FLAGS)
 def _add_into(out, tmp, n0, n1):  # type: ignore[no-untyped-def]
     o = out[n0:n1]
@@ -150,6 +177,8 @@ def term_kernel(kid, theta, pos, quat, obs, frames, kappa, vm_norm, Linv, g_norm
         bingham_kernel(quat, frames[1], obs[:4], A, b_norm, out, n0, n1)
     elif kid == BINGHAM_TILT:
         bingham_tilt_kernel(quat, frames[1], obs[:4], A, b_norm, x, row, out, n0, n1)
+    elif kid == BINGHAM_MOUNT:  # Linv holds the mount's rotation
+        bingham_mount_kernel(quat, frames[1], obs[:4], A, b_norm, x, row, Linv, out, n0, n1)
     else:  # POSE: the Gaussian, plus the Bingham on the orientation
         gauss3_kernel(pos, frames[0], obs[:3], Linv, g_norm, out, n0, n1)
         bingham_kernel(quat, frames[1], obs[3:7], A, b_norm, tmp, n0, n1)
