@@ -89,6 +89,15 @@ def test_orientation_kernel_is_the_bingham_of_the_residual(seed):
     np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
 
 
+def _plain(ctx: StepContext, q_obs: np.ndarray, lam: np.ndarray) -> np.ndarray:
+    """The IMU term without an error state, on the same particles."""
+    plain = np.empty(N)
+    ref = FrameOrientation("p", "f", lam)
+    ref.bind({"f": 0})
+    ref.loglik(ctx, q_obs, plain)
+    return plain
+
+
 def test_tilt_error_state_rotates_the_residual_back():
     # an IMU term with a tilt error state: the Bingham of conj(b) ⊙ r, b the rotation by the
     # world-frame vector (β_x, β_y, 0) each particle carries (first order: b = (β/2, w))
@@ -116,10 +125,7 @@ def test_tilt_error_state_rotates_the_residual_back():
     # b = 0: the plain term; and without particles yet (no state rows), b = 0 too
     x[3:] = 0.0
     term.loglik(ctx, q_obs, out)
-    plain = np.empty(N)
-    ref = FrameOrientation("p", "f", lam)
-    ref.bind({"f": 0})
-    ref.loglik(ctx, q_obs, plain)
+    plain = _plain(ctx, q_obs, lam)
     np.testing.assert_allclose(out, plain, rtol=1e-12)
     ctx.x = None
     term.loglik(ctx, q_obs, out)
@@ -157,11 +163,7 @@ def test_mount_error_state_turns_the_observation_back_about_the_imus_axes():
     # ε = 0: the plain term
     x[4:] = 0.0
     term.loglik(ctx, q_obs, out)
-    plain = np.empty(N)
-    ref = FrameOrientation("p", "f", lam)
-    ref.bind({"f": 0})
-    ref.loglik(ctx, q_obs, plain)
-    np.testing.assert_allclose(out, plain, rtol=1e-12)
+    np.testing.assert_allclose(out, _plain(ctx, q_obs, lam), rtol=1e-12)
     with pytest.raises(ValueError, match="cannot be combined"):
         FrameOrientation("p", "f", lam, tilt_bias_rad=0.001, mount_sd_rad=[0.0, 0.0, 0.001])
     with pytest.raises(ValueError, match="'mount_sd'"):
