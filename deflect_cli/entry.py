@@ -14,6 +14,7 @@ other ending skips only the module teardown (:func:`_leave`)."""
 from __future__ import annotations
 
 import atexit
+import faulthandler
 import gc
 import importlib.abc
 import importlib.util
@@ -104,6 +105,8 @@ def main() -> None:
     from deflect_cli.resources import map_large_blocks
 
     map_large_blocks()  # a freed large array leaves the resident set (resources.py: why)
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 PID`: every thread's stack on stderr (a hang)
+        faulthandler.register(signal.SIGUSR1, all_threads=True, chain=False)
     signal.signal(signal.SIGINT, _on_sigint)
     sys.unraisablehook = _unraisable
     sys.meta_path.insert(0, _NumbaHook())

@@ -93,7 +93,14 @@ def test_interrupted_at_random_moments(command: str, recording: Path, tmp_path: 
         p = _start(command, recording, out)
         time.sleep(at)
         p.send_signal(signal.SIGINT)
-        _, err = p.communicate(timeout=300)
+        try:
+            _, err = p.communicate(timeout=300)
+        except subprocess.TimeoutExpired:  # hung: its threads' stacks (SIGUSR1), then kill it
+            p.send_signal(signal.SIGUSR1)
+            time.sleep(2)
+            p.kill()
+            _, err = p.communicate()
+            pytest.fail(f"hung after a Ctrl-C at {at:.3f} s; stderr and stacks:\n{err}")
         assert "internal error" not in err and "Traceback" not in err, (at, err)
         # -SIGINT: the signal came while Python was shutting down after the command (which
         # restores the default handler); a shell shows that as 130 too, and the files are done
@@ -227,3 +234,24 @@ def test_an_ordinary_ending_still_joins_threads_and_runs_atexit(code: object, st
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           timeout=60)
     assert (done.returncode, done.stdout, done.stderr) == (status, "buffered thread atexit", err)
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_run_goes_on(recording: Path,
+                                                                 tmp_path: Path) -> None:
+    # `kill -USR1 PID` on a run that seems to hang: where each thread is, on stderr; the run
+    # itself is not disturbed
+    p = _start("run", recording, tmp_path / "out")
+    # once the console script has installed its handler (the caught-signals mask of
+    # /proc/PID/status), while the run is still reading or filtering
+    bit = 1 << (signal.SIGUSR1 - 1)
+    for _ in range(3000):
+        with open(f"/proc/{p.pid}/status") as f:
+            caught = next(int(line.split()[1], 16) for line in f if line.startswith("SigCgt:"))
+        if caught & bit:
+            break
+        time.sleep(0.001)
+    p.send_signal(signal.SIGUSR1)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    assert "most recent call first" in err and 'File "' in err, err
+    assert _check_run(tmp_path / "out", 0, err) == "complete"
