@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import resource
 from pathlib import Path
+from typing import Any
 
 from deflect_cli.errors import ConfigError
 
@@ -96,11 +97,8 @@ def release_freed_memory() -> bool:
     peaks that much higher. Dask's workers trim for the same reason. ``deflect run`` trims after
     reading and after filtering: peak RSS on a 20-minute recording 372 -> 361 MB, on the
     5-minute one of bench_run.py 304 -> 302 MiB (farm-bench medians)."""
-    import ctypes
-
-    try:
-        trim = ctypes.CDLL(None).malloc_trim
-    except (OSError, AttributeError):
+    trim = _libc("malloc_trim")
+    if trim is None:
         return False
     trim(0)
     return True
@@ -123,13 +121,18 @@ def map_large_blocks(threshold: int = MMAP_THRESHOLD) -> bool:
     recording). Measured on that recording's run (farm-bench, 7 runs): peak RSS 300.7 ->
     292.5 MB, wall 0.99x, 0.1 s more system time (fresh pages); 256 KiB: 292 MB, 1.08x wall,
     +0.23 s system; 4 MiB: 294.5 MB."""
+    mallopt = _libc("mallopt")
+    return mallopt is not None and bool(mallopt(-3, int(threshold)))  # M_MMAP_THRESHOLD
+
+
+def _libc(name: str) -> Any:
+    """The C library's function ``name`` (through ctypes), or None where it has none."""
     import ctypes
 
     try:
-        mallopt = ctypes.CDLL(None).mallopt
+        return getattr(ctypes.CDLL(None), name)
     except (OSError, AttributeError):
-        return False
-    return bool(mallopt(-3, int(threshold)))  # M_MMAP_THRESHOLD
+        return None
 
 
 def _gib(n: float) -> str:

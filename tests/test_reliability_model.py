@@ -80,24 +80,34 @@ def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
     assert revolute_joints(urdf) == ["j1", "finger1"]
 
 
+def _heap_script(needs: str, body: str) -> int:
+    """Run ``body`` in a fresh interpreter with ``rss()`` (MiB resident) and ``libc`` (malloc
+    returning a pointer) defined; the MiB it prints. Skips where the C library lacks
+    ``needs``."""
+    import ctypes
+    import subprocess
+    import sys
+
+    if not hasattr(ctypes.CDLL(None), needs):
+        pytest.skip(f"no {needs} in this C library")
+    script = ("import ctypes\n"
+              "def rss():\n"
+              "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
+              "libc = ctypes.CDLL(None)\n"
+              "libc.malloc.restype = ctypes.c_void_p\n" + body)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          check=False)
+    assert done.returncode == 0, done.stderr
+    return int(done.stdout)
+
+
 @pytest.mark.parametrize("mapped", [False, True])
 def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
     # glibc: after a 4 MB block is freed, 1 MB blocks come from the heap, and the 128 KB
     # blocks allocated between them keep their pages resident once they are freed; with
     # map_large_blocks they are mapped apart and leave the resident set when freed
-    import ctypes
-    import subprocess
-    import sys
-
-    if not hasattr(ctypes.CDLL(None), "mallopt"):
-        pytest.skip("no mallopt in this C library")
-    script = (
-        "import ctypes\n"
+    freed = _heap_script("mallopt", (
         "from deflect_cli.resources import map_large_blocks\n"
-        "def rss():\n"
-        "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
-        "libc = ctypes.CDLL(None)\n"
-        "libc.malloc.restype = ctypes.c_void_p\n"
         f"assert map_large_blocks() if {mapped} else True\n"
         "big = libc.malloc(4 << 20)\n"
         "ctypes.memset(big, 1, 4 << 20)\n"
@@ -110,32 +120,18 @@ def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
         "before = rss()\n"
         "for b in blocks:\n"
         "    libc.free(ctypes.c_void_p(b))\n"
-        "print(before - rss())\n")
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          check=False)
-    assert done.returncode == 0, done.stderr
+        "print(before - rss())\n"))
     if mapped:
-        assert int(done.stdout) >= 40, done.stdout
+        assert freed >= 40, freed
     else:  # the behaviour the call is there for (if a C library stops doing this, drop it)
-        assert int(done.stdout) <= 8, done.stdout
+        assert freed <= 8, freed
 
 
 def test_freed_memory_is_handed_back_where_the_c_library_can():
     # glibc's malloc_trim: 64 MB freed into malloc's heap (mallopt: blocks from the heap, not
     # mapped apart, and no trimming by free itself) leave the resident set once trimmed
-    import ctypes
-    import subprocess
-    import sys
-
-    if not hasattr(ctypes.CDLL(None), "malloc_trim"):
-        pytest.skip("no malloc_trim in this C library")
-    script = (
-        "import ctypes\n"
+    freed = _heap_script("malloc_trim", (
         "from deflect_cli.resources import release_freed_memory\n"
-        "def rss():\n"
-        "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
-        "libc = ctypes.CDLL(None)\n"
-        "libc.malloc.restype = ctypes.c_void_p\n"
         "assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)  # M_MMAP_, M_TRIM_\n"
         "blocks = [libc.malloc(1 << 20) for _ in range(64)]\n"
         "for b in blocks:\n"
@@ -144,8 +140,5 @@ def test_freed_memory_is_handed_back_where_the_c_library_can():
         "    libc.free(ctypes.c_void_p(b))\n"
         "before = rss()\n"
         "assert release_freed_memory()\n"
-        "print(before - rss())\n")
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          check=False)
-    assert done.returncode == 0, done.stderr
-    assert int(done.stdout) >= 48, done.stdout
+        "print(before - rss())\n"))
+    assert freed >= 48, freed
