@@ -105,15 +105,6 @@ def _near_ticks(stamp_ns: np.ndarray, tick_ns: np.ndarray, offset_s: float,
     return keep
 
 
-#: the fraction of a mount's standard errors that its error state gets (CalibrateResult.
-#: fragment). Measured with benchmarks/calibrated_coverage.py (5° mounts, 20 ms, a 3 mm marker,
-#: 5 seeds of arm4, UR5 and Panda: 75 joint-seeds), the joints' RMS over all of them without →
-#: with the state: 1: 0.095 → 0.078° (12 joint-seeds worse by more than 0.02°, 17 better);
-#: 0.5: 0.074° (6 worse, 17 better, none covered below 90 %; a second run, the particles on
-#: another path: 0.085°, 6 worse, 9 better, 2 below 90 %); 0.25: 0.079° (5 worse, 10 better)
-MOUNT_SD_FRACTION = 0.5
-
-
 @dataclass
 class CalibrateResult:
     """What ``deflect calibrate`` computed."""
@@ -140,15 +131,10 @@ class CalibrateResult:
         misses — is the filter's to estimate, not noise). Then the filter's intervals cover
         what the residuals show.
 
-        Each fitted mount also gets its uncertainty, as an error state the filter's particles
-        carry (``imu.NAME.mount_sd_deg``): :data:`MOUNT_SD_FRACTION` of the fit's standard
-        error about each IMU axis (an undetermined axis: 0)."""
+        The mounts' uncertainty is not written as an error state (``imu.NAME.mount_sd_deg``):
+        half the fit's standard errors helped with a 3 mm marker and harmed with a 10 mm one
+        (README, Calibration)."""
         frag = self.result.config_fragment(include_undetermined=False)
-        for name, se in self.result.mount_se_deg.items():
-            if f"imu.{name}.mount" in frag:
-                frag[f"imu.{name}.mount_sd_deg"] = [
-                    round(MOUNT_SD_FRACTION * float(v), 6) if np.isfinite(v) else 0.0
-                    for v in se]
         kappa = self.result.autocorrelation_ticks
         for key, value in list(frag.items()):
             parts = key.split(".")

@@ -103,8 +103,8 @@ class ImuSettings:
     tilt_bias_deg: float = key(number(0.0, 10.0), 0.0)
     tilt_bias_time: float = key(number(0.0, lo_open=True), 2.0)
     # the mount's own error carried by the particles: a rotation about the IMU's x, y, z of
-    # this standard deviation each (deg; 0: none; `deflect calibrate` writes half its fit's
-    # standard errors), a Gauss-Markov process of this correlation time (s: a near-constant)
+    # this standard deviation each (deg; 0: none; calibration.json's mount_se_deg is the fit's
+    # own), a Gauss-Markov process of this correlation time (s: a near-constant)
     mount_sd_deg: tuple[float, ...] = key(numbers(3, lo=0.0, hi=10.0), (0.0, 0.0, 0.0))
     mount_error_time: float = key(number(0.0, lo_open=True), 600.0)
 
