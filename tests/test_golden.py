@@ -1,8 +1,9 @@
 """Refactors keep results: the same recording, config and seed give the same estimate.csv.
 
-The hash must stay equal through any change that claims not to alter results. A change that
-alters results on purpose (new defaults, a new sampler, regenerated sample logs) updates it in
-the same commit and says why, here:
+The pin (``golden_estimate.npz``, the columns below; until fe2012e2… the sha256 of their CSV
+text) must hold through any change that claims not to alter results. A change that alters
+results on purpose (new defaults, a new sampler, regenerated sample logs) pins again in the
+same commit (``python -m tests.test_golden``) and says why, here:
 
 * 377582a5…: before the architecture change (sensor kinds as a registry); unchanged by it.
 * 214e3812…: the compiled kernels keep NaN/inf semantics (fast-math without ``nnan``/``ninf``),
@@ -37,11 +38,22 @@ the same commit and says why, here:
 * fe2012e2…: the estimate's per-tick deviation from its posture-dependent part smoothed
   (``filter.smooth_s``, default 1 s); with ``filter.smooth_s = 0`` the code gives f1b1727b…
   still.
+* golden_estimate.npz (was fe2012e2…): the same code; the pin became the values, within
+  1e-11 (ESS and log-evidence 1e-9), instead of their text's hash, because the last bits depend
+  on the machine: OpenBLAS chooses its kernels by CPU (DYNAMIC_ARCH), and the attitude stage's
+  and the smoothing's matrix products follow. On a Zen 3 machine the hash was 1176bfa4…, where
+  the earlier pins' machine gave fe2012e2…; there, OpenBLAS's Prescott kernels instead of its
+  Zen ones moved the angles by up to 2.7e-15 rad, ESS by 2.5e-11, the log-evidence by 3.4e-13
+  (numba's code for another CPU, and numpy without its AVX2 loops, by nothing). A change of
+  one particle's ancestor at one tick moves the estimate by far more than these tolerances.
 """
 
 from __future__ import annotations
 
-import hashlib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
 
 from deflect_cli import pipeline
 from deflect_cli.config import load_config
@@ -54,13 +66,29 @@ for _j in ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_p
     PINNED_COLUMNS += [_j, f"{_j}_lo", f"{_j}_hi", f"{_j}_ref"]
 PINNED_COLUMNS += ["grasp_point_x", "grasp_point_y", "grasp_point_z", "ess",
                    "log_evidence_step"]
-PINNED_SHA256 = "fe2012e2e33d7b72ebb6a9094cef5f68935f96e723c99bccb6de0c66553f1c5d"
+PIN = Path(__file__).with_name("golden_estimate.npz")
+#: how far a machine's last bits may move a value (see above); angles, positions, times: 1e-11
+TOLERANCE = {"ess": 1e-9, "log_evidence_step": 1e-9}
 
 
-def test_estimate_is_bit_identical_to_the_pinned_one():
+def _estimate() -> pd.DataFrame:
     cfg = load_config(ROOT / "configs" / "arm4_imu_ee.toml",
                       ["report.plots=false", "filter.particles=256", "filter.seed=3"])
-    out = pipeline.run(cfg, ROOT / "sample_logs" / "arm4.mcap")
-    text = out.estimate[PINNED_COLUMNS].to_csv(index=False, float_format="%.17g")
-    assert len(out.estimate) == 2000
-    assert hashlib.sha256(text.encode()).hexdigest() == PINNED_SHA256
+    return pipeline.run(cfg, ROOT / "sample_logs" / "arm4.mcap").estimate
+
+
+def test_estimate_equals_the_pinned_one():
+    est = _estimate()
+    assert len(est) == 2000
+    with np.load(PIN) as pin:
+        assert sorted(pin.files) == sorted(PINNED_COLUMNS)
+        np.testing.assert_array_equal(est["stamp_ns"].to_numpy(), pin["stamp_ns"])
+        for c in PINNED_COLUMNS[1:]:
+            np.testing.assert_allclose(est[c].to_numpy(), pin[c], rtol=0,
+                                       atol=TOLERANCE.get(c, 1e-11), err_msg=c)
+
+
+if __name__ == "__main__":  # pin again: python -m tests.test_golden
+    e = _estimate()
+    np.savez_compressed(PIN, **{c: e[c].to_numpy() for c in PINNED_COLUMNS})
+    print(f"pinned {len(e)} rows of {len(PINNED_COLUMNS)} columns in {PIN}")
