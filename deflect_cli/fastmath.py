@@ -70,6 +70,31 @@ def _f64_from_bits(typingctx, b):  # type: ignore[no-untyped-def]
     return sig, codegen
 
 
+@intrinsic
+def _bits_from_f64(typingctx, x):  # type: ignore[no-untyped-def]
+    """The int64 whose bits are the float64 x's IEEE bits."""
+    sig = types.int64(types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return sig, codegen
+
+
+#: 2^52 + 1023: an integer n in [−1023, 2^52 − 1023) added to it lands, exactly, as n + 1023 in its
+#: low mantissa bits (its bits minus _POW52_BITS)
+_POW52_BIAS = 4503599627370496.0 + 1023.0
+_POW52_BITS = np.int64(0x4330000000000000)
+
+
+@numba.njit(inline="always")
+def _pow2(n):  # type: ignore[no-untyped-def]
+    # 2^n for an integer-valued float64 n in [−1022, 1023], by its exponent bits: an add, an
+    # integer subtract and a shift, which vectorise on AVX2 (float64 → int64 does not before
+    # AVX-512: a scalar conversion per value, ~20 % of exp's time)
+    return _f64_from_bits((_bits_from_f64(n + _POW52_BIAS) - _POW52_BITS) << 52)
+
+
 @numba.njit(inline="always", fastmath=EXP_FLAGS)
 def exp(x):  # type: ignore[no-untyped-def]
     """e^x within 0.9 ulp (libm: 0.5), subnormal results included; 0 below −745.2, NaN for NaN;
@@ -87,7 +112,6 @@ def exp(x):  # type: ignore[no-untyped-def]
         1.0 / 720 + r * (1.0 / 5040 + r * (1.0 / 40320 + r * (1.0 / 362880 + r * (
             1.0 / 3628800 + r * (1.0 / 39916800 + r * (1.0 / 479001600 + r * (
                 1.0 / 6227020800)))))))))))))
-    k = np.int64(n)
-    k1 = k >> 1
-    v = p * _f64_from_bits((k1 + 1023) << 52) * _f64_from_bits((k - k1 + 1023) << 52)
+    n1 = np.floor(0.5 * n)  # n = n1 + (n − n1), each half within the normal range
+    v = p * _pow2(n1) * _pow2(n - n1)
     return v if x == x else x

@@ -569,7 +569,9 @@ def hist_block(d, w, lo_v, hi_v, bins, hist, b, n0, n1):  # type: ignore[no-unty
         dv = d[j, n0:n1]
         bv = bins[j, n0:n1]
         for i in range(dv.shape[0]):
-            bv[i] = int((dv[i] - lo) * scale)
+            # in [0, HIST_BINS]: through int32, whose conversion vectorises (int64's does
+            # not before AVX-512); the same truncation
+            bv[i] = np.int32((dv[i] - lo) * scale)
         for i in range(dv.shape[0]):
             h[bv[i]] += wv[i]
 

@@ -218,9 +218,13 @@ def _strata_into(weights, U, cum, up, out):  # type: ignore[no-untyped-def]
     for i in range(N):
         out[i] = 0
     one = np.uint64(1)
+    prev = np.uint64(N)
+    run = 0
     for j in range(M - 1):
         cj = cum[j]
-        g = np.uint64(cj * scale)  # 0 ≤ g ≤ N: c[j] ≤ total (unsigned: no index wrapping)
+        # 0 ≤ g ≤ N: c[j] ≤ total; converted through int64 (one instruction, where uint64's
+        # is several), then unsigned: no index wrapping
+        g = np.uint64(np.int64(cj * scale))
         n = g + np.uint64(up[g + one] <= cj)
         if not ((up[g] <= cj) & (cj < up[g + 2 * one])):
             while up[n] > cj:
@@ -229,7 +233,11 @@ def _strata_into(weights, U, cum, up, out):  # type: ignore[no-untyped-def]
                 n += one
         if n >= N:  # so are the rest: n_j ascends
             break
-        out[n] += 1
+        # the count of n: the j's of one n are consecutive (n_j ascends), so the count runs in
+        # a register and is stored, never loaded back (out[n] += 1 waited on its last store)
+        run = run * (n == prev) + 1
+        out[n] = run
+        prev = n
     run = 0
     for i in range(N):
         run += out[i]
