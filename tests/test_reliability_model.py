@@ -103,14 +103,17 @@ def _heap_script(needs: str, body: str) -> int:
 
 @pytest.mark.parametrize("mapped", [False, True])
 def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
-    # glibc: after a 4 MB block is freed, 1 MB blocks come from the heap, and the 128 KB
-    # blocks allocated between them keep their pages resident once they are freed; with
-    # map_large_blocks they are mapped apart and leave the resident set when freed
+    # glibc: after a mapped 24 MB block is freed, 1 MB blocks come from the heap, and the
+    # 128 KB blocks allocated between them keep their pages resident once they are freed;
+    # with map_large_blocks they are mapped apart and leave the resident set when freed. The
+    # big block must be mapped (bit 2 of its chunk's size word): one served from the heap's
+    # free top (a 4 MB one was, once, in a whole-suite run) leaves glibc's threshold as it was
     freed = _heap_script("mallopt", (
         "from deflect_cli.resources import map_large_blocks\n"
         f"assert map_large_blocks() if {mapped} else True\n"
-        "big = libc.malloc(4 << 20)\n"
-        "ctypes.memset(big, 1, 4 << 20)\n"
+        "big = libc.malloc(24 << 20)\n"
+        "assert ctypes.c_size_t.from_address(big - 8).value & 2, 'not mapped'\n"
+        "ctypes.memset(big, 1, 24 << 20)\n"
         "libc.free(ctypes.c_void_p(big))\n"
         "blocks, small = [], []\n"
         "for _ in range(48):\n"
