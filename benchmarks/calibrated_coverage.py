@@ -82,11 +82,17 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
                   if fit.is_determined(f"robot.compliance.{j}") and true["compliance"].get(j)}
     ok = np.isfinite(truth).all(axis=1)  # ticks with a true value to score
     inside = (np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12)[ok]
+    # the factor by which each interval would have to be scaled about the mean to hold the
+    # truth at 95 % of the ticks (1: as wide as needed; below 1: wider than needed)
+    err = wrap(truth - res.mean)[ok]
+    side = np.where(err > 0, (res.hi - res.mean)[ok], (res.mean - res.lo)[ok])
+    need = np.abs(err) / np.maximum(side, 1e-12)
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
             "sampled": sampled,
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
             "half_width_deg": np.degrees(np.mean(res.hi - res.lo, axis=0)) / 2,
             "coverage": inside.mean(axis=0), "mount_err_deg": mount_err,
+            "scale_needed": np.quantile(need, 0.95, axis=0),
             "compliance_ratio": compliance}
 
 
@@ -126,10 +132,10 @@ def main() -> None:
         mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
         joints = mine[0]["joints"]
         print(f"\n{robot}: per sampled joint, coverage of the 95 % interval (RMS error, "
-              "interval half-width, deg)")
+              "interval half-width, deg; the scale the interval would need for 95 %)")
         for r in mine:
             cells = [f"{j}: {r['coverage'][k]:.3f} ({r['rms_deg'][k]:.2f}, "
-                     f"{r['half_width_deg'][k]:.2f})"
+                     f"{r['half_width_deg'][k]:.2f}, x{r['scale_needed'][k]:.2f})"
                      for k, j in enumerate(joints) if r["sampled"][k]]
             every += [float(r["coverage"][k]) for k in range(len(joints)) if r["sampled"][k]]
             print(f"  seed {r['seed']}  " + "; ".join(cells))
