@@ -39,9 +39,10 @@ then the resampling uniforms), always on one thread before the parallel parts, s
 not depend on the thread count.
 
 Threads (``filter.threads``): with ``parallel`` the block loops are numba ``prange`` loops
-(blocks in any order on any thread; each block's FK has its own work area), and the interval's
-quantiles run a joint per thread; the serial parts are the draws, the resampling and the
-blocks' sums in order. Results are the same bits for any thread count.
+(blocks in any order on any thread; each block's FK has its own work area), the interval's
+quantiles run a joint per thread and the static errors' move a row per thread; the serial parts
+are the draws, the resampling's ancestors and the blocks' sums in order. Results are the same
+bits for any thread count.
 
 Conventions: particles (R, N) with R = m + the compliance errors (rows m..) + the terms' own
 state rows (``Term.state``, after those; a Bingham term with a tilt error reads its two rows),
@@ -300,22 +301,29 @@ def rejuvenate(x, w, m, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
     ``prior_bend_deg`` at the largest torque) and the data pin a compliance error far below it,
     so such a jitter was a random walk of the error at the prior's scale, which a precise
     marker then pushed about tick by tick (arm4, 3 mm marker: link2 0.06° → 0.11° RMS)."""
+    for i in range(e_sd.shape[0]):
+        rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
+
+
+@numba.njit(cache=True)
+def rejuvenate_row(x, w, m, i, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
+    """:func:`rejuvenate` of static error i alone (rows are independent: the compiled loop
+    runs them on its threads; each row's sums in order, so the same bits)."""
     a = np.sqrt(1.0 - E_H * E_H)
     N = w.shape[0]
-    for i in range(e_sd.shape[0]):
-        xr = x[m + i]
-        mu = 0.0
-        for n in range(N):
-            mu += w[n] * xr[n]
-        v = 0.0
-        for n in range(N):
-            d = xr[n] - mu
-            v += w[n] * d * d
-        s2 = e_sd[i] * e_sd[i]
-        growth = E_GROW * min(max(1.0 - v / s2, 0.0), 1.0)
-        e_c[i] = (1.0 - a) * mu
-        # the draws are N(0, 0.01²) (filter.predict): steps scaled by 100
-        e_step[i] = 100.0 * np.sqrt(v * (E_H * E_H + growth) + E_WALK * E_WALK * s2)
+    xr = x[m + i]
+    mu = 0.0
+    for n in range(N):
+        mu += w[n] * xr[n]
+    v = 0.0
+    for n in range(N):
+        d = xr[n] - mu
+        v += w[n] * d * d
+    s2 = e_sd[i] * e_sd[i]
+    growth = E_GROW * min(max(1.0 - v / s2, 0.0), 1.0)
+    e_c[i] = (1.0 - a) * mu
+    # the draws are N(0, 0.01²) (filter.predict): steps scaled by 100
+    e_step[i] = 100.0 * np.sqrt(v * (E_H * E_H + growth) + E_WALK * E_WALK * s2)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -697,6 +705,14 @@ def gather_block(x, idx, out, n0, n1):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True)
+def uniform_block(w, logw, w_uniform, logw_uniform, n0, n1):  # type: ignore[no-untyped-def]
+    """The weights after resampling, 1/N (and log 1/N), in block n0..n1−1."""
+    for i in range(n0, n1):
+        w[i] = w_uniform
+        logw[i] = logw_uniform
+
+
+@numba.njit(cache=True)
 def log_block(w, logw, n0, n1):  # type: ignore[no-untyped-def]
     """log w in block n0..n1−1 (a zero weight is −inf, by design)."""
     v = w[n0:n1]
@@ -849,7 +865,10 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                 g[k] = coef[t, k]
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
-        if e_sd.shape[0]:
+        if parallel:
+            for i in numba.prange(e_sd.shape[0]):
+                rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
+        elif e_sd.shape[0]:
             rejuvenate(x, w, m, e_sd, e_step, e_c)
         draw_words(bitgen, words, m * N)
         if E:
@@ -938,15 +957,18 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                 for b in numba.prange(nb):
                     n0 = b * BLOCK
                     gather_block(x, idx, x_spare, n0, min(N, n0 + BLOCK))
+                    uniform_block(w, logw, w_uniform, logw_uniform, n0, min(N, n0 + BLOCK))
             else:
                 for b in range(nb):
                     n0 = b * BLOCK
                     gather_block(x, idx, x_spare, n0, min(N, n0 + BLOCK))
+                    uniform_block(w, logw, w_uniform, logw_uniform, n0, min(N, n0 + BLOCK))
             x, x_spare = x_spare, x
             swapped = not swapped
-            for n in range(N):
-                w[n] = w_uniform
-                logw[n] = logw_uniform
+        elif parallel:
+            for b in numba.prange(nb):
+                n0 = b * BLOCK
+                log_block(w, logw, n0, min(N, n0 + BLOCK))
         else:
             for b in range(nb):
                 n0 = b * BLOCK

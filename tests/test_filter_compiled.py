@@ -100,9 +100,11 @@ def test_compiled_loop_equals_the_python_steps(recording, monkeypatch, case):
         assert compiled.compliance_error and compiled.play_error
 
 
-def test_threads_change_nothing(recording, monkeypatch):
-    # three blocks of particles (the last one partial), in parallel or not
-    sets = [f"filter.particles={2 * filterloop.BLOCK + 123}"]
+@pytest.mark.parametrize("more", [[], ["filter.resample_below=0.5", "filter.prior_play_deg=0.1"]])
+def test_threads_change_nothing(recording, monkeypatch, more):
+    # three blocks of particles (the last one partial), in parallel or not; the static errors'
+    # rows (compliance, and play) moved a row per thread; ticks without resampling
+    sets = [f"filter.particles={2 * filterloop.BLOCK + 123}", *more]
     one = _run(recording, monkeypatch, sets, threads=1)
     two = _run(recording, monkeypatch, sets, threads=2)
     ref = _run(recording, monkeypatch, sets, compiled=False)
