@@ -103,6 +103,29 @@ def bench_compiled(robot: RobotModel, N: int, threads: int, ticks: int,
     return float(np.max(rates)), float(np.median(rates)), float(np.median(first))
 
 
+def bench_threads_paired(robot: RobotModel, N: int, ticks: int, pairs: int
+                         ) -> tuple[float, float, float]:
+    """Two threads against one at N as pairs of runs (one thread, then two, ``pairs`` times):
+    the median, smallest and largest of the pairs' ratios of steps/s. This VM's speed drifts
+    from minute to minute; a ratio of two runs a second apart follows it less than the ratio of
+    two medians taken a minute apart."""
+    obs = observations(robot)
+    reference = np.tile(obs[0], (ticks + 1, 1))
+    rows = [np.tile(o, (ticks + 1, 1)) for o in obs]
+    ratios = []
+    for _ in range(pairs):
+        rate = {}
+        for threads in (1, 2):
+            pf = ParticleFilter(robot, _terms(), FilterSettings(particles=N, seed=0,
+                                                                threads=threads))
+            pf.run(reference[:1], [r[:1] for r in rows])
+            t0 = time.perf_counter()
+            pf.run(reference[1:], [r[1:] for r in rows])
+            rate[threads] = ticks / (time.perf_counter() - t0)
+        ratios.append(rate[2] / rate[1])
+    return float(np.median(ratios)), float(np.min(ratios)), float(np.max(ratios))
+
+
 class LoopFilter:
     """The same filter written the straightforward way: one Pinocchio call per particle."""
 
@@ -174,6 +197,9 @@ def main() -> None:
               f"tempered tick {1e3 * first:.1f} ms)")
     if (16384, 2) in compiled:
         print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one")
+        med, lo, hi = bench_threads_paired(robot, 16384, 500, 2 * args.repeats + 1)
+        print(f"  two threads at N = 16384, {2 * args.repeats + 1} pairs of runs (one thread, "
+              f"then two): {med:.2f}x median ({lo:.2f}-{hi:.2f})")
     print("deflect ParticleFilter.step (Python step loop), same terms")
     rates = {}
     for N in (256, 2048, 16384):
