@@ -80,10 +80,10 @@ def test_mimic_joint_is_not_a_state_joint(tmp_path: Path) -> None:
     assert revolute_joints(urdf) == ["j1", "finger1"]
 
 
-def _heap_script(needs: str, body: str) -> int:
+def _heap_script(needs: str, body: str) -> list[int]:
     """Run ``body`` in a fresh interpreter with ``rss()`` (MiB resident) and ``libc`` (malloc
-    returning a pointer) defined; the MiB it prints. Skips where the C library lacks
-    ``needs``."""
+    returning a pointer) defined; the integers it prints (MiB, counts). Skips where the C
+    library lacks ``needs``."""
     import ctypes
     import subprocess
     import sys
@@ -98,21 +98,23 @@ def _heap_script(needs: str, body: str) -> int:
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                           check=False)
     assert done.returncode == 0, done.stderr
-    return int(done.stdout)
+    return [int(v) for v in done.stdout.split()]
 
 
 @pytest.mark.parametrize("mapped", [False, True])
 def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
-    # glibc: after a mapped 24 MB block is freed, 1 MB blocks come from the heap, and the
-    # 128 KB blocks allocated between them keep their pages resident once they are freed;
-    # with map_large_blocks they are mapped apart and leave the resident set when freed. The
-    # big block must be mapped (bit 2 of its chunk's size word): one served from the heap's
-    # free top (a 4 MB one was, once, in a whole-suite run) leaves glibc's threshold as it was
-    freed = _heap_script("mallopt", (
+    # glibc: after a mapped 24 MB block is freed, its mmap threshold is 24 MB and 1 MB blocks
+    # come from the heap, where a freed block stays resident unless it ends up next to the
+    # heap's top (how the heap lies decides; a whole-suite run once saw all 48 trimmed); with
+    # map_large_blocks each is mapped apart (bit 2 of its chunk's size word) and leaves the
+    # resident set when freed
+    count, freed = _heap_script("mallopt", (
         "from deflect_cli.resources import map_large_blocks\n"
         f"assert map_large_blocks() if {mapped} else True\n"
+        "def is_mapped(p):\n"
+        "    return bool(ctypes.c_size_t.from_address(p - 8).value & 2)\n"
         "big = libc.malloc(24 << 20)\n"
-        "assert ctypes.c_size_t.from_address(big - 8).value & 2, 'not mapped'\n"
+        "assert is_mapped(big)\n"
         "ctypes.memset(big, 1, 24 << 20)\n"
         "libc.free(ctypes.c_void_p(big))\n"
         "blocks, small = [], []\n"
@@ -120,20 +122,21 @@ def test_large_blocks_are_mapped_apart_and_unmapped_when_freed(mapped):
         "    blocks.append(libc.malloc(1 << 20))\n"
         "    ctypes.memset(blocks[-1], 1, 1 << 20)\n"
         "    small.append(libc.malloc(128 << 10))\n"
+        "count = sum(is_mapped(b) for b in blocks)\n"
         "before = rss()\n"
         "for b in blocks:\n"
         "    libc.free(ctypes.c_void_p(b))\n"
-        "print(before - rss())\n"))
+        "print(count, before - rss())\n"))
     if mapped:
-        assert freed >= 40, freed
+        assert count == 48 and freed >= 40, (count, freed)
     else:  # the behaviour the call is there for (if a C library stops doing this, drop it)
-        assert freed <= 8, freed
+        assert count == 0, count
 
 
 def test_freed_memory_is_handed_back_where_the_c_library_can():
     # glibc's malloc_trim: 64 MB freed into malloc's heap (mallopt: blocks from the heap, not
     # mapped apart, and no trimming by free itself) leave the resident set once trimmed
-    freed = _heap_script("malloc_trim", (
+    [freed] = _heap_script("malloc_trim", (
         "from deflect_cli.resources import release_freed_memory\n"
         "assert libc.mallopt(-3, 1 << 30) and libc.mallopt(-1, 1 << 30)  # M_MMAP_, M_TRIM_\n"
         "blocks = [libc.malloc(1 << 20) for _ in range(64)]\n"
