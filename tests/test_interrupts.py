@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -34,12 +35,26 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _start(command: str, log: Path, out: Path) -> subprocess.Popen[str]:
+@pytest.fixture(scope="module")
+def kernel_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of numba's kernel cache that only this module's commands use. In the shared one,
+    a process of the other test worker saving its own overloads of a kernel can replace the
+    index that holds ours (numba writes a function's whole index, the last writer's); every cut
+    then compiled afresh and was interrupted in the compiler (a clean clone's run: 20 cuts,
+    nothing but "nothing"), so none saved it either."""
+    shared = Path(os.environ["NUMBA_CACHE_DIR"])  # deflect-DIGEST, set by deflect's import
+    private = tmp_path_factory.mktemp("numba") / shared.name
+    if shared.is_dir():
+        shutil.copytree(shared, private)
+    return private
+
+
+def _start(command: str, log: Path, out: Path, cache: Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [DEFLECT, command, str(CONFIG), str(log), "-o", str(out), "--set",
          "filter.particles=1024", "--set", "report.plots=false"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONFAULTHANDLER": "0"})
+        env={**os.environ, "PYTHONFAULTHANDLER": "0", "NUMBA_CACHE_DIR": str(cache)})
 
 
 def _check_run(out: Path, code: int, err: str) -> str:
@@ -77,20 +92,34 @@ def _check_compare(out: Path, code: int, err: str) -> str:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("command", ["run", "compare"])
-def test_interrupted_at_random_moments(command: str, recording: Path, tmp_path: Path) -> None:
+def test_interrupted_at_random_moments(command: str, recording: Path, tmp_path: Path,
+                                      kernel_cache: Path) -> None:
     check = _check_run if command == "run" else _check_compare
+    # once to compile what the copied cache lacks (a clean clone's first run), then timed
+    p = _start(command, recording, tmp_path / "warm", kernel_cache)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err
     t0 = time.perf_counter()
-    p = _start(command, recording, tmp_path / "whole")
+    p = _start(command, recording, tmp_path / "whole", kernel_cache)
     _, err = p.communicate(timeout=300)
     whole = time.perf_counter() - t0
     assert p.returncode == 0, err
     assert check(tmp_path / "whole", 0, err) == "complete"
 
     rng = np.random.default_rng(11)
-    seen = []
-    for k, at in enumerate(rng.uniform(0.1, 1.05 * whole, MOMENTS)):
+    moments = list(rng.uniform(0.1, 1.05 * whole, MOMENTS))
+    if command == "run":
+        # and more within the filtering (the command's last run_time_s, ~1 s of a ~3 s
+        # process: 20 moments over the whole missed it about one run in four), used only
+        # until one of them gives a partial result
+        run_time = json.loads((tmp_path / "whole" / "summary.json").read_text())["run_time_s"]
+        moments += list(rng.uniform(whole - 0.8 * run_time, whole - 0.1 * run_time, 10))
+    seen: list[str] = []
+    for k, at in enumerate(moments):
+        if k >= MOMENTS and "partial" in seen:
+            break
         out = tmp_path / f"cut{k}"
-        p = _start(command, recording, out)
+        p = _start(command, recording, out, kernel_cache)
         time.sleep(at)
         p.send_signal(signal.SIGINT)
         try:
@@ -237,10 +266,11 @@ def test_an_ordinary_ending_still_joins_threads_and_runs_atexit(code: object, st
 
 
 def test_sigusr1_prints_every_threads_stack_and_the_run_goes_on(recording: Path,
-                                                                 tmp_path: Path) -> None:
+                                                                 tmp_path: Path,
+                                                                 kernel_cache: Path) -> None:
     # `kill -USR1 PID` on a run that seems to hang: where each thread is, on stderr; the run
     # itself is not disturbed
-    p = _start("run", recording, tmp_path / "out")
+    p = _start("run", recording, tmp_path / "out", kernel_cache)
     # once the console script has installed its handler (the caught-signals mask of
     # /proc/PID/status), while the run is still reading or filtering
     bit = 1 << (signal.SIGUSR1 - 1)
