@@ -39,9 +39,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def kernel_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A copy of numba's kernel cache that only this module's commands use. In the shared one,
     a process of the other test worker saving its own overloads of a kernel can replace the
-    index that holds ours (numba writes a function's whole index, the last writer's); every cut
-    then compiled afresh and was interrupted in the compiler (a clean clone's run: 20 cuts,
-    nothing but "nothing"), so none saved it either."""
+    index that holds ours (numba writes a function's whole index: the last writer's wins);
+    every cut would then compile afresh, be interrupted in the compiler and save nothing."""
     shared = Path(os.environ["NUMBA_CACHE_DIR"])  # deflect-DIGEST, set by deflect's import
     private = tmp_path_factory.mktemp("numba") / shared.name
     if shared.is_dir():
