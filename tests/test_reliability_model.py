@@ -85,6 +85,7 @@ def _heap_script(needs: str, body: str) -> list[int]:
     returning a pointer) defined; the integers it prints (MiB, counts). Skips where the C
     library lacks ``needs``."""
     import ctypes
+    import os
     import subprocess
     import sys
 
@@ -95,8 +96,13 @@ def _heap_script(needs: str, body: str) -> list[int]:
               "    return int(open('/proc/self/statm').read().split()[1]) * 4096 >> 20\n"
               "libc = ctypes.CDLL(None)\n"
               "libc.malloc.restype = ctypes.c_void_p\n" + body)
+    # glibc's own defaults: without the variables that fix its thresholds (Dask's nannies
+    # leave MALLOC_TRIM_THRESHOLD_ in their parent's environment, which ends glibc's dynamic
+    # mmap threshold: every 1 MB block was mapped apart without map_large_blocks)
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith("MALLOC_") and k != "GLIBC_TUNABLES"}
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                          check=False)
+                          check=False, env=env)
     assert done.returncode == 0, done.stderr
     return [int(v) for v in done.stdout.split()]
 

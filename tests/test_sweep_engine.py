@@ -437,18 +437,26 @@ def test_dask_cluster_matches_in_process(
     tmp_path: Path, reference: pd.DataFrame, cells: list[Cell]
 ) -> None:
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-        dashboard_address=None,
-    ) as cluster:
-        out = tmp_path / "sweep.csv"
-        counts: list[int] = []
-        table = run_sweep(
-            cells, quadratic, out, scheduler=cluster.scheduler_address,
-            on_row=lambda row: counts.append(len(out.read_text().splitlines())),
-        )
-        assert counts == list(range(2, len(cells) + 2))
-        pd.testing.assert_frame_equal(table, reference)
+    # the nannies set their pre-spawn variables in this process's environment and leave them
+    # there (MALLOC_TRIM_THRESHOLD_, OMP_NUM_THREADS, ...; distributed.yaml says so), which every
+    # later subprocess of this test worker inherited: the environment is put back after
+    saved = dict(os.environ)
+    try:
+        with distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+            dashboard_address=None,
+        ) as cluster:
+            out = tmp_path / "sweep.csv"
+            counts: list[int] = []
+            table = run_sweep(
+                cells, quadratic, out, scheduler=cluster.scheduler_address,
+                on_row=lambda row: counts.append(len(out.read_text().splitlines())),
+            )
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+    assert counts == list(range(2, len(cells) + 2))
+    pd.testing.assert_frame_equal(table, reference)
 
 
 def test_dask_bad_address_is_a_usage_error(tmp_path: Path, cells: list[Cell]) -> None:
