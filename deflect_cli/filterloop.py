@@ -865,7 +865,7 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                 g[k] = coef[t, k]
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
-        if parallel:
+        if e_sd.shape[0] and parallel:
             for i in numba.prange(e_sd.shape[0]):
                 rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
         elif e_sd.shape[0]:
