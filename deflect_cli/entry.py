@@ -6,10 +6,14 @@ loading it from the on-disk cache) is raised when numba returns, not inside it: 
 could leave numba's compiler lock held (a later call, or `compare`'s second filter thread, then
 waits forever) or half-built llvmlite objects that abort the process at exit ("free(): double
 free detected"); both seen in CI runs of tests/test_interrupts.py. A second Ctrl-C does not
-wait (a kernel compiled from scratch can take a minute). After a Ctrl-C, once the command has
-said what it did and closed its files, the process ends without the interpreter's finalizers,
-and the errors finalizers print before then ("Exception ignored in ...") stay quiet. Every
-other ending skips only the module teardown (:func:`_leave`)."""
+wait (a kernel compiled from scratch can take a minute). One that arrives while the main thread
+is in importlib's own code (waiting for a module another thread is importing) is sent again
+20 ms later: raised there it can leave a module lock held (the likely cause of a CI run's hang:
+the mount check's and the import thread's imports both waiting on module locks, the main thread
+waiting for them; their stacks from SIGUSR1). After a Ctrl-C, once the command has said what it
+did and closed its files, the process ends without the interpreter's finalizers, and the errors
+finalizers print before then ("Exception ignored in ...") stay quiet. Every other ending skips
+only the module teardown (:func:`_leave`)."""
 
 from __future__ import annotations
 
@@ -30,6 +34,12 @@ _in_numba = 0  # the main thread's depth inside numba's dispatcher (_guard_numba
 _pending = False  # a Ctrl-C waiting for numba to return
 
 
+#: where a KeyboardInterrupt must not be raised: importlib's own code, whose module locks it
+#: can leave held (the threads that import beside the command then wait for them forever)
+_IMPORT_MACHINERY = ("<frozen importlib._bootstrap>", "<frozen importlib._bootstrap_external>")
+_RETRY_S = 0.02
+
+
 def _on_sigint(signum: int, frame: FrameType | None) -> None:
     global _interrupted, _pending
     _interrupted = True
@@ -37,6 +47,13 @@ def _on_sigint(signum: int, frame: FrameType | None) -> None:
         _pending = True  # raised by _guard_numba's wrapper when numba returns
         sys.stderr.write("deflect: stopping once numba has finished the kernel it is "
                          "compiling or loading (Ctrl-C again to stop at once)\n")
+        return
+    if frame is not None and frame.f_code.co_filename in _IMPORT_MACHINERY:
+        # inside importlib's locking (a module's own code is not: an exception there unwinds
+        # through importlib's cleanup): the same signal again in a moment, once it has left
+        timer = threading.Timer(_RETRY_S, os.kill, (os.getpid(), signal.SIGINT))
+        timer.daemon = True
+        timer.start()
         return
     raise KeyboardInterrupt
 

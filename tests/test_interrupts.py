@@ -160,6 +160,28 @@ def test_finalizer_errors_after_a_ctrl_c_stay_quiet(monkeypatch: pytest.MonkeyPa
     assert printed == [failure]  # quiet now
 
 
+def test_a_ctrl_c_inside_importlib_is_sent_again_after_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    # raised inside importlib's module locks, a KeyboardInterrupt can leave one held (threads
+    # importing beside the command then wait for it forever); there the handler asks for the
+    # same signal again shortly instead, and raises it anywhere else
+    from deflect_cli import entry
+
+    sent: list[tuple[int, int]] = []
+    monkeypatch.setattr(entry, "_interrupted", False)
+    monkeypatch.setattr(entry, "_RETRY_S", 0.0)
+    monkeypatch.setattr(entry.os, "kill", lambda pid, sig: sent.append((pid, sig)))
+    in_importlib = eval(compile("sys._getframe()", "<frozen importlib._bootstrap>", "eval"),
+                        {"sys": sys})
+    entry._on_sigint(signal.SIGINT, in_importlib)  # no raise
+    for _ in range(200):
+        if sent:
+            break
+        time.sleep(0.01)
+    assert sent == [(os.getpid(), signal.SIGINT)] and entry._interrupted
+    with pytest.raises(KeyboardInterrupt):
+        entry._on_sigint(signal.SIGINT, sys._getframe())
+
+
 def _fake_dispatcher(body: Any) -> Any:
     import types
 
