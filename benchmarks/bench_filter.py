@@ -80,27 +80,36 @@ def _terms() -> list:
             FrameOrientation("imu3", FRAMES[1], LAM), FramePose("ee", FRAMES[2], [1e-4] * 3)]
 
 
+def _recording(robot: RobotModel, ticks: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    # a static recording of ticks + 1 ticks: the reference angles and each term's rows
+    obs = observations(robot)
+    return np.tile(obs[0], (ticks + 1, 1)), [np.tile(o, (ticks + 1, 1)) for o in obs]
+
+
+def _timed_run(robot: RobotModel, settings: FilterSettings, reference: np.ndarray,
+               rows: list[np.ndarray]) -> tuple[float, float]:
+    """One fresh filter over the recording: steps/s over the ticks after the first, and the
+    first (tempered) tick's time (s)."""
+    pf = ParticleFilter(robot, _terms(), settings)
+    t0 = time.perf_counter()
+    pf.run(reference[:1], [r[:1] for r in rows])
+    t1 = time.perf_counter()
+    pf.run(reference[1:], [r[1:] for r in rows])
+    return (reference.shape[0] - 1) / (time.perf_counter() - t1), t1 - t0
+
+
 def bench_compiled(robot: RobotModel, N: int, threads: int, ticks: int,
                    repeats: int) -> tuple[float, float, float]:
     """Steps per second of ParticleFilter.run over ``ticks`` ticks after the first (best,
     median of ``repeats``), and the first tick's time (median, s): the first tick's tempered
     weighting is a Python step of its own (~6 likelihood stages with 3 moves each), paid once a
     recording, which would otherwise weigh on a short run as ~90 steps at N = 16384."""
-    obs = observations(robot)
-    reference = np.tile(obs[0], (ticks + 1, 1))
-    rows = [np.tile(o, (ticks + 1, 1)) for o in obs]
+    reference, rows = _recording(robot, ticks)
     settings = FilterSettings(particles=N, seed=0, threads=threads)
     ParticleFilter(robot, _terms(), settings).run(reference[:50], [r[:50] for r in rows])
-    rates, first = [], []
-    for _ in range(repeats):
-        pf = ParticleFilter(robot, _terms(), settings)
-        t0 = time.perf_counter()
-        pf.run(reference[:1], [r[:1] for r in rows])
-        t1 = time.perf_counter()
-        pf.run(reference[1:], [r[1:] for r in rows])
-        rates.append(ticks / (time.perf_counter() - t1))
-        first.append(t1 - t0)
-    return float(np.max(rates)), float(np.median(rates)), float(np.median(first))
+    runs = [_timed_run(robot, settings, reference, rows) for _ in range(repeats)]
+    rates = [r for r, _ in runs]
+    return float(np.max(rates)), float(np.median(rates)), float(np.median([f for _, f in runs]))
 
 
 def bench_threads_paired(robot: RobotModel, N: int, ticks: int, pairs: int
@@ -109,20 +118,14 @@ def bench_threads_paired(robot: RobotModel, N: int, ticks: int, pairs: int
     the median, smallest and largest of the pairs' ratios of steps/s. This VM's speed drifts
     from minute to minute; a ratio of two runs a second apart follows it less than the ratio of
     two medians taken a minute apart."""
-    obs = observations(robot)
-    reference = np.tile(obs[0], (ticks + 1, 1))
-    rows = [np.tile(o, (ticks + 1, 1)) for o in obs]
+    reference, rows = _recording(robot, ticks)
     ratios = []
     for _ in range(pairs):
-        rate = {}
-        for threads in (1, 2):
-            pf = ParticleFilter(robot, _terms(), FilterSettings(particles=N, seed=0,
-                                                                threads=threads))
-            pf.run(reference[:1], [r[:1] for r in rows])
-            t0 = time.perf_counter()
-            pf.run(reference[1:], [r[1:] for r in rows])
-            rate[threads] = ticks / (time.perf_counter() - t0)
-        ratios.append(rate[2] / rate[1])
+        one, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=1), reference,
+                            rows)
+        two, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=2), reference,
+                            rows)
+        ratios.append(two / one)
     return float(np.median(ratios)), float(np.min(ratios)), float(np.max(ratios))
 
 
