@@ -434,7 +434,15 @@ def test_two_recordings_share_the_parameters(
     two = calibrate(robot, [a, b])
     for name in mounts:
         d = Rotation.from_quat(one.mount[name]).inv() * Rotation.from_quat(two.mount[name])
-        assert np.degrees(d.magnitude()) < 0.05  # ticks at the cut: a different edge margin
+        # ticks at the cut (a different edge margin) move a mount by less than 0.05°, apart
+        # from about an axis the data cannot see (the base IMU's vertical, left at the prior by
+        # each fit, which finds that axis anew): measured, the base mounts differed by 0.018°
+        # with one BLAS thread and 0.056° with two (another last bit, another path), of which
+        # 0.0007° and 0.0023° are not along that axis
+        e = d.as_rotvec()
+        for ax in _undetermined(one).get(f"imu.{name}.mount", []):
+            e = e - float(np.dot(e, ax.direction)) * np.asarray(ax.direction)
+        assert np.degrees(np.linalg.norm(e)) < 0.05, (name, np.degrees(d.as_rotvec()))
     assert two.compliance["link2_pitch_joint"] == pytest.approx(
         one.compliance["link2_pitch_joint"], rel=0.05)
     assert len(two.tilt_series["elbow"]) == 2
