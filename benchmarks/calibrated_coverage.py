@@ -5,7 +5,8 @@ For each robot of ``accuracy.py`` and each seed: simulate a recording whose IMUs
 ``--mount-deg`` off their frames about random axes and whose IMU clock lags ``--offset-s``
 (the config not knowing either), with an end-effector marker of ``--marker-mm`` fused; fit
 `deflect calibrate`'s fragment from that recording (mounts, time offsets, compliances, plays,
-and the noise levels: each IMU's Bingham λ and the marker's covariance); run the filter with the
+and the noise levels: each IMU's Bingham λ and the marker's covariance, each encoder's κw and
+each IMU's slow tilt error state); run the filter with the
 fragment overlaid; score each joint the filter samples against the simulator's true θeff:
 RMS error, the interval's mean half-width, and how often the interval holds the truth.
 
@@ -128,6 +129,7 @@ def main() -> None:
           f"{args.seeds} seeds x {args.duration:g} s; settings: "
           f"{args.overrides + args.imu_overrides or 'defaults'}")
     every = []
+    rms_all = []
     for robot in robots:
         mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
         joints = mine[0]["joints"]
@@ -138,14 +140,20 @@ def main() -> None:
                      f"{r['half_width_deg'][k]:.2f}, x{r['scale_needed'][k]:.2f})"
                      for k, j in enumerate(joints) if r["sampled"][k]]
             every += [float(r["coverage"][k]) for k in range(len(joints)) if r["sampled"][k]]
+            rms_all += [float(r["rms_deg"][k]) for k in range(len(joints)) if r["sampled"][k]]
             print(f"  seed {r['seed']}  " + "; ".join(cells))
             print("          calibration: mounts off by "
                   + ", ".join(f"{n} {e:.2f}°" for n, e in r["mount_err_deg"].items())
                   + "; fitted/true compliance "
                   + ", ".join(f"{j} {c:.2f}" for j, c in r["compliance_ratio"].items()))
     inband = sum(0.90 <= c <= 0.99 for c in every)
+    below = sum(c < 0.90 for c in every)
     print(f"\ncoverage over every seed and sampled joint: worst {min(every):.3f}, best "
-          f"{max(every):.3f}; {inband} of {len(every)} within 90–99 %")
+          f"{max(every):.3f}; {inband} of {len(every)} within 90–99 %, {below} below, "
+          f"{len(every) - inband - below} above")
+    rms = np.asarray(rms_all)
+    print(f"RMS error over every seed and sampled joint {np.sqrt(np.mean(rms ** 2)):.3f}°, "
+          f"largest {rms.max():.2f}°")
 
 
 if __name__ == "__main__":

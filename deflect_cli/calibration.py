@@ -173,6 +173,7 @@ __all__ = [
     "Undetermined",
     "bingham_from_tilt",
     "calibrate",
+    "encoder_noise_sd",
     "imu_residual_statistics",
 ]
 
@@ -192,6 +193,48 @@ _ZERO_TORQUE = 1e-9
 _SOKAL_C = 5.0
 # Window of the observed rate in the time offset's Jacobian (s).
 _RATE_WINDOW_S = 0.1
+
+
+# An encoder's white noise from its own series: the fourth difference of white noise of
+# variance σ² has variance 70σ² (1 + 16 + 36 + 16 + 1), while a smooth move's is its fourth
+# derivative times the tick period⁴ (50 rad/s⁴ at 50 Hz: 8e-6 rad, against √70·σ = 8.4σ; a
+# third difference would leave a 5 rad/s³ jerk at 4e-5 rad, a 0.001° encoder's whole noise).
+# The largest 1 % of the squared differences (a step, a wrap, a new segment) are left out, and
+# the mean of the rest is divided by what that trimming keeps of a Gaussian's variance
+# (0.9247).
+_D4_VARIANCE = 70.0
+_TRIM = 0.99
+_TRIM_KEEPS = 0.9247
+MIN_ENCODER_DIFFERENCES = 50
+
+
+def encoder_noise_sd(series: Sequence[ArrayLike]) -> FloatArray:
+    """Per joint, the encoders' white-noise standard deviation (rad), from θref itself.
+
+    ``series``: one (T, m) array of θref per recording (rad, the ticks in order; NaN where a
+    joint was missing, which breaks that joint's series there). Returns (m,); NaN for a joint
+    with fewer than :data:`MIN_ENCODER_DIFFERENCES` fourth differences. A joint whose encoder
+    repeats its value (held, or quantised while still) counts those ticks too: its estimate
+    is then the noise it shows on the ticks, which is what the filter sees."""
+    arrays = [np.atleast_2d(np.asarray(a, dtype=float)) for a in series]
+    if not arrays:
+        raise ValueError("encoder_noise_sd: no series")
+    m = arrays[0].shape[1]
+    out = np.full(m, np.nan)
+    for j in range(m):
+        d4 = []
+        for a in arrays:
+            if a.shape[1] != m:
+                raise ValueError(f"encoder_noise_sd: series of {a.shape[1]} joints, expected {m}")
+            d1 = np.angle(np.exp(1j * np.diff(a[:, j])))  # a step across ±π is a small one
+            d = np.diff(d1, 3)
+            d4.append(d[np.isfinite(d)])
+        sq = np.concatenate(d4) ** 2
+        if sq.size < MIN_ENCODER_DIFFERENCES:
+            continue
+        kept = sq[sq <= np.quantile(sq, _TRIM)]
+        out[j] = math.sqrt(float(np.mean(kept)) / (_D4_VARIANCE * _TRIM_KEEPS))
+    return out
 
 
 # ================================================================================== data in
@@ -419,6 +462,8 @@ class CalibrationResult:
     backlash, backlash_se : joint → the play b_j and its standard error (rad)
     bingham : IMU → (4,) λ = (l, l, 0, 0) from the tilt residuals after the fit
     tilt_sigma_deg : IMU → per-component std of the tilt residual (deg)
+    tilt_slow_deg : IMU → per-component RMS of the tilt residual's 1 s running mean (deg): its
+        slow part (what ``imu.NAME.tilt_bias_deg`` carries in the filter)
     marker_covariance : marker → (3, 3) position covariance from the residuals (m²)
     marker_rotation_covariance : marker → (3, 3) rad², where orientations were given
     autocorrelation_ticks : sensor (``imu.NAME``/``marker.NAME``) → κ, integrated
@@ -449,6 +494,7 @@ class CalibrationResult:
     backlash_se: dict[str, float]
     bingham: dict[str, FloatArray]
     tilt_sigma_deg: dict[str, float]
+    tilt_slow_deg: dict[str, float]
     marker_covariance: dict[str, FloatArray]
     marker_rotation_covariance: dict[str, FloatArray]
     autocorrelation_ticks: dict[str, float]
@@ -628,6 +674,34 @@ def bingham_from_tilt(mean_sin2_half: float) -> FloatArray:
     log_l = brentq(f, lo, hi, xtol=1e-12, rtol=1e-12)
     lv = -math.exp(log_l)
     return np.array([lv, lv, 0.0, 0.0])
+
+
+#: the window (s) over which a residual's mean is its slow part (:func:`_slow_part`)
+SLOW_WINDOW_S = 1.0
+
+
+def _slow_part(series: Sequence[FloatArray], times: Sequence[FloatArray],
+               window_s: float = SLOW_WINDOW_S) -> float:
+    """Per-component RMS (rad) of a residual's running mean over ``window_s``, pooled over
+    recordings (each (T, 2) with NaN gaps; ``times`` (T,) s): the slow part of an attitude
+    stage's tilt error, which a white-noise term cannot average away (its white part adds
+    σ/√(window's ticks) to it)."""
+    num = 0.0
+    count = 0
+    for v, t in zip(series, times, strict=True):
+        if len(t) < 2:
+            continue
+        w = max(1, int(round(window_s / float(np.median(np.diff(t))))))
+        ok = np.isfinite(v).all(axis=1)
+        kernel = np.ones(w)
+        n = np.convolve(ok.astype(float), kernel, mode="same")
+        for c in range(v.shape[1]):
+            total = np.convolve(np.where(ok, v[:, c], 0.0), kernel, mode="same")
+            full = ok & (n >= 0.5 * w)
+            mean = total[full] / n[full]
+            num += float(np.sum(mean ** 2))
+            count += int(mean.size)
+    return math.sqrt(num / count) if count else math.nan
 
 
 def _autocorrelation_time(series: Sequence[FloatArray]) -> float:
@@ -1184,6 +1258,7 @@ class _Problem:
         ni, nm = len(self.imu_names), len(self.marker_names)
         imu_v: list[list[FloatArray]] = [[] for _ in range(ni)]
         imu_series: list[list[FloatArray]] = [[] for _ in range(ni)]
+        imu_times: list[list[FloatArray]] = [[] for _ in range(ni)]
         mk_e: list[list[FloatArray]] = [[] for _ in range(nm)]
         mk_r: list[list[FloatArray]] = [[] for _ in range(nm)]
         mk_series: list[list[FloatArray]] = [[] for _ in range(nm)]
@@ -1193,6 +1268,7 @@ class _Problem:
                 full = np.full((len(rd.t), 2), np.nan)
                 full[io.valid] = v[:, :2]
                 imu_series[io.index].append(full)
+                imu_times[io.index].append(rd.t)
         for rd, mblocks in zip(self.recs, ev.marker, strict=True):
             for mo, (e, _, er, _) in zip(rd.markers, mblocks, strict=True):
                 mk_e[mo.index].append(e)
@@ -1203,8 +1279,8 @@ class _Problem:
                 mk_series[mo.index].append(full)
         prior = self.prior_noise()
         imu_noise: list[_Noise] = []
-        info: dict[str, Any] = {"bingham": {}, "sigma": {}, "cov": {}, "cov_rot": {},
-                                "kappa": {}}
+        info: dict[str, Any] = {"bingham": {}, "sigma": {}, "slow": {}, "cov": {},
+                                "cov_rot": {}, "kappa": {}}
         for i, n in enumerate(self.imu_names):
             if not imu_v[i] or sum(len(v) for v in imu_v[i]) < 2:
                 imu_noise.append(prior.imu[i])
@@ -1217,6 +1293,7 @@ class _Problem:
             s2 = max(float(np.mean(0.5 * (1.0 - cosphi))), 1e-18)
             info["bingham"][n] = bingham_from_tilt(s2)
             info["sigma"][n] = sigma
+            info["slow"][n] = _slow_part(imu_series[i], imu_times[i])
             info["kappa"][f"imu.{n}"] = kappa
             imu_noise.append(_Noise(sigma=sigma, kappa=kappa))
         mk_noise: list[_Noise] = []
@@ -1732,6 +1809,7 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
                for i, n in enumerate(prob.imu_names)}
     sig = {n: math.degrees(float(info["sigma"].get(n, noise.imu[i].sigma)))
            for i, n in enumerate(prob.imu_names)}
+    slow = {n: math.degrees(float(info["slow"].get(n, math.nan))) for n in prob.imu_names}
     mcov = {n: np.asarray(info["cov"].get(n, prob.cov0[k])) for k, n in
             enumerate(prob.marker_names)}
     mrot = {n: np.asarray(c) for n, c in info["cov_rot"].items()}
@@ -1746,7 +1824,8 @@ def _result(prob: _Problem, x: FloatArray, cov: FloatArray,
         joints=prob.joints, mount=mount, mount_se_deg=mount_se, time_offset_s=tau,
         time_offset_se_s=tau_se, compliance=comp, compliance_se=comp_se, backlash=back,
         backlash_se=back_se, bingham=bingham,
-        tilt_sigma_deg=sig, marker_covariance=mcov, marker_rotation_covariance=mrot,
+        tilt_sigma_deg=sig, tilt_slow_deg=slow, marker_covariance=mcov,
+        marker_rotation_covariance=mrot,
         autocorrelation_ticks=dict(info["kappa"]), accel_bias_g=bias, accel_bias_se_g=bias_se,
         undetermined=tuple(und), statistics=stats,
         tilt_series=series, parameter_names=prob.par_names, covariance=cov, iterations=njev,

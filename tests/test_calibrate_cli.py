@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +114,26 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
             continue
         ratio = c["value"] / truth["compliance"][j]
         assert abs(ratio - 1.0) < (0.10 if j == top else 0.20), (j, ratio)
+    # the encoders' noise (the simulator's 0.0005 rad) within 10 % for every joint, written as
+    # κw = 1/(2σ²) with the offset state's κv raised to the largest; a tilt error state per IMU
+    # of twice its slow residual and mount standard error together
+    from deflect_cli.pipeline.calibrate import DEVIATION_VARIANCE_FACTOR, TILT_STATE_FACTOR
+    from deflect_cli.simulate import SimulateSettings
+
+    true_sd = math.degrees(SimulateSettings().encoder_noise_rad)
+    sd = cal["encoder_noise_sd_deg"]
+    assert set(sd) == set(r["joints"])
+    assert all(abs(v / true_sd - 1.0) < 0.1 for v in sd.values()), (sd, true_sd)
+    frag = tomllib.loads((tmp_path / "cal" / "calibration.toml").read_text())
+    kw = frag["reference"]["kappa"]
+    expect = [1.0 / (DEVIATION_VARIANCE_FACTOR * math.radians(sd[j]) ** 2) for j in r["joints"]]
+    assert kw == pytest.approx(expect, rel=1e-3)
+    assert frag["filter"]["kappa_system"] == pytest.approx(max(kw), rel=1e-3)
+    for item in frag["imu"]:
+        i = cal["imus"][item["name"]]
+        combined = math.hypot(i["tilt_slow_deg"], math.sqrt(np.mean(np.square(i["mount_se_deg"]))))
+        assert item["tilt_bias_deg"] == pytest.approx(TILT_STATE_FACTOR * combined, rel=1e-2)
+        assert 0.0 < item["tilt_bias_deg"] < 1.0, item  # a few hundredths to tenths of a degree
     # the most loaded joint's play (the simulator's ±0.05°) within 30 %: measured 3–25 % low
     # (arm4 link2 0.043°, UR5 shoulder 0.038°, Panda joint2 0.049°)
     play = cal["backlash_rad"][top]

@@ -37,6 +37,7 @@ from deflect_cli.calibration import (
     Recording,
     bingham_from_tilt,
     calibrate,
+    encoder_noise_sd,
     imu_residual_statistics,
 )
 from deflect_cli.distributions import bingham_moments, bingham_sample
@@ -299,6 +300,46 @@ def test_fitted_bingham_reproduces_the_residual_scatter(
         assert np.sqrt(np.mean(mc_tilt**2)) == pytest.approx(np.sqrt(np.mean(tilt**2)),
                                                              rel=0.03)
         assert res.config_fragment()[f"imu.{name}.bingham"] == [float(v) for v in lam]
+
+
+@pytest.mark.parametrize("sd_deg", [0.001, 0.029, 0.3])
+def test_encoder_noise_from_the_encoders_own_series(sd_deg: float) -> None:
+    # smooth moves (one joint across ±π) plus white noise of a known σ, in two recordings with
+    # gaps: the fourth differences give σ within 5 % (4,000 ticks: ~1.5 % standard error),
+    # whatever the motion; a joint with too few ticks is NaN
+    rng = np.random.default_rng(int(sd_deg * 1e4))
+    sd = math.radians(sd_deg)
+    series = []
+    for duration in (40.0, 40.0):
+        t = np.arange(0.0, duration, 0.02)
+        true = np.stack([1.5 * np.sin(0.7 * t), 2.0 * np.cos(0.3 * t) + 0.5 * np.sin(2.1 * t),
+                         np.pi + 0.4 * np.sin(0.5 * t)], axis=1)
+        noisy = true + rng.normal(0.0, sd, true.shape)
+        noisy = (noisy + np.pi) % (2 * np.pi) - np.pi  # joint 3 wraps at ±π all the time
+        noisy[500:520, 1] = np.nan
+        series.append(noisy)
+    got = encoder_noise_sd(series)
+    assert got == pytest.approx(np.full(3, sd), rel=0.05)
+    short = np.zeros((40, 2))
+    assert np.isnan(encoder_noise_sd([short])).all()
+    with pytest.raises(ValueError, match="joints"):
+        encoder_noise_sd([np.zeros((100, 2)), np.zeros((100, 3))])
+
+
+def test_slow_part_of_a_residual() -> None:
+    # white noise σ plus a constant offset b per component: the 1 s running mean keeps b and
+    # σ/√50 of the noise (50 Hz), not σ
+    from deflect_cli.calibration import _slow_part
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 60.0, 0.02)
+    sigma, b = 1e-3, 2e-4
+    v = b + rng.normal(0.0, sigma, (t.size, 2))
+    v[100:140] = np.nan
+    expect = math.sqrt(b ** 2 + sigma ** 2 / 50)
+    assert _slow_part([v], [t]) == pytest.approx(expect, rel=0.1)
+    assert _slow_part([v[:, :2] * 0 + rng.normal(0.0, sigma, v.shape)], [t]) == pytest.approx(
+        sigma / math.sqrt(50), rel=0.1)
 
 
 # ---------------------------------------------------------------------- mis-mount warning

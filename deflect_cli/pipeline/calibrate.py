@@ -12,6 +12,7 @@ have them applied.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from deflect_cli.calibration import (
     Parameters,
     Recording,
     calibrate,
+    encoder_noise_sd,
     imu_residual_statistics,
 )
 from deflect_cli.config import Config
@@ -117,6 +119,8 @@ class CalibrateResult:
     # per marker: ticks per marker sample (a marker slower than the ticks is seen again on
     # the ticks in between: its samples are the independent ones)
     reuse: dict[str, float] = field(default_factory=dict)
+    # per joint the encoders' white noise (rad; NaN: too few ticks to tell), from θref itself
+    encoder_sd: dict[str, float] = field(default_factory=dict)
 
     def fragment(self) -> dict[str, Any]:
         """The config fragment: dotted keys → values; wholly undetermined parameters are left
@@ -133,8 +137,19 @@ class CalibrateResult:
 
         The mounts' uncertainty is not written as an error state (``imu.NAME.mount_sd_deg``):
         half the fit's standard errors helped with a 3 mm marker and harmed with a 10 mm one
-        (README, Calibration)."""
+        (README, Calibration).
+
+        What the fit leaves is written as the filter's uncertainty instead: each joint's κw
+        (``reference.kappa``) from its encoder's own white noise (the deviation from the
+        calibrated model that the encoders cannot rule out; the config's κw ≈ 0.18° is a guess
+        for an uncalibrated model), the system noise's κv raised to match in the offset state
+        (a κw above κv has no effect there), and per IMU a slow tilt error state
+        (``imu.NAME.tilt_bias_deg``) from its residual's slow part and its mount's standard
+        error together: what the attitude stage's slow error and the mount the fit could not
+        pin down leave in the IMU's tilt. Both are widened by the factors below, which the
+        calibrated coverage benchmark set."""
         frag = self.result.config_fragment(include_undetermined=False)
+        frag.update(self._uncertainty())
         kappa = self.result.autocorrelation_ticks
         for key, value in list(frag.items()):
             parts = key.split(".")
@@ -148,6 +163,48 @@ class CalibrateResult:
                 k = max(1.0, self.reuse.get(name, 1.0))
                 frag[key] = [[float(v) * k for v in row] for row in value]
         return frag
+
+    def _uncertainty(self) -> dict[str, Any]:
+        """The fragment's κw, κv and tilt error states (see :meth:`fragment`)."""
+        cfg = self.config
+        out: dict[str, Any] = {}
+        joints = list(self.result.joints)
+        sd = np.array([self.encoder_sd.get(j, np.nan) for j in joints])
+        if np.isfinite(sd).any():
+            own = np.broadcast_to(np.asarray(cfg.reference.kappa, dtype=float),
+                                  (len(joints),))
+            var = DEVIATION_VARIANCE_FACTOR * np.maximum(sd, MIN_ENCODER_SD_RAD) ** 2
+            kw = np.where(np.isfinite(sd), 1.0 / var, own)
+            out["reference.kappa"] = [float(f"{k:.4g}") for k in kw]
+            if cfg.filter.state == "offset" and cfg.filter.kappa_system:
+                kv = max(cfg.filter.kappa_system, float(kw.max()))
+                out["filter.kappa_system"] = float(f"{kv:.4g}")
+        for imu in cfg.imu:
+            n = imu.name
+            slow = self.result.tilt_slow_deg.get(n, np.nan)
+            se = np.asarray(self.result.mount_se_deg.get(n, np.full(3, np.nan)), dtype=float)
+            if any(imu.mount_sd_deg) or not np.isfinite(slow):
+                continue  # a mount error state of the user's own (the two exclude each other)
+            se2 = float(np.mean(se[np.isfinite(se)] ** 2)) if np.isfinite(se).any() else 0.0
+            sd_deg = min(TILT_STATE_FACTOR * math.sqrt(slow ** 2 + se2), 10.0)
+            out[f"imu.{n}.tilt_bias_deg"] = float(f"{sd_deg:.3g}")
+            out[f"imu.{n}.tilt_bias_time"] = TILT_BIAS_TIME_S
+        return out
+
+
+#: the encoders' noise written as κw is at least this (rad; 0.003°): a quantised encoder held
+#: still shows none, and the filter's deviation then keeps a width it can sample
+MIN_ENCODER_SD_RAD = 5e-5
+#: the correlation time (s) of the tilt error states a calibration writes
+TILT_BIAS_TIME_S = 20.0
+#: κw = 1 / (this × the encoder's noise variance), and each tilt error state this many times
+#: the IMU's slow residual and mount standard error combined: set by
+#: benchmarks/calibrated_coverage.py (5 seeds of arm4, UR5 and Panda, 3 mm marker), where at
+#: 1 and 1 the 95 % intervals held the truth on fewer than 90 % of the ticks for 54 of 75
+#: joint-seeds (the errors the filter does not model: the plays the fit leaves, the encoders'
+#: smoothing), at 2 and 2 for 16 (README, Calibration)
+DEVIATION_VARIANCE_FACTOR = 2.0
+TILT_STATE_FACTOR = 2.0
 
 
 def _parameters(config: Config, applied: bool) -> Parameters:
@@ -184,7 +241,9 @@ def calibrate_logs(config: Config, logs: Sequence[str | Path],
             ticks = sum(len(p.table.stamp_ns) for p in prepared)
             samples = sum(len(p.observations[m.name]) for p in prepared)
             reuse[m.name] = ticks / max(samples, 1)
-    return CalibrateResult(config, [str(x) for x in logs], result, before, reuse)
+    sd = encoder_noise_sd([p.table.reference for p in prepared])
+    encoder = {j: float(v) for j, v in zip(robot.joints, sd, strict=True)}
+    return CalibrateResult(config, [str(x) for x in logs], result, before, reuse, encoder)
 
 
 def mis_mount_warnings(config: Config, inputs: Inputs, max_ticks: int = 400) -> list[str]:

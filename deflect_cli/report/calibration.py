@@ -59,6 +59,7 @@ def calibration_json(res: CalibrateResult) -> dict[str, Any]:
             "mount_xyzw": r.mount[name], "mount_se_deg": r.mount_se_deg[name],
             "time_offset_s": r.time_offset_s[name], "time_offset_se_s": r.time_offset_se_s[name],
             "bingham": r.bingham[name], "tilt_sigma_deg": r.tilt_sigma_deg[name],
+            "tilt_slow_deg": r.tilt_slow_deg.get(name),
             "accel_bias_g": r.accel_bias_g.get(name),
             "accel_bias_se_g": r.accel_bias_se_g.get(name),
         }
@@ -77,6 +78,8 @@ def calibration_json(res: CalibrateResult) -> dict[str, Any]:
                        for j in r.compliance},
         "backlash_rad": {j: {"value": r.backlash[j], "se": r.backlash_se[j]}
                          for j in r.backlash},
+        # each encoder's white noise, from θref's fourth differences (reference.kappa = 1/sd²)
+        "encoder_noise_sd_deg": {j: math.degrees(v) for j, v in res.encoder_sd.items()},
         "markers": {m: {"covariance": r.marker_covariance[m],
                         "rotation_covariance": r.marker_rotation_covariance.get(m)}
                     for m in r.marker_covariance},
