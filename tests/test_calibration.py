@@ -489,6 +489,52 @@ def test_two_recordings_share_the_parameters(
     assert len(two.tilt_series["elbow"]) == 2
 
 
+def test_the_fragment_carries_the_fits_leftover_as_the_filters_uncertainty(
+        synthetic_fit: tuple[RobotModel, Recording, dict[str, np.ndarray], float,
+                             CalibrationResult]) -> None:
+    # κw = 1/(2σ²) from each encoder's noise (capped where an encoder shows almost none; the
+    # config's own where there were too few ticks to tell), κv raised to the largest, and a
+    # tilt error state per IMU of twice its slow residual and mount standard error combined —
+    # except on an IMU the config gives a mount error state (the two exclude each other)
+    from deflect_cli.config import build_config
+    from deflect_cli.pipeline.calibrate import (
+        DEVIATION_VARIANCE_FACTOR,
+        MIN_ENCODER_SD_RAD,
+        TILT_BIAS_TIME_S,
+        TILT_STATE_FACTOR,
+        CalibrateResult,
+    )
+
+    robot, _, _, _, res = synthetic_fit
+    frames = {"base": "link1", "upper": "link2_imu", "elbow": "link3_imu"}
+    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": n, "topic": f"/imu/{n}", "frame": f} for n, f in frames.items()]}
+    tree["imu"][1]["mount_sd_deg"] = [0.1, 0.1, 0.1]
+    cfg = build_config(tree)
+    sd = {ARM4_JOINTS[0]: 1e-7, ARM4_JOINTS[1]: 2e-4, ARM4_JOINTS[2]: 5e-4,
+          ARM4_JOINTS[3]: math.nan}
+    frag = CalibrateResult(cfg, [], res, {}, {}, sd).fragment()
+    cap = 1.0 / (DEVIATION_VARIANCE_FACTOR * MIN_ENCODER_SD_RAD ** 2)
+    expect = [cap, 1.0 / (2 * 2e-4 ** 2), 1.0 / (2 * 5e-4 ** 2), cfg.reference.kappa]
+    assert DEVIATION_VARIANCE_FACTOR == 2.0
+    assert frag["reference.kappa"] == pytest.approx(expect, rel=1e-3)
+    assert frag["filter.kappa_system"] == pytest.approx(cap, rel=1e-3)
+    assert "imu.upper.tilt_bias_deg" not in frag
+    for n in ("base", "elbow"):
+        se = np.asarray(res.mount_se_deg[n], dtype=float)
+        combined = math.sqrt(res.tilt_slow_deg[n] ** 2 + float(np.mean(se[np.isfinite(se)] ** 2)))
+        assert frag[f"imu.{n}.tilt_bias_deg"] == pytest.approx(TILT_STATE_FACTOR * combined,
+                                                               rel=2e-3)
+        assert frag[f"imu.{n}.tilt_bias_time"] == TILT_BIAS_TIME_S
+    # the paper's absolute state keeps its κw and κv: there κw is θref's likelihood given θeff,
+    # which the bend widens, and κv a random walk's; the tilt states are written all the same
+    absolute = CalibrateResult(cfg.with_overrides([("filter.preset", "paper")]), [], res, {},
+                               {}, sd).fragment()
+    assert "filter.kappa_system" not in absolute and "reference.kappa" not in absolute
+    assert "imu.base.tilt_bias_deg" in absolute
+
+
 def test_result_as_a_config_fragment(
         synthetic_fit: tuple[RobotModel, Recording, dict[str, np.ndarray], float,
                              CalibrationResult], tmp_path: Path) -> None:

@@ -170,13 +170,15 @@ class CalibrateResult:
         out: dict[str, Any] = {}
         joints = list(self.result.joints)
         sd = np.array([self.encoder_sd.get(j, np.nan) for j in joints])
-        if np.isfinite(sd).any():
+        # only in the offset state, where κw is the deviation from the calibrated model; in the
+        # absolute state it is θref's likelihood given θeff, which the bend itself widens
+        if cfg.filter.state == "offset" and np.isfinite(sd).any():
             own = np.broadcast_to(np.asarray(cfg.reference.kappa, dtype=float),
                                   (len(joints),))
             var = DEVIATION_VARIANCE_FACTOR * np.maximum(sd, MIN_ENCODER_SD_RAD) ** 2
             kw = np.where(np.isfinite(sd), 1.0 / var, own)
             out["reference.kappa"] = [float(f"{k:.4g}") for k in kw]
-            if cfg.filter.state == "offset" and cfg.filter.kappa_system:
+            if cfg.filter.kappa_system:
                 kv = max(cfg.filter.kappa_system, float(kw.max()))
                 out["filter.kappa_system"] = float(f"{kv:.4g}")
         for imu in cfg.imu:
