@@ -138,6 +138,10 @@ PAPER_SENSORS: dict[str, dict[str, Any]] = {
     "imu": {"bingham": (-800.0, -800.0, 0.0, 0.0)},
     "marker": {"covariance": (0.01, 0.01, 0.01)},
 }
+#: the keys a calibration writes as the offset state's widths (κv, and κw as the deviation from
+#: the calibrated model): in the paper's absolute state κw is θref's likelihood given θeff and
+#: κv a random walk's, so the paper preset still fills them from Table I
+CALIBRATED_WIDTHS = frozenset({"filter.kappa_system", "reference.kappa"})
 
 
 #: simulate.* keys whose values are not numbers >= 0 (the rest are rates, noise levels, times)
@@ -209,12 +213,16 @@ class Config:
     sensors: Mapping[str, Any] = field(default_factory=dict)
     source: Path | None = None  # the config file, for relative paths and messages
     calibrations: tuple[str, ...] = ()  # calibration fragments overlaid (in order)
+    #: the offset state's widths (CALIBRATED_WIDTHS) that a calibration set and no override
+    #: did: the paper preset, an absolute state, fills them as if unset
+    calibrated_widths: frozenset[str] = frozenset()
     raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
     tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
 
     def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
         """This config with more dotted-key overrides, validated again."""
-        return dataclasses.replace(build_config(self.tree, self.source, overrides),
+        return dataclasses.replace(build_config(self.tree, self.source, overrides,
+                                                calibrated_widths=self.calibrated_widths),
                                    calibrations=self.calibrations)
 
     def to_toml(self) -> str:
@@ -424,11 +432,15 @@ def build_config(
     tree: Mapping[str, Any],
     source: Path | None = None,
     overrides: Sequence[tuple[str, Any]] = (),
+    calibrated_widths: frozenset[str] = frozenset(),
 ) -> Config:
-    """Validate a raw TOML tree (after overrides) into a :class:`Config`."""
+    """Validate a raw TOML tree (after overrides) into a :class:`Config`.
+    ``calibrated_widths``: keys of :data:`CALIBRATED_WIDTHS` in the tree that a calibration
+    set (an override of the same key is the user's own again)."""
     raw: dict[str, Any] = copy.deepcopy(dict(tree))
     for k, value in overrides:
         apply_override(raw, k, value)
+    calibrated_widths = calibrated_widths - {k for k, _ in overrides}
     base = source.parent if source is not None else Path.cwd()
     where = source.name if source is not None else "config"
     keys = schema()
@@ -449,7 +461,7 @@ def build_config(
     given = raw.get("filter", {}) if isinstance(raw.get("filter"), dict) else {}
     if sec["filter"]["preset"] == "paper":
         for k, v in PAPER_PRESET.items():
-            if k not in given:
+            if k not in given or f"filter.{k}" in calibrated_widths:
                 sec["filter"][k] = v
         for section, values in PAPER_SENSORS.items():
             if section not in sec:
@@ -463,7 +475,7 @@ def build_config(
                 pairs = [(sec[section], got if isinstance(got, dict) else {})]
             for table, given_keys in pairs:
                 for k, v in values.items():
-                    if k not in given_keys:
+                    if k not in given_keys or f"{section}.{k}" in calibrated_widths:
                         table[k] = v
     t = sec["time"]
     if t["rate_hz"] is not None:  # a fixed rate replaces the tick stream (even via --set)
@@ -501,6 +513,7 @@ def build_config(
         source=source,
         raw=_plain(resolved),
         tree=copy.deepcopy(raw),
+        calibrated_widths=calibrated_widths,
     )
 
 
@@ -559,10 +572,16 @@ def load_config(path: str | Path, overrides: Sequence[str] = (),
         sources.append(own_path if own_path.is_absolute() else p.resolve().parent / own_path)
     if calibration is not None:
         sources.append(Path(calibration))
+    widths: set[str] = set()
     for cal in sources:
-        overlay(tree, _calibration_tree(cal), f"calibration {cal}")
+        fragment = _calibration_tree(cal)
+        overlay(tree, fragment, f"calibration {cal}")
+        widths |= {k for k in CALIBRATED_WIDTHS
+                   if isinstance(sec := fragment.get(k.split(".")[0]), dict)
+                   and k.split(".")[1] in sec}
     pairs = [split_assignment(o, "--set") for o in overrides]
-    cfg = build_config(tree, source=p.resolve(), overrides=pairs)
+    cfg = build_config(tree, source=p.resolve(), overrides=pairs,
+                       calibrated_widths=frozenset(widths))
     return dataclasses.replace(cfg, calibrations=tuple(str(s) for s in sources))
 
 

@@ -76,6 +76,31 @@ def test_defaults_presets_and_values():
     assert parse_value("true") is True
 
 
+def test_a_calibrations_widths_are_the_offset_states_the_paper_preset_fills_its_own(tmp_path):
+    # a calibration's κw and κv (the deviation from its model, offset state) hold in the offset
+    # state; a paper-preset variant (absolute state) takes Table I's 15 and 5 instead, unless
+    # the user sets them; the calibration's other keys hold in both
+    import tomli_w
+
+    cfg_path = tmp_path / "c.toml"
+    cfg_path.write_text(tomli_w.dumps(BASE))
+    cal = tmp_path / "calibration.toml"
+    cal.write_text(tomli_w.dumps({"reference": {"kappa": 2e6}, "filter": {"kappa_system": 2e6},
+                                  "imu": [{"name": "a", "bingham": [-9e4, -9e4, 0.0, 0.0],
+                                           "tilt_bias_deg": 0.07}]}))
+    cfg = load_config(cfg_path, calibration=cal)
+    assert cfg.reference.kappa == 2e6 and cfg.filter.kappa_system == 2e6
+    paper = cfg.with_overrides([("filter.preset", "paper")])
+    assert (paper.filter.state, paper.filter.kappa_system, paper.reference.kappa) == (
+        "absolute", 5.0, 15.0)
+    assert paper.imu[0].bingham == (-9e4, -9e4, 0.0, 0.0) and paper.imu[0].tilt_bias_deg == 0.07
+    own = load_config(cfg_path, ["reference.kappa=40"], calibration=cal).with_overrides(
+        [("filter.preset", "paper")])
+    assert own.reference.kappa == 40.0 and own.filter.kappa_system == 5.0
+    assert build_config(BASE, overrides=[("filter.preset", "paper"),
+                                         ("reference.kappa", 2e6)]).reference.kappa == 2e6
+
+
 def test_relative_paths_are_relative_to_the_config(tmp_path):
     (tmp_path / "sub").mkdir()
     urdf = ROOT / "deflect_cli" / "robots" / "arm4.urdf"
