@@ -138,10 +138,6 @@ PAPER_SENSORS: dict[str, dict[str, Any]] = {
     "imu": {"bingham": (-800.0, -800.0, 0.0, 0.0)},
     "marker": {"covariance": (0.01, 0.01, 0.01)},
 }
-#: the keys a calibration writes as the offset state's widths (κv, and κw as the deviation from
-#: the calibrated model): in the paper's absolute state κw is θref's likelihood given θeff and
-#: κv a random walk's, so the paper preset still fills them from Table I
-CALIBRATED_WIDTHS = frozenset({"filter.kappa_system", "reference.kappa"})
 
 
 #: simulate.* keys whose values are not numbers >= 0 (the rest are rates, noise levels, times)
@@ -213,16 +209,16 @@ class Config:
     sensors: Mapping[str, Any] = field(default_factory=dict)
     source: Path | None = None  # the config file, for relative paths and messages
     calibrations: tuple[str, ...] = ()  # calibration fragments overlaid (in order)
-    #: the offset state's widths (CALIBRATED_WIDTHS) that a calibration set and no override
-    #: did: the paper preset, an absolute state, fills them as if unset
-    calibrated_widths: frozenset[str] = frozenset()
+    #: the dotted keys a calibration set and no override did (``imu.NAME.bingham``, ...): the
+    #: paper preset fills its own Table I keys among them as if unset
+    calibrated_keys: frozenset[str] = frozenset()
     raw: Mapping[str, Any] = field(default_factory=dict)  # resolved: every key, defaults filled
     tree: Mapping[str, Any] = field(default_factory=dict)  # as written, overrides applied
 
     def with_overrides(self, overrides: Sequence[tuple[str, Any]]) -> Config:
         """This config with more dotted-key overrides, validated again."""
         return dataclasses.replace(build_config(self.tree, self.source, overrides,
-                                                calibrated_widths=self.calibrated_widths),
+                                                calibrated_keys=self.calibrated_keys),
                                    calibrations=self.calibrations)
 
     def to_toml(self) -> str:
@@ -432,15 +428,19 @@ def build_config(
     tree: Mapping[str, Any],
     source: Path | None = None,
     overrides: Sequence[tuple[str, Any]] = (),
-    calibrated_widths: frozenset[str] = frozenset(),
+    calibrated_keys: frozenset[str] = frozenset(),
 ) -> Config:
     """Validate a raw TOML tree (after overrides) into a :class:`Config`.
-    ``calibrated_widths``: keys of :data:`CALIBRATED_WIDTHS` in the tree that a calibration
-    set (an override of the same key is the user's own again)."""
+    ``calibrated_keys``: the dotted keys of the tree that a calibration set (an override of the
+    same key makes it the user's own again). The paper preset is the paper's Table I: its κv,
+    κw, λ and Σ replace a calibration's, which are set for deflect's offset state and noise
+    model (in the paper's absolute state κw is θref's likelihood given θeff and κv a random
+    walk's; a calibrated λ of −1e5 against κv = 5 degenerates the cloud); the calibration's
+    mounts, offsets, compliances and plays hold."""
     raw: dict[str, Any] = copy.deepcopy(dict(tree))
     for k, value in overrides:
         apply_override(raw, k, value)
-    calibrated_widths = calibrated_widths - {k for k, _ in overrides}
+    calibrated_keys = calibrated_keys - {k for k, _ in overrides}
     base = source.parent if source is not None else Path.cwd()
     where = source.name if source is not None else "config"
     keys = schema()
@@ -461,7 +461,7 @@ def build_config(
     given = raw.get("filter", {}) if isinstance(raw.get("filter"), dict) else {}
     if sec["filter"]["preset"] == "paper":
         for k, v in PAPER_PRESET.items():
-            if k not in given or f"filter.{k}" in calibrated_widths:
+            if k not in given or f"filter.{k}" in calibrated_keys:
                 sec["filter"][k] = v
         for section, values in PAPER_SENSORS.items():
             if section not in sec:
@@ -475,7 +475,9 @@ def build_config(
                 pairs = [(sec[section], got if isinstance(got, dict) else {})]
             for table, given_keys in pairs:
                 for k, v in values.items():
-                    if k not in given_keys or f"{section}.{k}" in calibrated_widths:
+                    dotted = (f"{section}.{table.get('name')}.{k}"
+                              if section in array_sections else f"{section}.{k}")
+                    if k not in given_keys or dotted in calibrated_keys:
                         table[k] = v
     t = sec["time"]
     if t["rate_hz"] is not None:  # a fixed rate replaces the tick stream (even via --set)
@@ -513,7 +515,7 @@ def build_config(
         source=source,
         raw=_plain(resolved),
         tree=copy.deepcopy(raw),
-        calibrated_widths=calibrated_widths,
+        calibrated_keys=calibrated_keys,
     )
 
 
@@ -549,6 +551,22 @@ def overlay(tree: dict[str, Any], fragment: Mapping[str, Any], where: str) -> No
             raise ConfigError(f"{where}: '{section}' must be a table")
 
 
+def dotted_keys(fragment: Mapping[str, Any]) -> list[str]:
+    """A config fragment's keys as ``--set`` spells them: ``section.key`` for a table (one
+    level of subtables too: ``robot.compliance.JOINT``), ``section.NAME.key`` for an item of an
+    array of tables."""
+    out: list[str] = []
+    for section, value in fragment.items():
+        if isinstance(value, list):
+            out += [f"{section}.{t.get('name')}.{k}" for t in value if isinstance(t, dict)
+                    for k in t if k != "name"]
+        elif isinstance(value, dict):
+            for k, v in value.items():
+                out += ([f"{section}.{k}.{j}" for j in v] if isinstance(v, dict)
+                        else [f"{section}.{k}"])
+    return out
+
+
 def _calibration_tree(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise ConfigError(f"calibration {path}: file not found (a calibration.toml written by "
@@ -572,16 +590,14 @@ def load_config(path: str | Path, overrides: Sequence[str] = (),
         sources.append(own_path if own_path.is_absolute() else p.resolve().parent / own_path)
     if calibration is not None:
         sources.append(Path(calibration))
-    widths: set[str] = set()
+    calibrated: set[str] = set()
     for cal in sources:
         fragment = _calibration_tree(cal)
         overlay(tree, fragment, f"calibration {cal}")
-        widths |= {k for k in CALIBRATED_WIDTHS
-                   if isinstance(sec := fragment.get(k.split(".")[0]), dict)
-                   and k.split(".")[1] in sec}
+        calibrated |= set(dotted_keys(fragment))
     pairs = [split_assignment(o, "--set") for o in overrides]
     cfg = build_config(tree, source=p.resolve(), overrides=pairs,
-                       calibrated_widths=frozenset(widths))
+                       calibrated_keys=frozenset(calibrated))
     return dataclasses.replace(cfg, calibrations=tuple(str(s) for s in sources))
 
 

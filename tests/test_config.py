@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from deflect_cli.config import build_config, load_config, parse_value
@@ -76,24 +77,31 @@ def test_defaults_presets_and_values():
     assert parse_value("true") is True
 
 
-def test_a_calibrations_widths_are_the_offset_states_the_paper_preset_fills_its_own(tmp_path):
-    # a calibration's κw and κv (the deviation from its model, offset state) hold in the offset
-    # state; a paper-preset variant (absolute state) takes Table I's 15 and 5 instead, unless
-    # the user sets them; the calibration's other keys hold in both
+def test_the_paper_preset_takes_its_table_over_a_calibrations_noise(tmp_path):
+    # a calibration's κw, κv, λ and Σ hold in deflect's offset state; a paper-preset variant
+    # (absolute state) takes Table I's 15, 5, −800 and 0.01 instead, unless the user sets
+    # them; the calibration's other keys (a mount, a tilt error state) hold in both
     import tomli_w
 
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(tomli_w.dumps(BASE))
     cal = tmp_path / "calibration.toml"
-    cal.write_text(tomli_w.dumps({"reference": {"kappa": 2e6}, "filter": {"kappa_system": 2e6},
-                                  "imu": [{"name": "a", "bingham": [-9e4, -9e4, 0.0, 0.0],
-                                           "tilt_bias_deg": 0.07}]}))
+    mount = [0.0, 0.0, 0.0436, 0.999]
+    cal.write_text(tomli_w.dumps({
+        "reference": {"kappa": 2e6}, "filter": {"kappa_system": 2e6},
+        "imu": [{"name": "a", "bingham": [-9e4, -9e4, 0.0, 0.0], "tilt_bias_deg": 0.07,
+                 "mount": mount}],
+        "marker": [{"name": "ee", "covariance": [1e-5, 1e-5, 1e-5]}]}))
     cfg = load_config(cfg_path, calibration=cal)
     assert cfg.reference.kappa == 2e6 and cfg.filter.kappa_system == 2e6
+    assert cfg.imu[0].bingham == (-9e4, -9e4, 0.0, 0.0)
     paper = cfg.with_overrides([("filter.preset", "paper")])
     assert (paper.filter.state, paper.filter.kappa_system, paper.reference.kappa) == (
         "absolute", 5.0, 15.0)
-    assert paper.imu[0].bingham == (-9e4, -9e4, 0.0, 0.0) and paper.imu[0].tilt_bias_deg == 0.07
+    assert paper.imu[0].bingham == (-800.0, -800.0, 0.0, 0.0)
+    assert np.allclose(paper.marker[0].covariance, 0.01)
+    assert paper.imu[0].tilt_bias_deg == 0.07
+    assert np.allclose(paper.imu[0].mount, np.asarray(mount) / np.linalg.norm(mount))
     own = load_config(cfg_path, ["reference.kappa=40"], calibration=cal).with_overrides(
         [("filter.preset", "paper")])
     assert own.reference.kappa == 40.0 and own.filter.kappa_system == 5.0
