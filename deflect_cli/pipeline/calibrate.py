@@ -203,8 +203,7 @@ TILT_BIAS_TIME_S = 20.0
 #: the IMU's slow residual and mount standard error combined: set by
 #: benchmarks/calibrated_coverage.py (5 seeds of arm4, UR5 and Panda, 3 mm marker), where at
 #: 1 and 1 the 95 % intervals held the truth on fewer than 90 % of the ticks for 54 of 75
-#: joint-seeds (the errors the filter does not model: the plays the fit leaves, the encoders'
-#: smoothing), at 2 and 2 for 16 (README, Calibration)
+#: joint-seeds, at 2 and 2 for 16 and 20 (two runs; README, Limitations)
 DEVIATION_VARIANCE_FACTOR = 2.0
 TILT_STATE_FACTOR = 2.0
 
