@@ -129,11 +129,13 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     expect = [1.0 / (DEVIATION_VARIANCE_FACTOR * math.radians(sd[j]) ** 2) for j in r["joints"]]
     assert kw == pytest.approx(expect, rel=1e-3)
     assert frag["filter"]["kappa_system"] == pytest.approx(max(kw), rel=1e-3)
+    assert "reference.kappa = " in stdout and "the encoders' noise" in stdout, stdout
     for item in frag["imu"]:
         i = cal["imus"][item["name"]]
         combined = math.hypot(i["tilt_slow_deg"], math.sqrt(np.mean(np.square(i["mount_se_deg"]))))
         assert item["tilt_bias_deg"] == pytest.approx(TILT_STATE_FACTOR * combined, rel=1e-2)
         assert 0.0 < item["tilt_bias_deg"] < 1.0, item  # a few hundredths to tenths of a degree
+        assert f"imu.{item['name']}.tilt_bias_deg = " in stdout, stdout
     # the most loaded joint's play (the simulator's ±0.05°) within 30 %: measured 3–25 % low
     # (arm4 link2 0.043°, UR5 shoulder 0.038°, Panda joint2 0.049°)
     play = cal["backlash_rad"][top]

@@ -60,6 +60,17 @@ def calibrate(config: Path, logs: tuple[Path, ...], out: Path, calibration: Path
         if r.is_determined(f"robot.backlash.{j}"):
             click.echo(f"robot.backlash.{j} = {math.degrees(b):.3f} ± "
                        f"{math.degrees(r.backlash_se[j]):.3f}°")
+    frag = res.fragment()
+    if "reference.kappa" in frag:  # the filter's widths for what the fit leaves
+        noise = [math.degrees(v) for v in res.encoder_sd.values() if v == v]
+        click.echo(f"reference.kappa = {min(frag['reference.kappa']):.3g}–"
+                   f"{max(frag['reference.kappa']):.3g} (the encoders' noise "
+                   f"{min(noise, default=0.0):.4f}–{max(noise, default=0.0):.4f}°), "
+                   f"filter.kappa_system = {frag.get('filter.kappa_system', 0.0):.3g}")
+    for name in r.mount:
+        if f"imu.{name}.tilt_bias_deg" in frag:
+            click.echo(f"imu.{name}.tilt_bias_deg = {frag[f'imu.{name}.tilt_bias_deg']:.3g}° "
+                       f"(slow residual {r.tilt_slow_deg[name]:.3f}°)")
     for u in r.undetermined:
         click.echo(f"undetermined: {u.parameter}: {u.reason}", err=True)
     for key, s in r.statistics.items():
