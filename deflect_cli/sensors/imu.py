@@ -158,7 +158,8 @@ class FrameOrientation(Term):
             raise ValueError("'mount_error_time' must be a finite number > 0")
         if sd.any() and self.tilt_bias_rad > 0:
             raise ValueError("a mount error state (mount_sd_deg) and a tilt error state "
-                             "(tilt_bias_deg) cannot be combined: set one of them to 0")
+                             "(tilt_bias_deg) cannot be combined: set one of them to 0 (deflect "
+                             "calibrate writes tilt_bias_deg)")
         self.mount_sd = sd
         self.mount_time_s = float(mount_time_s)
         # the configured mount's rotation (the IMU's axes to the frame's): the error state is
