@@ -338,8 +338,8 @@ def test_slow_part_of_a_residual() -> None:
     v[100:140] = np.nan
     expect = math.sqrt(b ** 2 + sigma ** 2 / 50)
     assert _slow_part([v], [t]) == pytest.approx(expect, rel=0.1)
-    assert _slow_part([v[:, :2] * 0 + rng.normal(0.0, sigma, v.shape)], [t]) == pytest.approx(
-        sigma / math.sqrt(50), rel=0.1)
+    white = rng.normal(0.0, sigma, v.shape)
+    assert _slow_part([white], [t]) == pytest.approx(sigma / math.sqrt(50), rel=0.1)
 
 
 # ---------------------------------------------------------------------- mis-mount warning
