@@ -12,8 +12,10 @@ is in importlib's own code (waiting for a module another thread is importing) is
 the mount check's and the import thread's imports both waiting on module locks, the main thread
 waiting for them; their stacks from SIGUSR1). After a Ctrl-C, once the command has said what it
 did and closed its files, the process ends without the interpreter's finalizers, and the errors
-finalizers print before then ("Exception ignored in ...") stay quiet. Every other ending skips
-only the module teardown (:func:`_leave`)."""
+finalizers print before then ("Exception ignored in ...") stay quiet. One that arrives after the
+command has finished, while the process leaves, ends it at once (one line, status 130): raised
+there, outside every handler, it printed a traceback. Every other ending skips only the module
+teardown (:func:`_leave`)."""
 
 from __future__ import annotations
 
@@ -132,15 +134,32 @@ def main() -> None:
     except KeyboardInterrupt:
         sys.stderr.write("deflect: interrupted before the command started: nothing written\n")
         _end(130)
+    code: object = 130
+    finished = False
     try:
-        cli()
-    except SystemExit as done:
-        if _interrupted or done.code == 130:
+        try:
+            cli()
+        except SystemExit as done:
+            if _interrupted or done.code == 130:
+                _end(130)
+            code = done.code
+        else:
+            code = 0
+        finished = True
+        # the command is done and its files closed: a Ctrl-C while the process leaves (the
+        # threads joined, the atexit handlers run) ends it at once, not raised in there
+        signal.signal(signal.SIGINT, _after_command)
+    except KeyboardInterrupt:  # one that left the command unhandled, or came just after it
+        if not finished:
+            sys.stderr.write("deflect: interrupted\n")
             _end(130)
-        code = done.code
-    else:
-        code = 0
+        _after_command(signal.SIGINT, None)
     _leave(code)
+
+
+def _after_command(signum: int, frame: FrameType | None) -> None:
+    sys.stderr.write("deflect: interrupted while exiting: the command had already finished\n")
+    _end(130)
 
 
 def _leave(code: object) -> None:

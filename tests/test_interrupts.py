@@ -286,6 +286,28 @@ def test_an_ordinary_ending_still_joins_threads_and_runs_atexit(code: object, st
     assert (done.returncode, done.stdout, done.stderr) == (status, "buffered thread atexit", err)
 
 
+def test_a_ctrl_c_after_the_command_has_finished_ends_without_a_traceback() -> None:
+    # a Ctrl-C while the process leaves (the command done, its files closed: the threads being
+    # joined, the atexit handlers running) ends it at once with one line and status 130; it had
+    # raised there, outside every handler, and printed a traceback (a clean clone's CI run of
+    # test_interrupted_at_random_moments, a cut at 1.96 s of a ~2 s run)
+    script = ("import os, signal, sys, threading, time\n"
+              "from deflect_cli import entry\n"
+              "def work():\n"
+              "    time.sleep(0.5)\n"
+              "    os.kill(os.getpid(), signal.SIGINT)\n"
+              "    time.sleep(3)\n"
+              "    print('the thread went on')\n"
+              "threading.Thread(target=work).start()  # not a daemon: the exit waits for it\n"
+              "sys.argv = ['deflect', '--version']\n"
+              "entry.main()\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=60)
+    assert "Traceback" not in done.stderr, done.stderr
+    assert done.returncode == 130 and "went on" not in done.stdout, (done.stdout, done.stderr)
+    assert done.stderr.count("\n") == 1 and "finished" in done.stderr, done.stderr
+
+
 def test_sigusr1_prints_every_threads_stack_and_the_run_goes_on(recording: Path,
                                                                  tmp_path: Path,
                                                                  kernel_cache: Path) -> None:
