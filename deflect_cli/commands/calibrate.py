@@ -63,10 +63,11 @@ def calibrate(config: Path, logs: tuple[Path, ...], out: Path, calibration: Path
     frag = res.fragment()
     if "reference.kappa" in frag:  # the filter's widths for what the fit leaves
         noise = [math.degrees(v) for v in res.encoder_sd.values() if v == v]
+        kv = frag.get("filter.kappa_system")
         click.echo(f"reference.kappa = {min(frag['reference.kappa']):.3g}–"
                    f"{max(frag['reference.kappa']):.3g} (the encoders' noise "
-                   f"{min(noise, default=0.0):.4f}–{max(noise, default=0.0):.4f}°), "
-                   f"filter.kappa_system = {frag.get('filter.kappa_system', 0.0):.3g}")
+                   f"{min(noise, default=0.0):.4f}–{max(noise, default=0.0):.4f}°)"
+                   + ("" if kv is None else f", filter.kappa_system = {kv:.3g}"))
     for name in r.mount:
         if f"imu.{name}.tilt_bias_deg" in frag:
             click.echo(f"imu.{name}.tilt_bias_deg = {frag[f'imu.{name}.tilt_bias_deg']:.3g}° "

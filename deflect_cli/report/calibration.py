@@ -78,7 +78,7 @@ def calibration_json(res: CalibrateResult) -> dict[str, Any]:
                        for j in r.compliance},
         "backlash_rad": {j: {"value": r.backlash[j], "se": r.backlash_se[j]}
                          for j in r.backlash},
-        # each encoder's white noise, from θref's fourth differences (reference.kappa = 1/sd²)
+        # each encoder's white noise, from θref's fourth differences (reference.kappa: 1/(2·sd²))
         "encoder_noise_sd_deg": {j: math.degrees(v) for j, v in res.encoder_sd.items()},
         "markers": {m: {"covariance": r.marker_covariance[m],
                         "rotation_covariance": r.marker_rotation_covariance.get(m)}
