@@ -213,9 +213,9 @@ def encoder_noise_sd(series: Sequence[ArrayLike]) -> FloatArray:
 
     ``series``: one (T, m) array of θref per recording (rad, the ticks in order; NaN where a
     joint was missing, which breaks that joint's series there). Returns (m,); NaN for a joint
-    with fewer than :data:`MIN_ENCODER_DIFFERENCES` fourth differences. A joint whose encoder
-    repeats its value (held, or quantised while still) counts those ticks too: its estimate
-    is then the noise it shows on the ticks, which is what the filter sees."""
+    with fewer than :data:`MIN_ENCODER_DIFFERENCES` fourth differences. An encoder slower than
+    the ticks (its value held over several) shows its steps as noise: the estimate is then too
+    large (a wider κw), not too small; a quantised one reads about its step/√12."""
     arrays = [np.atleast_2d(np.asarray(a, dtype=float)) for a in series]
     if not arrays:
         raise ValueError("encoder_noise_sd: no series")
