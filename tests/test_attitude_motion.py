@@ -234,3 +234,43 @@ def test_the_imu_kind_compensates_on_the_reference_clock_in_the_imus_axes(tmp_pa
     assert right < 0.12 * link, (right, link)
     assert residual((0.0, 0.0, 0.0, 1.0), true["time_offset_s"]) > 1.5 * right
     assert residual(true["mount_quat_xyzw"], 0.0) > 1.5 * right
+
+
+def test_the_configured_accelerometer_bias_is_taken_out_before_the_stage(tmp_path):
+    # the simulator's accelerometer bias (here 5 mg per axis, a part calibrated on a bench
+    # long ago) tilts the stage's output by up to |b|/g; with the true bias in the config
+    # (imu.NAME.accel_bias, m/s², IMU axes) the tilt error against the true link
+    # orientations falls to what the stage itself leaves (measured: 0.33° → 0.022° RMS)
+    from deflect_cli import pipeline
+    from deflect_cli.config import build_config
+    from deflect_cli.errors import ConfigError
+    from deflect_cli.pipeline.simulate import simulate as simulate_config
+    from deflect_cli.pipeline.simulate import write_simulation
+
+    tree = {"robot": {"urdf": "arm4", "joints": list(ARM4_JOINTS)},
+            "reference": {"topic": "/joint_states"},
+            "imu": [{"name": "imu", "topic": "/imu", "frame": "link3_imu"}],
+            "report": {"plots": False},
+            "simulate": {"duration_s": 20.0, "accel_bias_initial_mg": 5.0}}
+    cfg = build_config(tree)
+    sim = simulate_config(cfg, seed=4)
+    log = write_simulation(sim, tmp_path / "rec.mcap")
+    bias = [float(v) for v in sim.truth_parameters["imus"]["imu"]["accel_bias_m_s2"]]
+    assert np.linalg.norm(bias) > 0.03  # several mg
+
+    def tilt_rms(config) -> float:
+        inputs = pipeline.prepare(config, log, truth=True)
+        q, truth = inputs.table.obs["imu"][::10], inputs.truth_joints[::10]
+        ok = np.isfinite(q).all(axis=1) & np.isfinite(truth).all(axis=1)
+        q_true = np.array([inputs.robot.frame_pose(th, "link3_imu")[1] for th in truth[ok]])
+        up_est = Rotation.from_quat(q[ok]).inv().apply([0.0, 0.0, 1.0])
+        up_true = Rotation.from_quat(q_true).inv().apply([0.0, 0.0, 1.0])
+        err = np.degrees(np.arccos(np.clip(np.sum(up_est * up_true, axis=1), -1, 1)))
+        return float(np.sqrt(np.mean(err ** 2)))
+
+    without = tilt_rms(cfg)
+    with_bias = tilt_rms(cfg.with_overrides([("imu.imu.accel_bias", bias)]))
+    assert without > 0.15 and with_bias < 0.3 * without, (without, with_bias)
+    # an IMU whose orientation is the message's runs no stage: the key would do nothing
+    with pytest.raises(ConfigError, match=r"imu\.imu\.accel_bias: .*orientation = \"message\""):
+        cfg.with_overrides([("imu.imu.orientation", "message"), ("imu.imu.accel_bias", bias)])

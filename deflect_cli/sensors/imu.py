@@ -22,7 +22,7 @@ drift").
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -97,6 +97,9 @@ class ImuSettings:
     # xyzw: the IMU's axes relative to `frame` (v in IMU axes is R(mount)·v in the frame's)
     mount: tuple[float, ...] = key(unit_quaternion, (0.0, 0.0, 0.0, 1.0))
     time_offset: float = key(number(-10.0, 10.0), 0.0)  # s, added to the IMU's stamps
+    # m/s², the IMU's axes: taken out of the accelerometer before the stage (raw stages only;
+    # the stage's tilt is the accelerometer's direction, and 1 mg tilts it by up to 0.06°)
+    accel_bias: tuple[float, ...] = key(numbers(3, lo=-20.0, hi=20.0), (0.0, 0.0, 0.0))
     # the attitude stage's slow tilt error carried by the particles (a Gauss-Markov process
     # about the world's x and y): its standard deviation (deg; 0: none, the error is white)
     # and correlation time (s)
@@ -250,6 +253,13 @@ class ImuKind(SensorKind):
     settings = ImuSettings
     likelihood_keys = frozenset({"bingham", "bingham_M"})
 
+    def validate(self, item: ImuSettings, sections: Mapping[str, Any]) -> None:
+        if item.orientation == "message" and any(item.accel_bias):
+            raise ConfigError(
+                f"imu.{item.name}.accel_bias: corrects the accelerometer before an attitude "
+                f"stage, and orientation = \"message\" runs none: use one of "
+                f"{', '.join(STAGES)}, or leave accel_bias out")
+
     def requests(self, item: ImuSettings, config: Any, truth: bool) -> list[StreamRequest]:
         src = item.time_source or config.time.source
         return [StreamRequest(f"imu:{item.name}", item.topic, "imu", src)]
@@ -268,6 +278,8 @@ class ImuKind(SensorKind):
         if len(s) == 0:
             raise TopicError(f"imu.{item.name}.topic {item.topic}: no usable samples "
                              f"({drops(ctx.counts(f'imu:{item.name}'))})")
+        if any(item.accel_bias):
+            s = replace(s, accel=s.accel - np.asarray(item.accel_bias, dtype=float))
         if item.motion_compensation:
             s = self._motion_compensated(item, ctx, s)
         try:
