@@ -32,7 +32,8 @@ from accuracy import config_tree
 
 
 def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s: float,
-             duration: float, overrides: list[str], folder: str) -> dict[str, Any]:
+             duration: float, overrides: list[str], folder: str,
+             true_accel_bias: bool = False) -> dict[str, Any]:
     """One seed of one robot: simulate, calibrate, run, score (a process-pool job)."""
     import tomli_w
 
@@ -52,6 +53,10 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
                                    imu_time_offset_s=offset_s))
     log = work / "rec.mcap"
     write_simulation(simulate(build_config(bad), seed=seed), log)
+    if true_accel_bias:  # a diagnostic: what knowing the accelerometers' biases would give
+        biases = read_truth(log)["imus"]  # type: ignore[index]
+        tree["imu"] = [dict(i, accel_bias=biases[i["name"]]["accel_bias_m_s2"])
+                       for i in tree["imu"]]
     (work / "config.toml").write_text(tomli_w.dumps(tree))
     calibrated = calibrate_logs(load_config(work / "config.toml"), [str(log)])
     write_calibration(calibrated, work / "cal", plots=False, fmt="png")
@@ -110,6 +115,9 @@ def main() -> None:
     ap.add_argument("--imu-set", dest="imu_overrides", action="append", default=[],
                     metavar="KEY=VALUE", help="set an [[imu]] key for every IMU, e.g. "
                     "tilt_bias_deg=0.1")
+    ap.add_argument("--true-accel-bias", action="store_true",
+                    help="a diagnostic: calibrate and run with each IMU's true accelerometer "
+                    "bias set (imu.NAME.accel_bias)")
     args = ap.parse_args()
     robots = args.robots.split(",")
     jobs = [(r, s) for r in robots for s in range(1, args.seeds + 1)]
@@ -120,7 +128,7 @@ def main() -> None:
             futures = [pool.submit(evaluate, r, s, args.marker_mm, args.mount_deg,
                                    args.offset_s, args.duration,
                                    args.overrides + [f"imu.*.{o}" for o in args.imu_overrides],
-                                   tmp)
+                                   tmp, args.true_accel_bias)
                        for r, s in jobs]
             for f in concurrent.futures.as_completed(futures):
                 rows.append(f.result())
@@ -130,6 +138,7 @@ def main() -> None:
           f"{args.overrides + args.imu_overrides or 'defaults'}")
     every = []
     rms_all = []
+    pooled_all: list[float] = []
     for robot in robots:
         mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
         joints = mine[0]["joints"]
@@ -146,11 +155,22 @@ def main() -> None:
                   + ", ".join(f"{n} {e:.2f}°" for n, e in r["mount_err_deg"].items())
                   + "; fitted/true compliance "
                   + ", ".join(f"{j} {c:.2f}" for j, c in r["compliance_ratio"].items()))
+        # over the seeds together (the recordings are of equal length): a calibration's error
+        # is a bias per recording, which an honest interval covers on most recordings and
+        # misses on a few, so per joint this is where 95 % shows
+        pooled = [f"{j} {np.mean([r['coverage'][k] for r in mine]):.3f}"
+                  for k, j in enumerate(joints) if all(r["sampled"][k] for r in mine)]
+        pooled_all += [float(np.mean([r["coverage"][k] for r in mine]))
+                       for k in range(len(joints)) if all(r["sampled"][k] for r in mine)]
+        print("  over the seeds: " + ", ".join(pooled))
     inband = sum(0.90 <= c <= 0.99 for c in every)
     below = sum(c < 0.90 for c in every)
     print(f"\ncoverage over every seed and sampled joint: worst {min(every):.3f}, best "
           f"{max(every):.3f}; {inband} of {len(every)} within 90–99 %, {below} below, "
           f"{len(every) - inband - below} above")
+    print(f"over the seeds, per robot and joint: {sum(0.90 <= c <= 0.99 for c in pooled_all)} "
+          f"of {len(pooled_all)} within 90–99 %, {sum(c < 0.90 for c in pooled_all)} below "
+          f"(worst {min(pooled_all):.3f})")
     rms = np.asarray(rms_all)
     print(f"RMS error over every seed and sampled joint {np.sqrt(np.mean(rms ** 2)):.3f}°, "
           f"largest {rms.max():.2f}°")

@@ -118,7 +118,9 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
     "also harmed: link2 0.038 -> 0.076°). With the IMU orientations replaced by truth + white "
     "0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error is what the "
     "marker's residual takes up; no λ, no Gauss-Markov tilt state (imu.NAME.tilt_bias_deg) and "
-    "no move of the compliance errors fixed it: see the README's Limitations"))
+    "no move of the compliance errors fixed it. With the real stage it passes given the true "
+    "accelerometer biases (imu.NAME.accel_bias) and λ = −1e5 together, not either alone (link4 "
+    "0.19–0.27° against 0.158°): see the README's Limitations"))
 def test_fusing_an_end_effector_marker_never_makes_a_joint_worse(folder):
     # per joint: RMS with the marker fused <= without it (within the Monte-Carlo noise of one
     # run, 10 % or 0.03°), at 3 mm and 10 mm markers
