@@ -26,11 +26,13 @@ drooping arm is k < 0. The chosen k is positive, as in the paper.
 IMU (raw gyro ω̃ and accelerometer ã, in the IMU's own axes), for an IMU configured on URDF
 frame F but mounted rotated by R_m (its orientation is q_F ⊙ q_m)::
 
-    ω̃(t) = R_mᵀ ω_F(t) + b_ω + x(t) + n_ω        n_ω ~ N(0, (N_ω √f)²)
-    ã(t) = R_mᵀ f_F(t) + b_a + n_a                n_a ~ N(0, (N_a √f)²)
+    ω̃_k = R_mᵀ ω̄_F,k + b_ω + x_k + n_ω          n_ω ~ N(0, (N_ω √f)²)
+    ã_k = R_mᵀ f̄_F,k + b_a + n_a                n_a ~ N(0, (N_a √f)²)
     x_k = φ_k x_{k-1} + σ_x √(1 − φ_k²) w_k,      φ_k = exp(−Δt_k / T_c)
 
-with ω_F the body rate of F, f_F its specific force, f the IMU rate, N_ω, N_a the noise
+with ω̄_F,k the body rate of F and f̄_F,k its specific force averaged over the interval since
+the previous sample (a sensor integrates between samples; the instantaneous rate would lead
+the attitude by half a sample), f the IMU rate, N_ω, N_a the noise
 densities, b_ω, b_a the turn-on biases (constant per run) and x a first-order Gauss–Markov
 bias wander (steady-state σ_x, correlation time T_c) that reproduces the datasheet's bias
 instability. Defaults: a Bosch BMI088 (figures and conversions at ``SimulateSettings``).
@@ -48,8 +50,10 @@ Conventions
 * Quaternions xyzw; marker poses in the robot's base frame (``robot.base_frame`` or the root).
 * The model's root is fixed in the world, z up; gravity ``g_world = (0, 0, -9.81)``. Datasheet
   µg and mg are of standard gravity, 9.80665 m/s².
-* IMU gyro = body angular velocity of the IMU frame in its own axes (Pinocchio ``LOCAL``);
-  accelerometer = specific force ``R_world_imuᵀ (a_world − g_world)`` (reads +9.81 up at rest).
+* IMU gyro = body angular velocity of the IMU frame in its own axes (Pinocchio ``LOCAL``),
+  as the rotation vector of each sample interval's rotation over its length; accelerometer =
+  specific force ``R_world_imuᵀ (a_world − g_world)`` (reads +9.81 up at rest), the mean of
+  its values at the interval's ends.
 * Derivatives of θeff are analytic: min-jerk θref has closed-form rates; the gravity Jacobian
   ∂g/∂θ comes from ``pin.computeGeneralizedGravityDerivatives``; only its time derivative along
   the motion (the curvature term of θ̈eff) uses a central difference of that Jacobian with a step
@@ -66,7 +70,7 @@ from __future__ import annotations
 import csv
 import math
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -656,6 +660,25 @@ def _imu_readings(
     return gyro, acc, rot
 
 
+def _imu_samples(robot: RobotModel, frame: str,
+                 bent: Callable[[FloatArray], tuple[FloatArray, FloatArray, FloatArray]],
+                 t_s: FloatArray, period_s: float) -> tuple[FloatArray, FloatArray]:
+    """Noiseless gyro and accelerometer samples (T, 3) of ``frame`` at the regular instants
+    ``t_s``, each the mean over the interval since the previous sample (the first: over the
+    ``period_s`` before it), as a sensor that integrates between samples gives them: the gyro
+    the rotation vector of R(t_{k−1})ᵀ·R(t_k) over the interval (exact for the strapdown step
+    q_k = q_{k−1} ⊗ exp(ω_k·Δt) that attitude filters take), the accelerometer the mean of the
+    specific force at the interval's ends. The instantaneous rate at t_k would lead the attitude
+    by half a sample: with it, calibrate fitted a time offset of +2.2 ms at 200 Hz and +4 ms at
+    100 Hz where none was simulated."""
+    from scipy.spatial.transform import Rotation
+
+    t = np.concatenate([t_s[:1] - period_s, t_s])
+    _, acc, rot = _imu_readings(robot, frame, *bent(t))
+    step = Rotation.from_matrix(rot[:-1]).inv() * Rotation.from_matrix(rot[1:])
+    return step.as_rotvec() / np.diff(t)[:, None], 0.5 * (acc[:-1] + acc[1:])
+
+
 # -------------------------------------------------------------------------------- noise
 def _rng(seed: int, purpose: str, topic: str) -> np.random.Generator:
     """A generator that depends only on the seed, the purpose and the topic."""
@@ -890,8 +913,7 @@ def simulate(
         q_m, R_m = _mount(_rng(seed, "mount", imu.topic), settings.imu_mount_error_deg)
         st = _stamps(settings.start_ns, settings.duration_s, settings.imu_rate_hz, rng)
         t_s = _seconds(st, settings.start_ns)
-        te, dte, ddte = bent(t_s)
-        gyro, acc, _ = _imu_readings(robot, imu.frame, te, dte, ddte)
+        gyro, acc = _imu_samples(robot, imu.frame, bent, t_s, 1.0 / settings.imu_rate_hz)
         if settings.imu_mount_error_deg != 0.0:
             # The IMU's axes are the frame's rotated by R_m: v_imu = R_mᵀ v_frame (row form v·R_m).
             gyro, acc = gyro @ R_m, acc @ R_m

@@ -209,9 +209,14 @@ def test_accelerometer_at_rest_and_in_motion(clean: Simulation, ind: Independent
     for imu in IMUS:
         s = _stream(clean, imu.topic).series
         assert isinstance(s, ImuSeries)
+        # each sample is the mean over the interval since the previous one (a sensor that
+        # integrates): the gyro the rotation from the interval's start to its end over its
+        # length, the accelerometer the mean of the specific force at the interval's ends
         t = _t(s.stamp_ns)
+        dt = np.diff(t, prepend=t[0] - 1.0 / CLEAN.imu_rate_hz)
         th, dth, _ = traj.evaluate(t)
-        rest = np.flatnonzero(np.all(dth == 0.0, axis=1))
+        dth_0 = traj.evaluate(t - dt)[1]
+        rest = np.flatnonzero(np.all(dth == 0.0, axis=1) & np.all(dth_0 == 0.0, axis=1))
         moving = np.flatnonzero(np.linalg.norm(dth, axis=1) > 0.1)
         assert len(rest) > 100 and len(moving) > 100
         worst_rest = 0.0
@@ -220,19 +225,24 @@ def test_accelerometer_at_rest_and_in_motion(clean: Simulation, ind: Independent
             worst_rest = max(worst_rest, np.abs(s.accel[i] - R.T @ [0, 0, 9.81]).max())
             assert np.abs(s.gyro[i]).max() < 1e-12
         assert worst_rest < 1e-6, worst_rest  # measured ~1e-15
-        worst_move = worst_gyro = 0.0
-        for i in moving[::7]:
-            th3 = traj.evaluate(t[i] + np.array([-h, 0.0, h]))[0]
-            frames = [ind.frame(ind.theta_eff(x), imu.frame) for x in th3]
+
+        def specific_force(x: float, frame: str = imu.frame) -> np.ndarray:
+            th3 = traj.evaluate(x + np.array([-h, 0.0, h]))[0]
+            frames = [ind.frame(ind.theta_eff(y), frame) for y in th3]
             p = [f.translation for f in frames]
             a_world = (p[2] - 2 * p[1] + p[0]) / h**2
-            R = frames[1].rotation
-            f = R.T @ (a_world - np.array([0.0, 0.0, -9.81]))
+            return frames[1].rotation.T @ (a_world - np.array([0.0, 0.0, -9.81]))
+
+        worst_move = worst_gyro = 0.0
+        for i in moving[::7]:
+            f = 0.5 * (specific_force(t[i] - dt[i]) + specific_force(t[i]))
             worst_move = max(worst_move, np.abs(s.accel[i] - f).max())
-            w = pin.log3(frames[0].rotation.T @ frames[2].rotation) / (2 * h)
+            ends = [ind.frame(ind.theta_eff(traj.evaluate(x)[0][0]), imu.frame).rotation
+                    for x in (t[i] - dt[i], t[i])]
+            w = pin.log3(ends[0].T @ ends[1]) / dt[i]
             worst_gyro = max(worst_gyro, np.abs(s.gyro[i] - w).max())
         assert worst_move < 1e-3, worst_move  # measured ~1e-6
-        assert worst_gyro < 1e-4, worst_gyro
+        assert worst_gyro < 1e-6, worst_gyro
 
 
 def test_imu_noise_and_bias(noisy: Simulation) -> None:

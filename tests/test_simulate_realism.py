@@ -279,7 +279,8 @@ def test_mount_error_rotates_the_readings(arm4: RobotModel) -> None:
         # of it.
         t = (b.stamp_ns - np.int64(base.start_ns)).astype(float) / NS
         th, dth, _ = mounted.trajectory.evaluate(t)
-        rest = np.flatnonzero(np.all(dth == 0.0, axis=1))[::5]
+        dth_0 = mounted.trajectory.evaluate(t - 1.0 / base.imu_rate_hz)[1]  # a sample's interval
+        rest = np.flatnonzero(np.all(dth == 0.0, axis=1) & np.all(dth_0 == 0.0, axis=1))[::5]
         assert len(rest) > 50
         fid = model.getFrameId(imu.frame)
         tilt = []
