@@ -112,10 +112,11 @@ def test_an_unseen_joint_that_does_not_bend_stays_at_the_reference(folder):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "not met yet (issue 10): on arm4 seed 2 (the smoothed encoders and estimate) a 3 mm marker "
-    "now does no harm, but a 10 mm one moves link2 from 0.036° to 0.071° RMS and the "
-    "marker-only link4 from 0.16° to 0.24° (without the estimate's smoothing the 3 mm marker "
-    "also harmed: link2 0.038 -> 0.076°). With the IMU orientations replaced by truth + white "
+    "not met yet (issue 10): on arm4 seed 2 a 3 mm marker moves link2 from 0.043° to 0.086° "
+    "RMS and link3 from 0.080° to 0.137°, a 10 mm one the marker-only link4 from 0.16° to "
+    "0.28° (the simulator's IMU samples as interval means; with the instantaneous ones the "
+    "3 mm marker did no harm and the 10 mm one moved link2 0.036 -> 0.071° and link4 0.16 -> "
+    "0.24°). With the IMU orientations replaced by truth + white "
     "0.1° noise (λ = −1e5) it does no harm: the attitude stage's slow tilt error is what the "
     "marker's residual takes up; no λ, no Gauss-Markov tilt state (imu.NAME.tilt_bias_deg) and "
     "no move of the compliance errors fixed it. With the real stage it passes given the true "
