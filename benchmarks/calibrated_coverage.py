@@ -11,11 +11,13 @@ fragment overlaid; score each joint the filter samples against the simulator's t
 RMS error, the interval's mean half-width, and how often the interval holds the truth.
 
     .venv/bin/python benchmarks/calibrated_coverage.py [--seeds 5] [--robots arm4,ur5,panda]
-        [--marker-mm 3] [--set KEY=VALUE ...]
+        [--marker-mm 3] [--set KEY=VALUE ...] [--imu-set KEY=VALUE ...] [--true-accel-bias]
 
 ``--set`` overrides are applied to the calibrated run (the same keys as `deflect run --set`);
-``--imu-set KEY=VALUE`` sets an ``[[imu]]`` key for every IMU of the robot.
-Prints a table per robot and the worst and best coverage over every seed and joint.
+``--imu-set KEY=VALUE`` sets an ``[[imu]]`` key for every IMU of the robot;
+``--true-accel-bias`` (a diagnostic) gives calibrate and the run each IMU's true
+accelerometer bias. Prints a table per robot, each joint's coverage over the seeds together,
+and the worst and best coverage over every seed and joint.
 """
 
 from __future__ import annotations
