@@ -94,7 +94,7 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     assert code == 0, err
     cal = json.loads((tmp_path / "cal" / "calibration.json").read_text())
     assert (tmp_path / "cal" / "calibration.toml").is_file()
-    # every mount within 0.5°, every time offset within 5 ms
+    # every mount within 0.5°, every time offset within 5 ms (the issue's figures)
     mount_err = {}
     for imu, t in truth["imus"].items():
         fitted = Rotation.from_quat(cal["imus"][imu]["mount_xyzw"])
@@ -102,7 +102,8 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
                                .magnitude())
         assert err_deg < 0.25, (imu, err_deg)  # the issue asks 0.5°; measured 0.03–0.2°
         mount_err[imu] = err_deg
-        assert abs(cal["imus"][imu]["time_offset_s"] - OFFSET_S) < 0.005, imu
+        # the issue asks 5 ms; measured -1.1 to +0.04 ms
+        assert abs(cal["imus"][imu]["time_offset_s"] - OFFSET_S) < 0.002, imu
         # the IMUs looked mis-mounted before (the same test run warns with)
         assert cal["imus"][imu]["before"]["mis_mounted"], imu
     # the most loaded joint's compliance within 10 %; the others that bend over 1° within

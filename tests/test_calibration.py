@@ -130,16 +130,16 @@ def _undetermined(result: CalibrationResult) -> dict[str, list]:
 
 
 def _check_recovery(robot: RobotModel, sim: Simulation, result: CalibrationResult) -> None:
-    """Mounts within 0.5°, time offsets within 5 ms, the compliance of every IMU-observed
+    """Mounts within 0.5°, time offsets within 2 ms, the compliance of every IMU-observed
     joint that bends (module doc of the test for the tolerances)."""
     tp = sim.truth_parameters
     und = _undetermined(result)
     for name in tp["imus"]:
         assert _mount_error_deg(result, sim, name) < 0.5, name
         assert f"imu.{name}.mount" not in und, name
-        # t_reference = stamp + offset; the fit adds ~2 ms (VQF's tilt error during motion
-        # grows with the rate, and the offset takes it)
-        assert abs(result.time_offset_s[name] - tp["imus"][name]["time_offset_s"]) < 0.005
+        # t_reference = stamp + offset; the issue asks 5 ms; measured -1.3 to +0.2 ms (the fit
+        # added ~2 ms while the simulator's gyro samples were instantaneous, half a sample ahead)
+        assert abs(result.time_offset_s[name] - tp["imus"][name]["time_offset_s"]) < 0.002
     frames = [v["frame"] for v in tp["imus"].values()]
     observed = [j for j in robot.joints if _upstream(robot, j, frames)]
     for j in observed:
