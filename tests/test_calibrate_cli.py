@@ -156,12 +156,11 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     uncalibrated = _joint_rms(tmp_path / "r0", bad, r["joints"])
     # joint RMSE within 1.5× of the clean recording's (a floor of 0.05°: the encoders' noise),
     # or within the clean one's plus the calibration's own mount error: a mount off by δ about
-    # a joint's axis moves that joint's estimate by δ, 1:1. Measured (2026-12-24, with the
-    # calibration's κw and tilt error states; before them in brackets), calibrated against
-    # clean: arm4 and UR5 meet 1.5× (UR5 elbow 0.045° [0.123°] against 0.074°, wrist_1 0.078°
-    # [0.047°] against 0.071°); on the Panda joint3 does not (0.142° [0.147°] against 0.062°,
-    # within the clean one's plus the link4 IMU's mount error), joint4 0.070° [0.189°] against
-    # 0.127°.
+    # a joint's axis moves that joint's estimate by δ, 1:1. Measured (2026-12-24, the
+    # simulator's interval-mean IMU samples), calibrated against clean: arm4 and UR5 meet 1.5×
+    # (UR5 elbow 0.054° against 0.074°, wrist_1 0.074° against 0.072°); on the Panda joint3
+    # does not (0.133° against 0.063°, within the clean one's plus the link6 IMU's mount error
+    # of 0.20°), joint4 0.172° against 0.150°, joint5 0.071° against 0.135°.
     slack = max(mount_err.values())
     for j in r["joints"]:
         assert (calibrated[j] <= 1.5 * max(reference[j], 0.05)
