@@ -245,6 +245,31 @@ def test_accelerometer_at_rest_and_in_motion(clean: Simulation, ind: Independent
         assert worst_gyro < 1e-6, worst_gyro
 
 
+def test_strapdown_on_the_gyro_gives_the_true_attitude_at_every_stamp(
+        clean: Simulation, ind: Independent) -> None:
+    # the step an attitude filter takes, q_k = q_{k-1} ⊗ exp(ω_k·Δt_k), from the true first
+    # attitude: it lands on the true attitude at each sample's own instant, through the moves
+    # (the instantaneous rates it had put it half a sample ahead: up to 0.11° here)
+    from scipy.spatial.transform import Rotation
+
+    traj = clean.trajectory
+    assert traj is not None
+    for imu in IMUS:
+        s = _stream(clean, imu.topic).series
+        assert isinstance(s, ImuSeries)
+        t = _t(s.stamp_ns)
+        th = traj.evaluate(t)[0]
+        true = Rotation.from_matrix(
+            np.stack([ind.frame(ind.theta_eff(x), imu.frame).rotation for x in th]))
+        steps = Rotation.from_rotvec(s.gyro[1:] * np.diff(t)[:, None])
+        q = [true[0]]
+        for step in steps:
+            q.append(q[-1] * step)
+        err = np.degrees((Rotation.concatenate(q).inv() * true).magnitude())
+        assert np.linalg.norm(s.gyro, axis=1).max() > 0.5  # it moved
+        assert err.max() < 1e-6, err.max()
+
+
 def test_imu_noise_and_bias(noisy: Simulation) -> None:
     # Through the first hold the truth is constant, so the sample spread is the sensor noise
     # (the datasheet figures are checked precisely in test_simulate_realism.py).
