@@ -12,12 +12,15 @@ RMS error, the interval's mean half-width, and how often the interval holds the 
 
     .venv/bin/python benchmarks/calibrated_coverage.py [--seeds 5] [--robots arm4,ur5,panda]
         [--marker-mm 3] [--set KEY=VALUE ...] [--imu-set KEY=VALUE ...] [--true-accel-bias]
+        [--mount-widening]
 
 ``--set`` overrides are applied to the calibrated run (the same keys as `deflect run --set`);
 ``--imu-set KEY=VALUE`` sets an ``[[imu]]`` key for every IMU of the robot;
 ``--true-accel-bias`` (a diagnostic) gives calibrate and the run each IMU's true
-accelerometer bias. Prints a table per robot, each joint's coverage over the seeds together,
-and the worst and best coverage over every seed and joint.
+accelerometer bias; ``--mount-widening`` (a diagnostic) widens each tick's interval by the
+spread the fitted mounts' standard errors give the estimate, carried through the filter
+(central differences; 6 more filter runs per IMU). Prints a table per robot, each joint's
+coverage over the seeds together, and the worst and best coverage over every seed and joint.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from accuracy import config_tree
 
 def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s: float,
              duration: float, overrides: list[str], folder: str,
-             true_accel_bias: bool = False) -> dict[str, Any]:
+             true_accel_bias: bool = False, mount_widening: bool = False) -> dict[str, Any]:
     """One seed of one robot: simulate, calibrate, run, score (a process-pool job)."""
     import tomli_w
 
@@ -88,20 +91,57 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
                  for n, t in true["imus"].items()}
     compliance = {j: fit.compliance[j] / true["compliance"][j] for j in fit.compliance
                   if fit.is_determined(f"robot.compliance.{j}") and true["compliance"].get(j)}
+    lo, hi = res.lo, res.hi
+    if mount_widening:
+        sd = _mount_spread(cfg, work, log, fit, overrides)
+        z = 1.959963984540054  # the 95 % interval's half-width in standard deviations
+        lo = res.mean - np.sqrt((res.mean - lo) ** 2 + (z * sd) ** 2)
+        hi = res.mean + np.sqrt((hi - res.mean) ** 2 + (z * sd) ** 2)
     ok = np.isfinite(truth).all(axis=1)  # ticks with a true value to score
-    inside = (np.mod(truth - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12)[ok]
+    inside = (np.mod(truth - lo, 2 * np.pi) <= (hi - lo) + 1e-12)[ok]
     # the factor by which each interval would have to be scaled about the mean to hold the
     # truth at 95 % of the ticks (1: as wide as needed; below 1: wider than needed)
     err = wrap(truth - res.mean)[ok]
-    side = np.where(err > 0, (res.hi - res.mean)[ok], (res.mean - res.lo)[ok])
+    side = np.where(err > 0, (hi - res.mean)[ok], (res.mean - lo)[ok])
     need = np.abs(err) / np.maximum(side, 1e-12)
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
             "sampled": sampled,
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
-            "half_width_deg": np.degrees(np.mean(res.hi - res.lo, axis=0)) / 2,
+            "half_width_deg": np.degrees(np.mean(hi - lo, axis=0)) / 2,
             "coverage": inside.mean(axis=0), "mount_err_deg": mount_err,
             "scale_needed": np.quantile(need, 0.95, axis=0),
             "compliance_ratio": compliance}
+
+
+def _mount_spread(cfg: Any, work: Path, log: Path, fit: Any, overrides: list[str]) -> np.ndarray:
+    """Each tick's and joint's standard deviation (rad) of the calibrated run's estimate due to
+    the fitted mounts' standard errors, carried through the filter itself: central differences
+    at ±3 standard errors about each IMU axis, the axes taken as independent."""
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    from deflect_cli import pipeline
+    from deflect_cli.angles import wrap
+    from deflect_cli.config import load_config
+
+    var: np.ndarray | None = None
+    for imu in cfg.imu:
+        se = np.radians(np.asarray(fit.mount_se_deg.get(imu.name, np.full(3, np.nan))))
+        mount = Rotation.from_quat(imu.mount)
+        for axis in np.flatnonzero(np.isfinite(se)):
+            means = []
+            for sign in (3.0, -3.0):
+                q = (mount * Rotation.from_rotvec(sign * se[axis] * np.eye(3)[axis])).as_quat()
+                moved = load_config(work / "config.toml", calibration=work / "cal" /
+                                    "calibration.toml", overrides=[
+                                        *overrides,
+                                        f"imu.{imu.name}.mount={json.dumps(q.tolist())}"])
+                means.append(pipeline.run_filter(moved, pipeline.prepare(moved, log)).mean)
+            d2 = (wrap(means[0] - means[1]) / 6.0) ** 2
+            var = d2 if var is None else var + d2
+    assert var is not None
+    return np.sqrt(var)
 
 
 def main() -> None:
@@ -120,6 +160,9 @@ def main() -> None:
     ap.add_argument("--true-accel-bias", action="store_true",
                     help="a diagnostic: calibrate and run with each IMU's true accelerometer "
                     "bias set (imu.NAME.accel_bias)")
+    ap.add_argument("--mount-widening", action="store_true",
+                    help="a diagnostic: widen each interval by the spread the fitted mounts' "
+                    "standard errors give the estimate (6 more filter runs per IMU)")
     args = ap.parse_args()
     robots = args.robots.split(",")
     jobs = [(r, s) for r in robots for s in range(1, args.seeds + 1)]
@@ -130,14 +173,17 @@ def main() -> None:
             futures = [pool.submit(evaluate, r, s, args.marker_mm, args.mount_deg,
                                    args.offset_s, args.duration,
                                    args.overrides + [f"imu.*.{o}" for o in args.imu_overrides],
-                                   tmp, args.true_accel_bias)
+                                   tmp, args.true_accel_bias, args.mount_widening)
                        for r, s in jobs]
             for f in concurrent.futures.as_completed(futures):
                 rows.append(f.result())
     print(f"{args.mount_deg:g}° mounts, {args.offset_s * 1e3:g} ms IMU offset, "
           f"{args.marker_mm:g} mm marker fused, calibrated from the recording itself; "
           f"{args.seeds} seeds x {args.duration:g} s; settings: "
-          f"{args.overrides + args.imu_overrides or 'defaults'}")
+          f"{args.overrides + args.imu_overrides or 'defaults'}"
+          + (" (true accelerometer biases)" if args.true_accel_bias else "")
+          + (" (intervals widened by the mounts' standard errors)" if args.mount_widening
+             else ""))
     every = []
     rms_all = []
     pooled_all: list[float] = []
