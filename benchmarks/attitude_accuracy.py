@@ -30,28 +30,31 @@ Run by hand (about 3 minutes on 2 cores; ``--duration`` shortens it)::
     .venv/bin/python benchmarks/attitude_accuracy.py [--section robots|sampling|sweep|motion|all]
 
 Measured (seed 1, 40 s at 200 Hz, largest bend 5°; k = 0.0303 arm4, 0.00147 UR5, 0.00170
-Panda). Tilt error RMS / p95 (deg); run time per 8000-sample recording on this VM (noisy, one
-core): Madgwick ~2 ms, VQF ~6 ms, offline VQF ~13 ms.
+Panda; measured again on 2026-12-24 with the simulator's interval-mean IMU samples and its
+BMI088 defaults: the earlier table predated those defaults, and the interval means moved
+offline VQF's RMS by at most 0.01°). Tilt error RMS / p95 (deg); run time per 8000-sample
+recording on this VM (noisy, one core): Madgwick ~1 ms, VQF ~3 ms, offline VQF ~7 ms.
 
 =====  ==============  ===========  ===========  ===========  ===========
 robot  IMU frame       Madgwick     Madgwick     VQF          offline VQF
                        β = 0.033    β = 0.02
 =====  ==============  ===========  ===========  ===========  ===========
-arm4   link2_imu       0.46 / 1.12  0.41 / 0.91  0.42 / 0.55  0.11 / 0.24
-arm4   link3_imu       0.78 / 1.83  0.64 / 1.53  0.44 / 0.71  0.15 / 0.28
-UR5    upper_arm_link  0.18 / 0.45  0.17 / 0.44  0.19 / 0.30  0.07 / 0.12
-UR5    forearm_link    0.44 / 1.08  0.38 / 0.99  0.30 / 0.54  0.11 / 0.23
-UR5    wrist_2_link    0.54 / 1.39  0.44 / 1.02  0.31 / 0.54  0.10 / 0.17
-Panda  panda_link2     0.09 / 0.15  0.15 / 0.20  0.37 / 0.59  0.06 / 0.14
-Panda  panda_link4     0.50 / 1.16  0.48 / 1.13  0.35 / 0.58  0.09 / 0.20
-Panda  panda_link6     1.00 / 2.35  0.82 / 1.77  0.47 / 0.76  0.26 / 0.56
+arm4   link2_imu       0.47 / 1.19  0.39 / 0.90  0.13 / 0.26  0.08 / 0.13
+arm4   link3_imu       0.77 / 1.90  0.54 / 1.33  0.17 / 0.28  0.10 / 0.16
+UR5    upper_arm_link  0.17 / 0.40  0.17 / 0.39  0.09 / 0.14  0.08 / 0.12
+UR5    forearm_link    0.44 / 1.08  0.34 / 0.89  0.11 / 0.18  0.07 / 0.11
+UR5    wrist_2_link    0.57 / 1.49  0.43 / 1.07  0.17 / 0.33  0.11 / 0.19
+Panda  panda_link2     0.17 / 0.22  0.17 / 0.21  0.16 / 0.21  0.16 / 0.20
+Panda  panda_link4     0.50 / 1.11  0.47 / 1.07  0.19 / 0.36  0.15 / 0.23
+Panda  panda_link6     1.03 / 2.44  0.93 / 2.29  0.37 / 0.76  0.27 / 0.45
 =====  ==============  ===========  ===========  ===========  ===========
 
-β = 0.02 is the sweep's best Madgwick gain pooled over the robots (0.48° RMS; 0.033: 0.57°,
-0.01: 1.76°, the bias then wins). Causal VQF does not beat Madgwick where a link barely tilts
-(Panda link2, UR5 upper arm); on Panda link2 its error is largest in the first seconds (0.67°
-RMS over 0-2.5 s), while the initial gyro bias (1.3 °/s about z here) is integrated before rest
-is first detected (after 1.5 s) and only then removed, with τ_acc = 3 s.
+With the earlier table's simulator (before its BMI088 defaults), not measured again: β = 0.02
+was the sweep's best Madgwick gain pooled over the robots (0.48° RMS; 0.033: 0.57°,
+0.01: 1.76°, the bias then wins), and causal VQF did not beat Madgwick where a link barely tilts
+(Panda link2, UR5 upper arm); on Panda link2 its error was largest in the first seconds (0.67°
+RMS over 0-2.5 s), while the initial gyro bias (1.3 °/s about z there) was integrated before
+rest was first detected (after 1.5 s) and only then removed, with τ_acc = 3 s.
 """
 
 from __future__ import annotations
