@@ -50,8 +50,8 @@ Conventions
 * Quaternions xyzw; marker poses in the robot's base frame (``robot.base_frame`` or the root).
 * The model's root is fixed in the world, z up; gravity ``g_world = (0, 0, -9.81)``. Datasheet
   µg and mg are of standard gravity, 9.80665 m/s².
-* IMU gyro = body angular velocity of the IMU frame in its own axes (Pinocchio ``LOCAL``),
-  as the rotation vector of each sample interval's rotation over its length; accelerometer =
+* IMU gyro = body angular velocity of the IMU frame in its own axes, averaged over each
+  sample interval: the rotation vector of the interval's rotation over its length; accelerometer =
   specific force ``R_world_imuᵀ (a_world − g_world)`` (reads +9.81 up at rest), the mean of
   its values at the interval's ends.
 * Derivatives of θeff are analytic: min-jerk θref has closed-form rates; the gravity Jacobian
@@ -629,18 +629,17 @@ def _gain(settings: SimulateSettings, g_max: FloatArray) -> float:
 
 def _imu_readings(
     robot: RobotModel, frame: str, theta: FloatArray, dtheta: FloatArray, ddtheta: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Noiseless gyro (T, 3), specific force (T, 3) and R_world_imu (T, 3, 3) of ``frame``.
+) -> tuple[FloatArray, FloatArray]:
+    """Noiseless specific force (T, 3) and R_world_imu (T, 3, 3) of ``frame`` at each instant.
 
-    Inputs are θeff, θ̇eff, θ̈eff (T, m). The gyro is the frame's body angular velocity (LOCAL);
-    the accelerometer the classical acceleration of the frame origin in world axes
-    (LOCAL_WORLD_ALIGNED) minus gravity, rotated into the frame.
+    Inputs are θeff, θ̇eff, θ̈eff (T, m). The specific force is the classical acceleration of
+    the frame origin in world axes (LOCAL_WORLD_ALIGNED) minus gravity, rotated into the frame
+    (the gyro comes from consecutive rotations: :func:`_imu_samples`).
     """
     model = robot.model
     data = model.createData()
     fid = model.getFrameId(frame)
     n = theta.shape[0]
-    gyro = np.empty((n, 3))
     acc = np.empty((n, 3))
     rot = np.empty((n, 3, 3))
     for i in range(n):
@@ -650,14 +649,12 @@ def _imu_readings(
         pin.forwardKinematics(model, data, q, v, a)
         pin.updateFramePlacements(model, data)
         R = np.asarray(data.oMf[fid].rotation)
-        w = pin.getFrameVelocity(model, data, fid, pin.ReferenceFrame.LOCAL).angular
         a_world = pin.getFrameClassicalAcceleration(
             model, data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         ).linear
-        gyro[i] = w
         acc[i] = R.T @ (np.asarray(a_world) - G_WORLD)
         rot[i] = R
-    return gyro, acc, rot
+    return acc, rot
 
 
 def _imu_samples(robot: RobotModel, frame: str,
@@ -674,7 +671,7 @@ def _imu_samples(robot: RobotModel, frame: str,
     from scipy.spatial.transform import Rotation
 
     t = np.concatenate([t_s[:1] - period_s, t_s])
-    _, acc, rot = _imu_readings(robot, frame, *bent(t))
+    acc, rot = _imu_readings(robot, frame, *bent(t))
     step = Rotation.from_matrix(rot[:-1]).inv() * Rotation.from_matrix(rot[1:])
     return step.as_rotvec() / np.diff(t)[:, None], 0.5 * (acc[:-1] + acc[1:])
 
