@@ -33,7 +33,7 @@ from deflect_cli.distributions import (  # noqa: E402
     circular_interval,
     vonmises_logpdf,
 )
-from deflect_cli.filter import FilterSettings, ParticleFilter  # noqa: E402
+from deflect_cli.filter import FilterSettings, ParticleFilter, threading_layer  # noqa: E402
 from deflect_cli.kinematics import RobotModel  # noqa: E402
 from deflect_cli.sensors.imu import FrameOrientation  # noqa: E402
 from deflect_cli.sensors.marker import FramePose  # noqa: E402
@@ -185,7 +185,8 @@ def main() -> None:
     args = ap.parse_args()
     robot = RobotModel("arm4", JOINTS)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"Python {platform.python_version()}, numpy {np.__version__}")
+          f"Python {platform.python_version()}, numpy {np.__version__}, numba's threading "
+          f"layer {threading_layer()!r} (on 'workqueue' filter.threads > 1 runs one thread)")
     print("deflect ParticleFilter.run (compiled tick loop), arm4, 2 Bingham + 1 Gaussian + "
           "reference terms")
     compiled = {}

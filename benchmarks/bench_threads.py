@@ -116,7 +116,7 @@ def main() -> None:
     for f in forms.values():  # compile, warm
         f()
     print(f"N = {N}, {nb} blocks, the predict phase; µs a call (best of 3 runs of {reps}), "
-          f"{os.cpu_count()} cores")
+          f"{os.cpu_count()} cores, numba's threading layer {numba.threading_layer()!r}")
     times: dict[str, list[float]] = {k: [] for k in forms}
     for r in range(args.rounds):
         row = {}

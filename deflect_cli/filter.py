@@ -189,6 +189,10 @@ class FilterResult:
     play_error: dict[str, tuple[float, float]] = field(default_factory=dict)
     steps: int = 0
     interrupted: bool = False  # stopped by the user: the arrays hold the first ``steps`` ticks
+    threads: int = 1  # the threads the compiled chunks' particle loops ran on
+    # numba's threading layer when it kept them to one thread although more were asked for
+    # (:data:`SLOW_THREADING_LAYERS`); None otherwise
+    slow_threading_layer: str | None = None
 
     @property
     def log_evidence(self) -> float:
@@ -742,6 +746,10 @@ class ParticleFilter:
             return
         args = self._chunk_args(specs, reference, observations, coef)
         parallel = self._parallel
+        if parallel and (layer := threading_layer()) in SLOW_THREADING_LAYERS:
+            parallel = False
+            res.slow_threading_layer = layer
+        res.threads = self.settings.threads if parallel else 1
         chunk = chunk_ticks(self.N)
         counts = np.zeros(2 + len(self.terms), dtype=np.int64)
         with _numba_threads(self.settings.threads if parallel else 1):
@@ -862,6 +870,23 @@ def _sigint_flag(flag: threading.Event | None = None) -> Iterator[threading.Even
         yield flag
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+#: numba's threading layers on which the compiled chunks run on one thread whatever
+#: ``filter.threads`` asks: "workqueue", what numba falls back to where neither an OpenMP
+#: runtime (libgomp) nor TBB loads, wakes its threads for each of a tick's ~10 parallel regions,
+#: and two threads ran 2.4× slower than one (the sample log at N = 16384: 10.8 s against 4.35 s
+#: on one thread; OpenMP's two 3.4 s)
+SLOW_THREADING_LAYERS = ("workqueue",)
+
+
+def threading_layer() -> str:
+    """The threading layer numba runs parallel regions on ("omp", "tbb" or "workqueue"),
+    started if it has not been yet."""
+    import numba
+
+    numba.get_num_threads()  # starts numba's threading layer if nothing has yet
+    return str(numba.threading_layer())
 
 
 @contextmanager

@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,6 +114,34 @@ def test_threads_change_nothing(recording, monkeypatch, more):
     ref = _run(recording, monkeypatch, sets, compiled=False)
     _assert_same(one, two)
     _assert_same(one, ref)
+
+
+def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
+    # numba without an OpenMP runtime or TBB has only its workqueue layer, on which two threads
+    # ran slower than one: `run` then uses one thread (the same estimate, to the bit) and warns
+    deflect = str(Path(sys.executable).parent / "deflect")
+    sets = ["--set", "report.plots=false", "--set", "report.mcap=false", "--set",
+            f"filter.particles={2 * filterloop.BLOCK}", "--set", "filter.threads=2", "--set",
+            "time.end=8"]
+    log = ROOT / "sample_logs" / "arm4.mcap"
+    out = {}
+    for layer in ("workqueue", "default"):
+        env = dict(os.environ, NUMBA_THREADING_LAYER=layer)
+        done = subprocess.run([deflect, "run", str(CONFIG), str(log), "-o",
+                               str(tmp_path / layer), *sets], capture_output=True, text=True,
+                              env=env, timeout=300)
+        assert done.returncode == 0, done.stderr
+        summary = json.loads((tmp_path / layer / "summary.json").read_text())
+        out[layer] = (summary, done.stderr, (tmp_path / layer / "estimate.csv").read_bytes())
+    slow, stderr, estimate = out["workqueue"]
+    assert slow["threads"] == 1
+    assert any("filter.threads = 2" in w and "workqueue" in w and "libgomp1" in w
+               for w in slow["warnings"]), slow["warnings"]
+    assert "warning: filter.threads = 2" in stderr
+    fast = out["default"][0]
+    if fast["threads"] == 2:  # this machine has OpenMP or TBB: no warning there
+        assert not any("filter.threads" in w for w in fast["warnings"])
+    assert estimate == out["default"][2]
 
 
 # ----------------------------------------------------------------------- synthetic recordings

@@ -302,6 +302,18 @@ def degeneracy_warning(config: Config, result: FilterResult) -> str | None:
             "more filter.particles helps either way")
 
 
+def threads_warning(config: Config, result: FilterResult) -> str | None:
+    """A one-line warning when ``filter.threads`` asked for more threads than the filter ran
+    on because numba has only a threading layer on which they are slower than one."""
+    if result.slow_threading_layer is None:
+        return None
+    return (f"filter.threads = {config.filter.threads}: the filter ran on one thread, since "
+            f"numba found only its {result.slow_threading_layer!r} threading layer here, on "
+            "which more threads run slower than one. For parallel particle loops install an "
+            "OpenMP runtime (Debian/Ubuntu: libgomp1; check with `python -c \"import "
+            "numba.np.ufunc.omppool\"`) or set filter.threads = 1")
+
+
 def kappa_warning(config: Config) -> str | None:
     """A one-line warning when, in the offset state, an encoder κw exceeds the system noise's
     κv: the deflection's per-tick spread is then κv's (ρ² = 1 − κw/κv clips at 0), so the
@@ -321,7 +333,8 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
                  run_time_s: float) -> dict[str, Any]:
     info = inputs.info
     warnings = list(inputs.warnings)
-    for extra in (kappa_warning(config), degeneracy_warning(config, result)):
+    for extra in (kappa_warning(config), degeneracy_warning(config, result),
+                  threads_warning(config, result)):
         if extra is not None:
             warnings.append(extra)
     return {
@@ -338,6 +351,8 @@ def summary_dict(config: Config, inputs: Inputs, result: FilterResult,
         "low_ess_steps": result.low_ess_steps,
         "collapsed_steps": result.collapsed_steps,
         "tempering_stages": result.tempering_stages,
+        # the threads the filter's particle loops ran on (filter.threads, or 1: see warnings)
+        "threads": result.threads,
         # the encoders' smoothing window in the offset state's centre (ticks; 0: none)
         "reference_smoothing_ticks": (2 * h + 1 if (h := reference_smoothing(config, inputs))
                                       else 0),
