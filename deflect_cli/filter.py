@@ -45,8 +45,9 @@ step (counted per term in ``dropped_terms``); if the remaining total is still no
 every particle, the step makes no weight update (log-evidence increment 0) and is counted in
 ``collapsed_steps``. NaN in a single particle's term is treated as −inf for that particle.
 
-Running a recording (:meth:`ParticleFilter.run`): the first tick is a Python :meth:`step`
-(its tempered weighting runs once); the others run in compiled chunks of ticks
+Running a recording (:meth:`ParticleFilter.run`): the first tick's tempered weighting runs in
+Python (once), the first compiled chunk summarises and resamples that tick as a :meth:`step`
+would; the others run in compiled chunks of ticks
 (:mod:`deflect_cli.filterloop`: the design, how a term plugs in, the blocks, the threads), or
 step by step when a term has no compiled kernel or ``FilterSettings.compiled`` is off. Both
 paths compute with the same compiled pieces and draw the same random numbers in the same
@@ -546,11 +547,15 @@ class ParticleFilter:
         return np.asarray(lp)
 
     def weigh_tempered(self, observations: Sequence[FloatArray | None],
-                       moves: int = 3, max_stages: int = 60) -> tuple[float, float, bool]:
+                       moves: int = 3, max_stages: int = 60, means: bool = True
+                       ) -> tuple[float, float, bool]:
         """The first weighting as a sequence of tempered steps (module docstring): each step
         raises β as far as keeps the incremental weights' ESS at N/2, then resamples and moves
         every particle by ``moves`` random-walk Metropolis steps targeting prior × L^β.
-        Returns (log-evidence increment, ESS, collapsed) like :meth:`weigh`."""
+        Returns (log-evidence increment, ESS, collapsed) like :meth:`weigh`; sets
+        ``tempering_stages`` (0: nothing usable to temper with, the plain rule of :meth:`weigh`
+        weighed instead). ``means=False``: the terms' posterior-weighted means (the tick's
+        loglik row) are left to the caller (the compiled chunk that finishes the tick)."""
         self._term_logliks(observations)
         use = self._active & self._weighed
         total = _total(self._ll, use)
@@ -598,7 +603,8 @@ class ParticleFilter:
         # the final state's likelihoods and weights, for the summary and the term shares
         self._evaluate_theta()
         self._term_logliks(observations)
-        term_means(self._ll, self._active, self._w, self._scratch["tpart"], self._loglik)
+        if means:
+            term_means(self._ll, self._active, self._w, self._scratch["tpart"], self._loglik)
         ess = 1.0 / float(np.sum(self._w * self._w))
         return float(log_z), ess, False
 
@@ -655,11 +661,11 @@ class ParticleFilter:
     ) -> FilterResult:
         """Filter a whole aligned recording.
 
-        The first tick (its tempered weighting) is a Python :meth:`step`; the rest run in
-        compiled chunks (:func:`filterloop.run_chunk`) when every term has a compiled kernel
-        and ``settings.compiled``, else step by step, with the same results. Ctrl-C (SIGINT,
-        when called from the main thread) only sets a flag while this runs: the run stops at
-        the next chunk or step boundary, never inside compiled code.
+        The first tick's tempered weighting runs in Python, the rest (that tick's summary and
+        resampling on) in compiled chunks (:func:`filterloop.run_chunk`) when every term has a
+        compiled kernel and ``settings.compiled``, else step by step, with the same results.
+        Ctrl-C (SIGINT, when called from the main thread) only sets a flag while this runs:
+        the run stops at the next chunk or step boundary, never inside compiled code.
 
         reference : (T, m) μ per tick (θref, plus c·g(θref) with a compliance model; NaN where
             missing)
@@ -717,17 +723,22 @@ class ParticleFilter:
         for t in range(t0, t1):
             if coef is not None:
                 self._g[...] = coef[t]
-            r = self.step(reference[t], [o[t] for o in observations])
-            res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
-            res.ess[t] = r.ess
-            res.log_evidence_step[t] = r.log_evidence_step
-            res.loglik[t] = r.loglik
-            res.low_ess_steps += r.ess < LOW_ESS * self.N
-            res.steps = t + 1
-            if progress is not None and (t + 1) % 100 == 0:
-                progress(t + 1)
+            self._record(res, t, self.step(reference[t], [o[t] for o in observations]),
+                         progress)
             if flag.is_set():
                 return
+
+    def _record(self, res: FilterResult, t: int, r: StepResult,
+                progress: Callable[[int], None] | None) -> None:
+        """Tick t's rows from a Python step."""
+        res.mean[t], res.lo[t], res.hi[t] = r.mean, r.lo, r.hi
+        res.ess[t] = r.ess
+        res.log_evidence_step[t] = r.log_evidence_step
+        res.loglik[t] = r.loglik
+        res.low_ess_steps += r.ess < LOW_ESS * self.N
+        res.steps = t + 1
+        if progress is not None and (t + 1) % 100 == 0:
+            progress(t + 1)
 
     def _run_compiled(self, specs: list[KernelSpec], reference: FloatArray,
                       observations: Sequence[FloatArray], coef: FloatArray | None,
@@ -735,10 +746,19 @@ class ParticleFilter:
                       flag: threading.Event) -> None:
         T = reference.shape[0]
         t = 0
-        if not self._started:  # the tempered first tick, in Python
-            self._run_steps(reference, observations, coef, res, 0, min(1, T), progress, flag)
+        # The first tick's tempered weighting runs in Python (:meth:`weigh_tempered`); the
+        # first chunk then finishes that tick (its summary and resampling, the same bits as
+        # :meth:`step`'s) instead of the Python step's own kernels, five of which a run
+        # would otherwise load from numba's cache for that one tick (the sample log, paired:
+        # 0.97x wall, peak memory -2.6 MB).
+        first = None  # that tick's (ESS, log-evidence increment) for the chunk
+        if not self._started and T:
+            if type(self.rng.bit_generator) is not np.random.PCG64:
+                self._run_steps(reference, observations, coef, res, 0, 1, progress, flag)
+            else:
+                first = self._first_weighting(reference, observations, coef, res, progress)
             t = res.steps
-        if t >= T or flag.is_set():
+        if t >= T or (first is None and flag.is_set()):
             return
         state = filterloop.pcg_state(self.rng)
         if state is None:  # not numpy's PCG64: the stream is numpy's to draw
@@ -753,13 +773,16 @@ class ParticleFilter:
         chunk = chunk_ticks(self.N)
         counts = np.zeros(2 + len(self.terms), dtype=np.int64)
         with _numba_threads(self.settings.threads if parallel else 1):
-            while t < T and not flag.is_set():
-                t1 = min(T, (t // chunk + 1) * chunk)
+            while t < T and (not flag.is_set() or (first is not None and t == 0)):
+                weighted = first is not None and t == 0
+                # interrupted during the first tick's weighting: that tick is finished, alone
+                t1 = 1 if weighted and flag.is_set() else min(T, (t // chunk + 1) * chunk)
+                ess0, inc0 = first if weighted and first is not None else (0.0, 0.0)
                 try:
                     swapped = filterloop.run_chunk(*(
                         parallel, state, t, t1, *args, res.mean[t:t1], res.lo[t:t1],
                         res.hi[t:t1], res.ess[t:t1], res.log_evidence_step[t:t1],
-                        res.loglik[t:t1], counts))
+                        res.loglik[t:t1], counts, weighted, ess0, inc0))
                 finally:
                     filterloop.set_pcg_state(self.rng, state)
                 if swapped:
@@ -772,6 +795,27 @@ class ParticleFilter:
         self.collapsed_steps += int(counts[1])
         for k, term in enumerate(self.terms):
             self.dropped_terms[term.name] += int(counts[2 + k])
+
+    def _first_weighting(self, reference: FloatArray, observations: Sequence[FloatArray],
+                         coef: FloatArray | None, res: FilterResult,
+                         progress: Callable[[int], None] | None) -> tuple[float, float] | None:
+        """:meth:`step`'s first half on the first tick: the initial particles and the tempered
+        weighting. Returns the tick's (ESS, log-evidence increment) for the first chunk to
+        finish it; None when nothing was usable to temper with (the plain rule weighed): then
+        the tick is finished here, as :meth:`step` would."""
+        if coef is not None:
+            self._g[...] = coef[0]
+        obs = [o[0] for o in observations]
+        self._take_reference(reference[0])
+        self._start()
+        inc, ess, collapsed = self.weigh_tempered(obs, means=False)
+        if self.tempering_stages:
+            return ess, inc
+        mean, lo, hi = self.summarise()
+        loglik = self._loglik.copy()
+        self.resample(ess)
+        self._record(res, 0, StepResult(mean, lo, hi, ess, inc, collapsed, loglik), progress)
+        return None
 
     def _chunk_args(self, specs: list[KernelSpec], reference: FloatArray,
                     observations: Sequence[FloatArray], coef: FloatArray | None) -> list[Any]:

@@ -830,13 +830,16 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
               kappa, vm_norm, Linv, g_norm, A, b_norm, weighed, level, scheme, resample_below,
               w_uniform, logw_uniform, words, e_words, U, rcum, rup, ridx, d, bins, finite,
               bmax, btot, bss, tpart, cpart, dmin, dmax, hist, qbuf, out_mean, out_lo, out_hi,
-              out_ess, out_inc, out_loglik, counts):
+              out_ess, out_inc, out_loglik, counts, weighted, ess0, inc0):
     """Ticks T0..T1−1 (rows of ``reference``, ``coef`` (the static errors' regressors), ``obs``,
     ``active``) in one call, drawing from ``bitgen`` (:func:`pcg_state`, advanced in place);
     the rows go to ``out_*[t − T0]``. ``counts``: low-ESS ticks, collapsed ticks, then each
-    term's dropped ticks, added to. Returns whether the particles now live in ``x_spare``
-    (the caller swaps its two buffers then). Everything else: ParticleFilter's state, packed
-    by ``ParticleFilter._chunk_args``; scratch sized by it."""
+    term's dropped ticks, added to. ``weighted``: tick T0 is weighed already (the first tick's
+    tempered weighting, in Python: normalised ``w``, its terms' ``ll``, its ESS ``ess0`` and
+    log-evidence increment ``inc0``): only its summary and resampling run here. Returns
+    whether the particles now live in ``x_spare`` (the caller swaps its two buffers then).
+    Everything else: ParticleFilter's state, packed by ``ParticleFilter._chunk_args``; scratch
+    sized by it."""
     N = w.shape[0]
     K = kid.shape[0]
     nb = (N + BLOCK - 1) // BLOCK
@@ -865,47 +868,56 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                 g[k] = coef[t, k]
         for k in range(K):
             check[k] = active[t, k] and weighed[k]
-        if e_sd.shape[0] and parallel:
-            for i in numba.prange(e_sd.shape[0]):
-                rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
-        elif e_sd.shape[0]:
-            rejuvenate(x, w, m, e_sd, e_step, e_c)
-        draw_words(bitgen, words, m * N)
-        if E:
-            draw_words(bitgen, e_words, E * N)
-        ob = obs[t]
         act = active[t]
-        if parallel:
-            for b in numba.prange(nb):
-                _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g,
-                               theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
-                               frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
-                               check, finite, logw, w, bmax)
+        given = weighted and t == T0
+        if given:  # weighed already: every observed term counts, the weights as they are
+            for k in range(K):
+                use2[k] = act[k]
+            mx = 0.0
+            collapsed = False
+            tot = 1.0
+            inv = 1.0
         else:
-            for b in range(nb):
-                _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
-                               e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0, g,
-                               theta, has_fk, fk_args, work, pos, quat, kid, act, ob, obs_off,
-                               frames, srow, kappa, vm_norm, Linv, g_norm, A, b_norm, ll, tmp,
-                               check, finite, logw, w, bmax)
-        mx, collapsed = collapse_rule(ll, check, use, dropped, logw, w, finite, bmax, N)
-        for k in range(K):
-            if dropped[k]:
-                counts[2 + k] += 1
-            use2[k] = act[k] and (use[k] or not check[k])
-        if collapsed:
-            counts[1] += 1
-        if parallel:
-            for b in numba.prange(nb):
-                n0 = b * BLOCK
-                exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
-        else:
-            for b in range(nb):
-                n0 = b * BLOCK
-                exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
-        tot = _sum_blocks(btot, nb)
-        inv = 1.0 / tot
+            if e_sd.shape[0] and parallel:
+                for i in numba.prange(e_sd.shape[0]):
+                    rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
+            elif e_sd.shape[0]:
+                rejuvenate(x, w, m, e_sd, e_step, e_c)
+            draw_words(bitgen, words, m * N)
+            if E:
+                draw_words(bitgen, e_words, E * N)
+            ob = obs[t]
+            if parallel:
+                for b in numba.prange(nb):
+                    _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
+                                   e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0,
+                                   g, theta, has_fk, fk_args, work, pos, quat, kid, act, ob,
+                                   obs_off, frames, srow, kappa, vm_norm, Linv, g_norm, A,
+                                   b_norm, ll, tmp, check, finite, logw, w, bmax)
+            else:
+                for b in range(nb):
+                    _predict_phase(b, N, x, m, offset, rho, words2, body, tail, resolved, e_z,
+                                   e_words2, e_body, e_tail, e_step, e_rho, e_c, e_joint, ref0,
+                                   g, theta, has_fk, fk_args, work, pos, quat, kid, act, ob,
+                                   obs_off, frames, srow, kappa, vm_norm, Linv, g_norm, A,
+                                   b_norm, ll, tmp, check, finite, logw, w, bmax)
+            mx, collapsed = collapse_rule(ll, check, use, dropped, logw, w, finite, bmax, N)
+            for k in range(K):
+                if dropped[k]:
+                    counts[2 + k] += 1
+                use2[k] = act[k] and (use[k] or not check[k])
+            if collapsed:
+                counts[1] += 1
+            if parallel:
+                for b in numba.prange(nb):
+                    n0 = b * BLOCK
+                    exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
+            else:
+                for b in range(nb):
+                    n0 = b * BLOCK
+                    exp_block(w, mx, btot, b, n0, min(N, n0 + BLOCK))
+            tot = _sum_blocks(btot, nb)
+            inv = 1.0 / tot
         if parallel:
             for b in numba.prange(nb):
                 _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart)
@@ -914,6 +926,9 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                 _means_phase(b, N, w, inv, bss, ll, use2, tpart, theta, cpart)
         ess = 1.0 / _sum_blocks(bss, nb)
         inc = 0.0 if collapsed else mx + np.log(tot)
+        if given:
+            ess = ess0
+            inc = inc0
         tm = combine(tpart, nb)
         circular_means(cpart, nb, mean)
         if parallel:

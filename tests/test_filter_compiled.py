@@ -35,6 +35,7 @@ from .conftest import ROOT
 prun = importlib.import_module("deflect_cli.pipeline.run")
 
 CONFIG = ROOT / "configs" / "arm4_imu_ee.toml"
+SAMPLE = ROOT / "sample_logs" / "arm4.mcap"
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +124,7 @@ def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
     sets = ["--set", "report.plots=false", "--set", "report.mcap=false", "--set",
             f"filter.particles={2 * filterloop.BLOCK}", "--set", "filter.threads=2", "--set",
             "time.end=8"]
-    log = ROOT / "sample_logs" / "arm4.mcap"
+    log = SAMPLE
     out = {}
     for layer in ("workqueue", "default"):
         env = dict(os.environ, NUMBA_THREADING_LAYER=layer)
@@ -142,6 +143,26 @@ def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
     if fast["threads"] == 2:  # this machine has OpenMP or TBB: no warning there
         assert not any("filter.threads" in w for w in fast["warnings"])
     assert estimate == out["default"][2]
+
+
+def test_a_compiled_run_loads_none_of_the_python_steps_summary_kernels():
+    # the first chunk summarises and resamples the first tick (its tempered weighting stays in
+    # Python): a run in a fresh process never loads the Python step's own summary, term-means
+    # and resampling kernels from numba's cache (each costs a start-up a few to 27 ms)
+    code = (
+        "from deflect_cli import filterloop, pipeline, resampling\n"
+        "from deflect_cli.config import load_config\n"
+        f"cfg = load_config({str(CONFIG)!r}, ['time.end=4'])\n"
+        f"res = pipeline.run_filter(cfg, pipeline.prepare(cfg, {str(SAMPLE)!r}))\n"
+        "assert res.steps > 100 and res.tempering_stages > 0\n"
+        "step = [filterloop.summarise, filterloop.term_means, filterloop.hold_unresolved,\n"
+        "        filterloop.gather_block, resampling._strata]\n"
+        "print([f.py_func.__name__ for f in step if f.signatures])\n"
+        "print(bool(filterloop.run_chunk.signatures))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["[]", "True"], done.stdout
 
 
 # ----------------------------------------------------------------------- synthetic recordings
