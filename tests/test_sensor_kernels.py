@@ -185,3 +185,21 @@ def test_full_pose_term_is_gaussian_plus_bingham():
     want = (gaussian_logpdf(obs[:3] - ctx.pos[0].T, np.zeros(3), cov)
             + bingham_logpdf(r, np.eye(4), lam))
     np.testing.assert_allclose(out, want, rtol=1e-10, atol=1e-10 * np.abs(want).max())
+
+
+def test_observations_are_normalised_alike_one_row_or_a_recording():
+    # a term's loglik normalises one row, its kernel reads the recording's rows normalised in
+    # bulk (kernel_observations): the same bits either way, unit within 2 ulp, NaN rows kept
+    from deflect_cli.sensors.base import unit, unit_rows
+
+    rng = np.random.default_rng(5)
+    obs = rng.normal(size=(2000, 4)) * 10.0 ** rng.uniform(-3, 3, size=(2000, 1))
+    obs[[3, 700]] = np.nan
+    rows = unit_rows(obs)
+    assert np.isnan(rows[[3, 700]]).all()
+    ok = ~np.isnan(obs).any(axis=1)
+    assert all(np.array_equal(unit(obs[t]), rows[t]) for t in np.flatnonzero(ok))
+    np.testing.assert_allclose(np.linalg.norm(rows[ok], axis=1), 1.0, rtol=0, atol=4.5e-16)
+    np.testing.assert_allclose(rows[ok], obs[ok] / np.linalg.norm(obs[ok], axis=1,
+                                                                   keepdims=True),
+                               rtol=0, atol=4.5e-16)

@@ -170,13 +170,24 @@ class Term(ABC):
         return obs
 
 
+def unit(o: FloatArray) -> FloatArray:
+    """``o`` divided by its norm along the last axis, the squares summed component by component
+    in order: elementwise operations, so that a row gives the same bits alone (a term's
+    ``loglik``) as among a recording's rows (:func:`unit_rows`, for its kernel), on any machine
+    (``o @ o`` goes to the BLAS, whose kernel, chosen by CPU, may round otherwise)."""
+    o = np.asarray(o, dtype=float)
+    ss = o[..., 0] * o[..., 0]
+    for i in range(1, o.shape[-1]):
+        ss = ss + o[..., i] * o[..., i]
+    return np.asarray(o / np.sqrt(ss)[..., None])
+
+
 def unit_rows(obs: FloatArray) -> FloatArray:
-    """Each row with a value divided by its norm, ``o / sqrt(o @ o)`` as the terms' ``loglik``
-    computes it (a vectorised norm may differ in the last bit); NaN rows stay NaN."""
+    """Each row with a value divided by its norm as :func:`unit` divides it; NaN rows stay
+    NaN."""
     out = np.full(obs.shape, np.nan)
-    for t in np.flatnonzero(~np.isnan(obs).any(axis=1)):
-        o = obs[t]
-        out[t] = o / np.sqrt(o @ o)
+    ok = ~np.isnan(obs).any(axis=1)
+    out[ok] = unit(obs[ok])
     return out
 
 

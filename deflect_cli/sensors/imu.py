@@ -56,6 +56,7 @@ from deflect_cli.sensors.base import (
     StepContext,
     Term,
     drops,
+    unit,
     unit_rows,
 )
 from deflect_cli.sensors.kernels import bingham_kernel, bingham_mount_kernel, bingham_tilt_kernel
@@ -197,7 +198,7 @@ class FrameOrientation(Term):
         return True
 
     def loglik(self, ctx: StepContext, obs: FloatArray, out: FloatArray) -> None:
-        q = obs / np.sqrt(obs @ obs)
+        q = unit(obs)
         if self.mount_sd.any() and ctx.x is not None:
             bingham_mount_kernel(ctx.quat, self._fidx[0], q, self._A, self._log_norm, ctx.x,
                                  self._state_row, self._mount_R, out, 0, out.shape[0])

@@ -36,6 +36,7 @@ from deflect_cli.sensors.base import (
     StepContext,
     Term,
     drops,
+    unit,
     unit_rows,
 )
 from deflect_cli.sensors.kernels import bingham_kernel, gauss3_kernel
@@ -112,7 +113,7 @@ class FramePose(Term):
         if self.lam is not None:
             if self._tmp.shape != out.shape:
                 self._tmp = np.empty_like(out)
-            q = obs[3:] / np.sqrt(obs[3:] @ obs[3:])
+            q = unit(obs[3:])
             bingham_kernel(ctx.quat, self._fidx[1], q, self._A, self._q_log_norm, self._tmp,
                            0, N)
             out += self._tmp
