@@ -440,18 +440,33 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
     release_freed_memory()  # the reading's temporaries, before the kernels and the filter
     # The mount check's fit and the imports in ``warm`` run on the second core while the
-    # filter runs (its compiled loop holds no GIL); started only now, since they need the
-    # inputs. Sample log, paired against running them after: 0.90× wall, with plots 0.91×.
-    check = Beside(_mount_check, config, inputs)
-    if warm:
-        Beside(_import_all, warm)  # a later import of these waits for this one's
-    result = run_filter(config, inputs, progress, keep_on_interrupt=True)
+    # filter's compiled loop runs (it holds no GIL): started at the filter's first progress
+    # report, once the kernels are loaded and the first tick weighed (Python work they would
+    # slow down), or after a run too short to report. Paired against starting them before
+    # the filter (itself 0.90× wall on the sample log against running them after): the
+    # sample log 0.86× wall (1.79 → 1.54 s median), with plots 0.93×; 5 minutes 1.00×.
+    side: list[Beside] = []
+
+    def begin() -> None:
+        if not side:
+            side.append(Beside(_mount_check, config, inputs))
+            if warm:
+                Beside(_import_all, warm)  # a later import of these waits for this one's
+
+    def report(done: int, total: int) -> None:
+        begin()
+        if progress is not None:
+            progress(done, total)
+
+    result = run_filter(config, inputs, report, keep_on_interrupt=True)
     if result.steps == 0:
         raise KeyboardInterrupt
+    if not result.interrupted:
+        begin()
     release_freed_memory()  # and the filter's, before the report
     est = estimate_columns(config, inputs, result)
     check_finite(est, "estimate.csv")
-    mounts = check.result() if not result.interrupted else []
+    mounts = side[0].result() if not result.interrupted else []
     summary = summary_dict(config, inputs, result, time.perf_counter() - t0)
     summary["warnings"] += mounts
     summary["imus_mis_mounted"] = [w.split(":", 1)[0].removeprefix("imu.") for w in mounts]
