@@ -432,19 +432,16 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     ``warm``: modules the caller will need after the run (its report's), imported while the
     filter runs."""
     t0 = time.perf_counter()
-    # The mount check's modules (scipy.optimize: ~0.2 s) are imported on a second thread while
-    # the recording is read (zstd and the file reads leave the GIL): paired, 0.94× wall on the
-    # sample log and on a 5-minute recording.
-    if config.imu:
-        Beside(_import_all, ("deflect_cli.pipeline.calibrate",))
     inputs = prepare(config, log, truth=True, truth_optional=True)  # truth, for the plots
     release_freed_memory()  # the reading's temporaries, before the kernels and the filter
-    # The mount check's fit and the imports in ``warm`` run on the second core while the
-    # filter's compiled loop runs (it holds no GIL): started at the filter's first progress
-    # report, once the kernels are loaded and the first tick weighed (Python work they would
-    # slow down), or after a run too short to report. Paired against starting them before
-    # the filter (itself 0.90× wall on the sample log against running them after): the
-    # sample log 0.86× wall (1.79 → 1.54 s median), with plots 0.93×; 5 minutes 1.00×.
+    # The mount check (its modules, scipy.optimize's ~0.3 s of imports, and its fit) and the
+    # imports in ``warm`` run on the second core while the filter's compiled loop runs (it
+    # holds no GIL): started at the filter's first progress report, once the recording is
+    # read, the kernels loaded and the first tick weighed (Python work they would slow down),
+    # or after a run too short to report. Paired against importing the check's modules while
+    # the recording was read and starting the rest before the filter (farm-bench, 2026-12-25):
+    # the sample log 0.86 × 0.85 = 0.73× wall (1.79 → 1.22 s median in two steps), with plots
+    # 0.93 × 0.89×; the 5-minute recording 1.00 × 0.92× (3.83 → 3.45 s).
     side: list[Beside] = []
 
     def begin() -> None:
