@@ -440,8 +440,9 @@ def run(config: Config, log: str | Path, progress: Progress | None = None,
     # read, the kernels loaded and the first tick weighed (Python work they would slow down),
     # or after a run too short to report. Paired against importing the check's modules while
     # the recording was read and starting the rest before the filter (farm-bench, 2026-12-25):
-    # the sample log 0.86 × 0.85 = 0.73× wall (1.79 → 1.22 s median in two steps), with plots
-    # 0.93 × 0.89×; the 5-minute recording 1.00 × 0.92× (3.83 → 3.45 s).
+    # in two steps, the sample log 0.86× wall (the fit moved) and 0.85× (the imports moved:
+    # 1.50 → 1.22 s median), with plots 0.93× and 0.89×, the 5-minute recording 1.00× and
+    # 0.92× (3.83 → 3.45 s).
     side: list[Beside] = []
 
     def begin() -> None:
