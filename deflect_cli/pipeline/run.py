@@ -479,6 +479,8 @@ def _import_all(names: Sequence[str]) -> None:
 
 
 def _mount_check(config: Config, inputs: Inputs) -> list[str]:
+    if not config.imu:  # nothing to check: no scipy.optimize to import
+        return []
     from deflect_cli.pipeline.calibrate import mis_mount_warnings
 
     return mis_mount_warnings(config, inputs)
