@@ -143,6 +143,13 @@ def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
     if fast["threads"] == 2:  # this machine has OpenMP or TBB: no warning there
         assert not any("filter.threads" in w for w in fast["warnings"])
     assert estimate == out["default"][2]
+    # compare's filters alike: the warning on stderr
+    env = dict(os.environ, NUMBA_THREADING_LAYER="workqueue")
+    done = subprocess.run([deflect, "compare", str(CONFIG), str(log), "-o",
+                           str(tmp_path / "compare"), "-q", *sets], capture_output=True,
+                          text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "filter.threads = 2: the filter ran on one thread" in done.stderr, done.stderr
 
 
 def test_a_compiled_run_loads_none_of_the_python_steps_summary_kernels():

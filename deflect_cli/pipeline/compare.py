@@ -20,7 +20,7 @@ from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, TopicError, UsageError
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import GROUND_TRUTH_JOINTS, Inputs, prepare
-from deflect_cli.pipeline.run import Progress, build_terms, run_filter
+from deflect_cli.pipeline.run import Progress, build_terms, run_filter, threads_warning
 from deflect_cli.pipeline.threads import side_by_side
 
 if TYPE_CHECKING:
@@ -60,6 +60,7 @@ class MethodResult:
     lo: np.ndarray | None = None  # (T, m) the filter's interval, where a method has one
     hi: np.ndarray | None = None
     level: float = 0.95
+    note: str | None = None  # what the user should know about this run (threads_warning)
 
 
 def score(inputs: Inputs, methods: Sequence[MethodResult]) -> pd.DataFrame:
@@ -184,7 +185,7 @@ def compare_methods(config: Config, inputs: Inputs, log: str | Path | None = Non
                                       "keep the base config's tick stream")
             res = run_filter(cfg, own, count.of(k), without=without, stop=stop)
             return MethodResult(name, res.mean.copy(), res.log_evidence, res.lo.copy(),
-                                res.hi.copy(), cfg.filter.level)
+                                res.hi.copy(), cfg.filter.level, threads_warning(cfg, res))
 
         return one
 
@@ -267,6 +268,7 @@ def compare(config: Config, log: str | Path, progress: Progress | None = None,
         )
     _check_truth_overlaps(config, inputs, log)
     methods = compare_methods(config, inputs, log, progress, ablate, workers)
-    note = direct_fusion_note(config)
-    return CompareResult(config, inputs, methods, score(inputs, methods),
-                         [note] if note else [], time.perf_counter() - t0)
+    notes = [n for n in (direct_fusion_note(config),
+                         *dict.fromkeys(m.note for m in methods if m.note)) if n]
+    return CompareResult(config, inputs, methods, score(inputs, methods), notes,
+                         time.perf_counter() - t0)
