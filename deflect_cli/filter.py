@@ -454,6 +454,10 @@ class ParticleFilter:
         else:
             self.predict()
             inc, ess, collapsed = self.weigh(observations)
+        return self._finish(inc, ess, collapsed)
+
+    def _finish(self, inc: float, ess: float, collapsed: bool) -> StepResult:
+        """A weighed tick's summary, then its resampling (:meth:`step`'s second half)."""
         mean, lo, hi = self.summarise()
         loglik = self._loglik.copy()
         self.resample(ess)
@@ -769,10 +773,11 @@ class ParticleFilter:
         if parallel and (layer := threading_layer()) in SLOW_THREADING_LAYERS:
             parallel = False
             res.slow_threading_layer = layer
-        res.threads = self.settings.threads if parallel else 1
+        threads = _threads_available(self.settings.threads) if parallel else 1
+        res.threads = threads
         chunk = chunk_ticks(self.N)
         counts = np.zeros(2 + len(self.terms), dtype=np.int64)
-        with _numba_threads(self.settings.threads if parallel else 1):
+        with _numba_threads(threads):
             while t < T and (not flag.is_set() or (first is not None and t == 0)):
                 weighted = first is not None and t == 0
                 # interrupted during the first tick's weighting: that tick is finished, alone
@@ -811,10 +816,7 @@ class ParticleFilter:
         inc, ess, collapsed = self.weigh_tempered(obs, means=False)
         if self.tempering_stages:
             return ess, inc
-        mean, lo, hi = self.summarise()
-        loglik = self._loglik.copy()
-        self.resample(ess)
-        self._record(res, 0, StepResult(mean, lo, hi, ess, inc, collapsed, loglik), progress)
+        self._record(res, 0, self._finish(inc, ess, collapsed), progress)
         return None
 
     def _chunk_args(self, specs: list[KernelSpec], reference: FloatArray,
@@ -933,6 +935,13 @@ def threading_layer() -> str:
     return str(numba.threading_layer())
 
 
+def _threads_available(n: int) -> int:
+    """n threads, at most numba's NUMBA_NUM_THREADS (the threads it launched)."""
+    import numba
+
+    return max(1, min(n, numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
+
+
 @contextmanager
 def _numba_threads(n: int) -> Iterator[None]:
     """numba's thread count for parallel regions (at most its NUMBA_NUM_THREADS), restored
@@ -940,7 +949,7 @@ def _numba_threads(n: int) -> Iterator[None]:
     import numba
 
     before = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(n, numba.config.NUMBA_NUM_THREADS)))  # type: ignore[attr-defined]
+    numba.set_num_threads(_threads_available(n))
     try:
         yield
     finally:

@@ -139,6 +139,7 @@ def test_the_offset_centre_and_the_joints_come_closer_to_the_truth(tmp_path) -> 
         d = wrap(res.mean - inputs.truth_joints)
         rms[s] = (np.degrees(np.sqrt(np.nanmean(d_mu**2, axis=0))),
                   np.degrees(np.sqrt(np.nanmean(d**2, axis=0))))
+        assert not res.resolved[0] and not res.resolved[3]  # the base yaw and link4: held
     # no bend and no play: θeff is θref's truth, so μ's error is the encoders' noise (0.029°),
     # which 11 ticks cut to ~0.46 of it (measured: 0.029 -> 0.013-0.014°)
     assert np.all(rms[0.0][0] > 0.025) and np.all(rms[0.2][0] < 0.6 * rms[0.0][0]), rms
