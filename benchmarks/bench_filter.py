@@ -1,7 +1,9 @@
 """Filter steps per second on the sample arm: 2 orientation sensors, 1 position sensor, the
 reference term; N = 256, 2048, 16384. Two ways: ``ParticleFilter.run`` over a recording (the
 compiled tick loop, what ``deflect run`` uses; one thread, and two at N = 16384; the steps
-after the first, whose tempered weighting is timed apart) and
+after the first, whose tempered weighting is timed apart; two threads also in rounds beside one
+thread and beside two one-thread processes at once, what the machine's two cores give at that
+moment) and
 ``ParticleFilter.step`` tick by tick (the Python step loop a term without a compiled kernel
 gets). In the same run, the same work done the straightforward way (a per-particle loop over
 pinocchio.framesForwardKinematics, numpy for the rest) at N = 2048.
@@ -19,9 +21,11 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", str(min(2, os.cpu_count() or 1)))
 
 import argparse  # noqa: E402
+import multiprocessing  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
+from multiprocessing.connection import Connection  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
@@ -112,21 +116,55 @@ def bench_compiled(robot: RobotModel, N: int, threads: int, ticks: int,
     return float(np.max(rates)), float(np.median(rates)), float(np.median([f for _, f in runs]))
 
 
-def bench_threads_paired(robot: RobotModel, N: int, ticks: int, pairs: int
-                         ) -> tuple[float, float, float]:
-    """Two threads against one at N as pairs of runs (one thread, then two, ``pairs`` times):
-    the median, smallest and largest of the pairs' ratios of steps/s. This VM's speed drifts
-    from minute to minute; a ratio of two runs a second apart follows it less than the ratio of
-    two medians taken a minute apart."""
+def _worker(conn: Connection, N: int, ticks: int) -> None:
+    """A process that runs a one-thread filter over ``ticks`` ticks when told to start (at
+    the time.time() it is sent) and sends back its steps/s; None ends it."""
+    robot = RobotModel("arm4", JOINTS)
     reference, rows = _recording(robot, ticks)
-    ratios = []
-    for _ in range(pairs):
-        one, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=1), reference,
-                            rows)
-        two, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=2), reference,
-                            rows)
-        ratios.append(two / one)
-    return float(np.median(ratios)), float(np.min(ratios)), float(np.max(ratios))
+    settings = FilterSettings(particles=N, seed=0, threads=1)
+    _timed_run(robot, settings, reference, rows)
+    conn.send(0.0)
+    while (start := conn.recv()) is not None:
+        while time.time() < start:
+            time.sleep(1e-4)
+        conn.send(_timed_run(robot, settings, reference, rows)[0])
+
+
+def bench_threads_paired(robot: RobotModel, N: int, ticks: int, rounds: int
+                         ) -> tuple[list[float], list[float]]:
+    """Two threads against one at N in rounds of three runs: one thread, two threads, and
+    two one-thread filters in two processes at once. Returns each round's ratios to its
+    one-thread run: two threads' steps/s, and the two processes' steps/s together, which is
+    what the machine's two cores give at that moment (the ceiling of any two-thread figure).
+    This VM's speed drifts from minute to minute, and its second vCPU is at some moments not a
+    free core; runs a second apart follow that less than two medians taken a minute apart."""
+    reference, rows = _recording(robot, ticks)
+    ctx = multiprocessing.get_context("spawn")  # OpenMP's threads do not survive a fork
+    pipes = [ctx.Pipe() for _ in range(2)]
+    procs = [ctx.Process(target=_worker, args=(child, N, ticks)) for _, child in pipes]
+    for p in procs:
+        p.start()
+    for conn, _ in pipes:
+        conn.recv()
+    threads, ceiling = [], []
+    try:
+        for _ in range(rounds):
+            one, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=1),
+                                reference, rows)
+            two, _ = _timed_run(robot, FilterSettings(particles=N, seed=0, threads=2),
+                                reference, rows)
+            start = time.time() + 0.05
+            for conn, _ in pipes:
+                conn.send(start)
+            both = sum(conn.recv() for conn, _ in pipes)
+            threads.append(two / one)
+            ceiling.append(both / one)
+    finally:
+        for conn, _ in pipes:
+            conn.send(None)
+        for p in procs:
+            p.join()
+    return threads, ceiling
 
 
 class LoopFilter:
@@ -201,9 +239,14 @@ def main() -> None:
               f"tempered tick {1e3 * first:.1f} ms)")
     if (16384, 2) in compiled:
         print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one")
-        med, lo, hi = bench_threads_paired(robot, 16384, 500, 2 * args.repeats + 1)
-        print(f"  two threads at N = 16384, {2 * args.repeats + 1} pairs of runs (one thread, "
-              f"then two): {med:.2f}x median ({lo:.2f}-{hi:.2f})")
+        rounds = 2 * args.repeats + 1
+        two, ceiling = bench_threads_paired(robot, 16384, 500, rounds)
+        print(f"  two threads at N = 16384, {rounds} rounds (one thread, two threads, two "
+              f"one-thread processes at once): two threads {np.median(two):.2f}x one "
+              f"(median; {min(two):.2f}-{max(two):.2f})")
+        print(f"    the two processes together {np.median(ceiling):.2f}x one "
+              f"({min(ceiling):.2f}-{max(ceiling):.2f}): what the two cores gave; two threads "
+              f"reached {np.median(np.divide(two, ceiling)):.0%} of it (median of the rounds)")
     print("deflect ParticleFilter.step (Python step loop), same terms")
     rates = {}
     for N in (256, 2048, 16384):

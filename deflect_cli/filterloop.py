@@ -35,14 +35,16 @@ BLOCK (a multiple of every vector width).
 Random numbers: the filter's numpy Generator (PCG64) is stepped inside the compiled loop from
 its state, which is written back after each chunk: the same stream, in the same order as the
 Python step draws it with numpy (the system noise's 32-bit words, the compliance errors' words,
-then the resampling uniforms), always on one thread before the parallel parts, so the draws do
-not depend on the thread count.
+then the resampling uniforms), each on one thread, so the draws do not depend on the thread
+count. On threads, the next tick's words are drawn beside the stratified (or systematic)
+ancestors, from the state past the ancestors' uniforms (:func:`advance`): the same words.
 
 Threads (``filter.threads``): with ``parallel`` the block loops are numba ``prange`` loops
 (blocks in any order on any thread; each block's FK has its own work area), the interval's
-quantiles run a joint per thread and the static errors' move a row per thread; the serial parts
-are the draws, the resampling's ancestors and the blocks' sums in order. Results are the same
-bits for any thread count.
+quantiles run a joint per thread and the static errors' move a row per thread, and the next
+tick's words are drawn on one thread while another finds the ancestors; the serial parts are the
+resampling's ancestors and the blocks' sums in order. Results are the same bits for any thread
+count.
 
 Conventions: particles (R, N) with R = m + the compliance errors (rows m..) + the terms' own
 state rows (``Term.state``, after those; a Bingham term with a tilt error reads its two rows),
@@ -243,6 +245,25 @@ def draw_doubles(st, out, n):  # type: ignore[no-untyped-def]
         fh, fl = ah, al
     st[0] = fh
     st[1] = fl
+
+
+@numba.njit(cache=True)
+def advance(st, k):  # type: ignore[no-untyped-def]
+    """Step the PCG64 state ``st`` past k 64-bit draws without making them: s_k = a·s_0 + c,
+    the map of k steps found by squaring in O(log k) (Brown, "Random number generation with
+    arbitrary strides", 1994; pcg's and numpy's PCG64.advance)."""
+    ah, al = _ZERO, _ONE
+    ch, cl = _ZERO, _ZERO
+    mh, ml = _M_HI, _M_LO
+    ph, pl = st[2], st[3]
+    while k > 0:
+        if k & 1:
+            ah, al = _lcg(ah, al, mh, ml, _ZERO, _ZERO)
+            ch, cl = _lcg(ch, cl, mh, ml, ph, pl)
+        ph, pl = _lcg(ph, pl, mh, ml, ph, pl)  # (m + 1)·p, then m²
+        mh, ml = _lcg(mh, ml, mh, ml, _ZERO, _ZERO)
+        k >>= 1
+    st[0], st[1] = _lcg(st[0], st[1], ah, al, ch, cl)
 
 
 # --------------------------------------------------------------------------- predict
@@ -855,6 +876,8 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
     lo = np.empty(m)
     hi = np.empty(m)
     words2 = words[: m * N].reshape((m, N))
+    nxt = np.empty(4, dtype=np.uint64)
+    drawn = False
     e_words2 = e_words[: E * N].reshape((E, N))
     for t in range(T0, T1):
         r = t - T0
@@ -883,9 +906,12 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
                     rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
             elif e_sd.shape[0]:
                 rejuvenate(x, w, m, e_sd, e_step, e_c)
-            draw_words(bitgen, words, m * N)
-            if E:
-                draw_words(bitgen, e_words, E * N)
+            if drawn:  # by the last tick's resampling, beside its ancestors
+                drawn = False
+            else:
+                draw_words(bitgen, words, m * N)
+                if E:
+                    draw_words(bitgen, e_words, E * N)
             ob = obs[t]
             if parallel:
                 for b in numba.prange(nb):
@@ -967,7 +993,24 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
             counts[0] += 1
         # resample: every step by default, else when ESS < resample_below · N
         if resample_below >= 1.0 or ess < resample_below * N:
-            idx = _ancestors(scheme, bitgen, w, U, rcum, rup, ridx)
+            if parallel and scheme <= 1 and t + 1 < T1:
+                # the ancestors on one thread and the next tick's words on another, from the
+                # stream after the ancestors' uniforms (stratified N, systematic 1): the same
+                # draws as one after the other
+                nxt[:] = bitgen
+                advance(nxt, N if scheme == 0 else 1)
+                for task in numba.prange(2):
+                    if task == 0:
+                        _ancestors(scheme, bitgen, w, U, rcum, rup, ridx)
+                    else:
+                        draw_words(nxt, words, m * N)
+                        if E:
+                            draw_words(nxt, e_words, E * N)
+                bitgen[:] = nxt
+                drawn = True
+                idx = ridx
+            else:
+                idx = _ancestors(scheme, bitgen, w, U, rcum, rup, ridx)
             if parallel:
                 for b in numba.prange(nb):
                     n0 = b * BLOCK

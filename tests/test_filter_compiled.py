@@ -105,10 +105,12 @@ def test_compiled_loop_equals_the_python_steps(recording, monkeypatch, case):
         assert compiled.compliance_error and compiled.play_error
 
 
-@pytest.mark.parametrize("more", [[], ["filter.resample_below=0.5", "filter.prior_play_deg=0.1"]])
+@pytest.mark.parametrize("more", [[], ["filter.resample_below=0.5", "filter.prior_play_deg=0.1"],
+                                  ["filter.resampling=systematic"]])
 def test_threads_change_nothing(recording, monkeypatch, more):
     # three blocks of particles (the last one partial), in parallel or not; the static errors'
-    # rows (compliance, and play) moved a row per thread; ticks without resampling
+    # rows (compliance, and play) moved a row per thread; ticks without resampling; the next
+    # tick's words drawn beside the ancestors (stratified, systematic), its static errors' too
     sets = [f"filter.particles={2 * filterloop.BLOCK + 123}", *more]
     one = _run(recording, monkeypatch, sets, threads=1)
     two = _run(recording, monkeypatch, sets, threads=2)
@@ -323,6 +325,21 @@ def test_chunks_divide_the_progress_interval():
     for N in (2, 256, 2048, 16384, 100_000, 10**7):
         c = chunk_ticks(N)
         assert 100 % c == 0 and (c * N <= 1 << 21 or c == 1)
+
+
+@pytest.mark.parametrize("k", [0, 1, 2, 3, 2048, 16385, 2**40 + 7])
+def test_advancing_the_stream_is_numpys(k):
+    # the jump past k draws (the next tick's words drawn beside the ancestors) against
+    # numpy's PCG64.advance, and against making the draws
+    ours, numpys, drawn = (np.random.default_rng(k) for _ in range(3))
+    st = filterloop.pcg_state(ours)
+    filterloop.advance(st, k)
+    filterloop.set_pcg_state(ours, st)
+    numpys.bit_generator.advance(k)
+    assert ours.bit_generator.state == numpys.bit_generator.state
+    if k < 2**20:
+        drawn.bit_generator.random_raw(k)
+        assert ours.random() == drawn.random()
 
 
 @pytest.mark.parametrize("n", [0, 1, 2, 3, 4, 5, 8191, 8192])
