@@ -238,7 +238,8 @@ def main() -> None:
               f"steps/s median, {best:9.0f} best ({1e6 / median:8.1f} µs/step; the first, "
               f"tempered tick {1e3 * first:.1f} ms)")
     if (16384, 2) in compiled:
-        print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one")
+        print(f"  two threads at N = 16384: {compiled[16384, 2] / compiled[16384, 1]:.2f}x one "
+              f"(the two medians above, taken a minute apart; the rounds below pair them)")
         rounds = 2 * args.repeats + 1
         two, ceiling = bench_threads_paired(robot, 16384, 500, rounds)
         print(f"  two threads at N = 16384, {rounds} rounds (one thread, two threads, two "
