@@ -154,6 +154,25 @@ def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
     assert "filter.threads = 2: the filter ran on one thread" in done.stderr, done.stderr
 
 
+def test_threads_on_one_block_of_particles_say_that_they_ran_one(recording):
+    # the threads split blocks of particles: at one block filter.threads = 2 runs one thread,
+    # and the run says so (summary.json's warnings; run and compare print them); at two
+    # blocks, on a layer that runs them, no such warning
+    got = {}
+    for N in (filterloop.BLOCK, 2 * filterloop.BLOCK):
+        cfg = load_config(CONFIG, ["report.plots=false", "filter.threads=2", "time.end=2",
+                                   f"filter.particles={N}"])
+        res = pipeline.run_filter(cfg, pipeline.prepare(cfg, recording))
+        got[N] = res.threads, prun.threads_warning(cfg, res)
+    threads, warning = got[filterloop.BLOCK]
+    assert threads == 1 and warning is not None
+    assert "filter.threads = 2" in warning and f"from filter.particles = {2 * filterloop.BLOCK}" \
+        in warning, warning
+    threads, warning = got[2 * filterloop.BLOCK]
+    if threads == 2:
+        assert warning is None, warning
+
+
 def test_a_compiled_run_loads_none_of_the_python_steps_summary_kernels():
     # the first chunk summarises and resamples the first tick (its tempered weighting stays in
     # Python): a run in a fresh process never loads the Python step's own summary, term-means

@@ -25,6 +25,7 @@ from deflect_cli.angles import wrap
 from deflect_cli.config import Config
 from deflect_cli.errors import ConfigError, DeflectError
 from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter
+from deflect_cli.filterloop import BLOCK, blocks
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.pipeline.inputs import Inputs, prepare
 from deflect_cli.pipeline.threads import Beside
@@ -304,14 +305,21 @@ def degeneracy_warning(config: Config, result: FilterResult) -> str | None:
 
 def threads_warning(config: Config, result: FilterResult) -> str | None:
     """A one-line warning when ``filter.threads`` asked for more threads than the filter ran
-    on because numba has only a threading layer on which they are slower than one."""
-    if result.slow_threading_layer is None:
-        return None
-    return (f"filter.threads = {config.filter.threads}: the filter ran on one thread, since "
-            f"numba found only its {result.slow_threading_layer!r} threading layer here, on "
-            "which more threads run slower than one. For parallel particle loops install an "
-            "OpenMP runtime (Debian/Ubuntu: libgomp1; check with `python -c \"import "
-            "numba.np.ufunc.omppool\"`) or set filter.threads = 1")
+    on: because numba has only a threading layer on which they are slower than one, or
+    because the particles are one block (the threads split blocks of particles)."""
+    asked = config.filter.threads
+    if result.slow_threading_layer is not None:
+        return (f"filter.threads = {asked}: the filter ran on one thread, since numba found "
+                f"only its {result.slow_threading_layer!r} threading layer here, on which more "
+                "threads run slower than one. For parallel particle loops install an OpenMP "
+                "runtime (Debian/Ubuntu: libgomp1; check with `python -c \"import "
+                "numba.np.ufunc.omppool\"`) or set filter.threads = 1")
+    N = config.filter.particles
+    if asked > 1 and result.threads == 1 and blocks(N) == 1:
+        return (f"filter.threads = {asked}: the filter ran on one thread, since its threads "
+                f"split the particles into blocks of {BLOCK} and filter.particles = {N} is one "
+                f"block: more threads help from filter.particles = {2 * BLOCK} on")
+    return None
 
 
 def kappa_warning(config: Config) -> str | None:
