@@ -441,12 +441,13 @@ def _k_pose(b, starts, sizes, ros1, ncov, ok, stamp, fs, fl, vals):  # type: ign
             vals[i, :] = np.nan
 
 
+# _k_transform and _k_odometry differ only in their float count, a constant each, which the
+# compiler unrolls: one kernel taking it from vals.shape decoded TransformStamped ~17% slower
+# (3.1-3.3 against 3.6-4.4 M msg/s, 200,000 messages, 3 pairs of runs).
 @numba.njit(cache=True)
-def _k_child(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: ignore[no-untyped-def]
-    """A header, a child frame id, then vals.shape[1] float64: TransformStamped (N, 7):
-    translation, rotation; Odometry (N, 85): pose 7, pose cov 36, twist 6, twist cov 36."""
+def _k_transform(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: ignore[no-untyped-def]
+    """TransformStamped: vals (N, 7) translation, rotation."""
     cdr = not ros1
-    width = vals.shape[1]
     for i in range(starts.shape[0]):
         s = starts[i]
         size = sizes[i]
@@ -458,7 +459,29 @@ def _k_child(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: 
         if p >= 0:
             p, a, k = _string(b, p, end, org, cdr, le)
             cs[i], cl[i] = a, k
-        p = _floats(b, p, end, org, cdr, le, width, vals, i, 0)
+        p = _floats(b, p, end, org, cdr, le, 7, vals, i, 0)
+        ok[i] = _finish(p, s, org, size, ros1)
+        if not ok[i]:
+            stamp[i] = 0
+            vals[i, :] = np.nan
+
+
+@numba.njit(cache=True)
+def _k_odometry(b, starts, sizes, ros1, ok, stamp, fs, fl, cs, cl, vals):  # type: ignore[no-untyped-def]
+    """Odometry: vals (N, 85) pose 7, pose cov 36, twist 6, twist cov 36."""
+    cdr = not ros1
+    for i in range(starts.shape[0]):
+        s = starts[i]
+        size = sizes[i]
+        end = s + size
+        p, org, le = _begin(b, s, size, ros1)
+        if p >= 0:
+            p, t, a, k = _header(b, p, end, org, cdr, le)
+            stamp[i], fs[i], fl[i] = t, a, k
+        if p >= 0:
+            p, a, k = _string(b, p, end, org, cdr, le)
+            cs[i], cl[i] = a, k
+        p = _floats(b, p, end, org, cdr, le, 85, vals, i, 0)
         ok[i] = _finish(p, s, org, size, ros1)
         if not ok[i]:
             stamp[i] = 0
@@ -930,10 +953,10 @@ def decode_bulk(
                                 v[:, 7:])
         return PoseTable(ok, stamp, fid, frames, v[:, 0:3], v[:, 3:7])
     if msgtype == TRANSFORM_STAMPED:
-        ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_child, 7, True)
+        ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_transform, 7, True)
         return TransformTable(ok, stamp, fid, frames, cid, v[:, 0:3], v[:, 3:7])
     assert msgtype == ODOMETRY
-    ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_child, 85, True)
+    ok, stamp, fid, cid, frames, v = _stamped(p, ros1, -1, _k_odometry, 85, True)
     return OdometryTable(ok, stamp, fid, frames, cid, v[:, 0:3], v[:, 3:7],
                          v[:, 7:43], v[:, 43:46], v[:, 46:49],
                          v[:, 49:85])
