@@ -23,7 +23,14 @@ import pytest
 
 from deflect_cli import filterloop, pipeline
 from deflect_cli.config import load_config
-from deflect_cli.filter import FilterResult, FilterSettings, ParticleFilter, chunk_ticks
+from deflect_cli.filter import (
+    SLOW_THREADING_LAYERS,
+    FilterResult,
+    FilterSettings,
+    ParticleFilter,
+    chunk_ticks,
+    threading_layer,
+)
 from deflect_cli.kinematics import RobotModel
 from deflect_cli.sensors.base import StepContext, Term
 from deflect_cli.sensors.imu import FrameOrientation
@@ -117,6 +124,12 @@ def test_threads_change_nothing(recording, monkeypatch, more):
     ref = _run(recording, monkeypatch, sets, compiled=False)
     _assert_same(one, two)
     _assert_same(one, ref)
+    # and the two-thread run took the parallel path where this machine can run it
+    import numba
+
+    if (threading_layer() not in SLOW_THREADING_LAYERS
+            and numba.config.NUMBA_NUM_THREADS >= 2):
+        assert (one.threads, two.threads) == (1, 2)
 
 
 def test_a_slow_threading_layer_runs_one_thread_and_says_so(tmp_path):
