@@ -355,7 +355,8 @@ class ParticleFilter:
         # every row after the angles: its prior (initial) sd, ρ and step per tick
         self._x_sd = np.concatenate([self._e_sd, *state_sd])
         rho_s = np.concatenate([np.zeros(0), *state_rho])
-        # the static errors' ρ: the Liu–West shrinkage a = √(1 − h²) (filterloop.rejuvenate)
+        # the static errors' ρ: the Liu–West shrinkage a = √(1 − h²) until the first move, which
+        # sets it, with c and the step, each tick (filterloop.rejuvenate)
         a = np.sqrt(1.0 - filterloop.E_H * filterloop.E_H)
         self._x_rho = np.concatenate([np.full(self._e_sd.size, a), rho_s])
         self._e_noise = VonMisesNoise(1e4)
@@ -499,7 +500,7 @@ class ParticleFilter:
         not exhaust them; then θeff and FK."""
         m, N = self.m, self.N
         if self._e_sd.size:
-            rejuvenate(self._x, self._w, m, self._e_sd, self._e_step, self._e_c)
+            rejuvenate(self._x, self._w, m, self._e_sd, self._e_step, self._e_c, self._x_rho)
         words = _random_words(self.rng, m * N).reshape(m, N)
         E = self._x_sd.size
         # N(0, 1) for the moves from the von Mises table of κ = 1e4 scaled by 100: Gaussian to

@@ -85,13 +85,13 @@ HIST_BINS = 256
 LOW_ESS = 0.01
 #: the static errors' move per tick (compliance and play errors, :func:`rejuvenate`; measured on
 #: the compliance errors): the Liu–West kernel's h (each particle moves by h of the cloud's
-#: spread, shrunk towards the mean so that the spread stays), the spread's growth per tick
-#: towards the prior's (forgetting: ~1/E_GROW ticks), and a random walk of E_WALK of the prior's
-#: sd per tick (keeps a cloud that collapsed onto one value moving, and follows an error that
-#: drifts with the posture). Measured against the previous move (a walk of 0.02 of the prior
-#: alone) on arm4, UR5 and Panda: see the README's accuracy section; E_WALK = 0.001 left a
-#: calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01 without the growth gave back the
-#: marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
+#: spread, shrunk towards the mean so that the spread stays), the forgetting towards the prior
+#: (λ = 1 − E_GROW: ~1/E_GROW ticks of memory; 0.005 measured worse), and a random walk of
+#: E_WALK of the prior's sd per tick (keeps a cloud that collapsed onto one value moving, and
+#: follows an error that drifts with the posture). Measured against the previous move (a walk
+#: of 0.02 of the prior alone) on arm4, UR5 and Panda: see the README's accuracy section;
+#: E_WALK = 0.001 left a calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01 without the
+#: growth gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
 E_H = 0.1
 E_GROW = 0.002
 E_WALK = 0.005
@@ -307,27 +307,35 @@ def predict_block(x, m, offset, rho, words, body, tail, resolved, e_z, e_words, 
 
 
 @numba.njit(cache=True)
-def rejuvenate(x, w, m, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
+def rejuvenate(x, w, m, e_sd, e_step, e_c, e_rho):  # type: ignore[no-untyped-def]
     """This tick's move of the static errors (the compliance errors, then the play errors: rows
-    m..m + len(e_sd) − 1 of x, weights w),
-    into their c and step of :func:`predict_block` (their ρ is the constant a, set by the
-    filter): the Liu–West kernel (Liu & West 2001),
-    e ← a·e + (1 − a)·ē + s·z with a = √(1 − h²) and s² = v·(h² + growth) + walk², where ē,
-    v are the cloud's weighted mean and variance, so the particles of a static parameter keep
-    distinct values under resampling while the cloud keeps its spread; ``growth`` (E_GROW,
-    fading as v nears the prior's variance) forgets old ticks, and a random walk of E_WALK of
-    the prior's sd keeps a collapsed cloud moving.
+    m..m + len(e_sd) − 1 of x, weights w), into their ρ, c and step of :func:`predict_block`
+    (e ← ρ·e + c + step·z): the Liu–West kernel (Liu & West 2001) after a stabilised forgetting
+    (Kulhavý & Zarrop 1993).
+
+    Liu–West: e ← a·e + (1 − a)·ē + h·√v·z with a = √(1 − h²), ē and v the cloud's weighted
+    mean and variance, so the particles of a static parameter keep distinct values under
+    resampling while the cloud keeps its mean and spread. Forgetting: the cloud's Gaussian
+    approximation N(ē, v) is replaced by N(ē, v)^λ · prior^(1 − λ), λ = 1 − E_GROW, the prior
+    N(0, s²): precision λ/v + (1 − λ)/s², mean λ·(ē/v)/precision. Its variance grows by about
+    v·E_GROW·(1 − v/s²) a tick (old ticks forgotten over ~1/E_GROW ticks, fading as v nears
+    the prior's), and its mean goes back towards the prior's by about E_GROW·v/s² a tick: a
+    well-determined error (v ≪ s²) stays where the data put it, one the data hardly see (v near
+    s²) keeps the prior instead of drifting with whatever the last ticks said (forgetting the
+    old ticks and not the prior: with the variance growth alone, a 10 mm marker's noise walked
+    arm4's compliance error of the wrist, which it barely sees, to 1.5 prior sd's, the wrong
+    sign). Then a random walk of E_WALK of the prior's sd keeps a collapsed cloud moving.
 
     Why not a jitter of a fixed fraction of the prior: the prior is wide (a bend of
     ``prior_bend_deg`` at the largest torque) and the data pin a compliance error far below it,
     so such a jitter was a random walk of the error at the prior's scale, which a precise
     marker then pushed about tick by tick (arm4, 3 mm marker: link2 0.06° → 0.11° RMS)."""
     for i in range(e_sd.shape[0]):
-        rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
+        rejuvenate_row(x, w, m, i, e_sd, e_step, e_c, e_rho)
 
 
 @numba.njit(cache=True)
-def rejuvenate_row(x, w, m, i, e_sd, e_step, e_c):  # type: ignore[no-untyped-def]
+def rejuvenate_row(x, w, m, i, e_sd, e_step, e_c, e_rho):  # type: ignore[no-untyped-def]
     """:func:`rejuvenate` of static error i alone (rows are independent: the compiled loop
     runs them on its threads; each row's sums in order, so the same bits)."""
     a = np.sqrt(1.0 - E_H * E_H)
@@ -341,10 +349,18 @@ def rejuvenate_row(x, w, m, i, e_sd, e_step, e_c):  # type: ignore[no-untyped-de
         d = xr[n] - mu
         v += w[n] * d * d
     s2 = e_sd[i] * e_sd[i]
-    growth = E_GROW * min(max(1.0 - v / s2, 0.0), 1.0)
-    e_c[i] = (1.0 - a) * mu
+    k = 1.0  # the forgetting's scale of the cloud about its mean
+    centre = mu
+    if v > 0.0:
+        lam = 1.0 - E_GROW
+        v1 = 1.0 / (lam / v + (1.0 - lam) / s2)
+        centre = lam * (mu / v) * v1
+        k = np.sqrt(v1 / v)
+    # e ← k·(a·e + (1 − a)·ē − ē + h√v z) + centre, plus the walk
+    e_rho[i] = k * a
+    e_c[i] = centre - k * a * mu
     # the draws are N(0, 0.01²) (filter.predict): steps scaled by 100
-    e_step[i] = 100.0 * np.sqrt(v * (E_H * E_H + growth) + E_WALK * E_WALK * s2)
+    e_step[i] = 100.0 * np.sqrt(k * k * E_H * E_H * v + E_WALK * E_WALK * s2)
 
 
 @numba.njit(cache=True, fastmath=FLAGS)
@@ -903,9 +919,9 @@ def run_chunk(parallel, bitgen, T0, T1, reference, coef, has_coef, obs, active, 
         else:
             if e_sd.shape[0] and parallel:
                 for i in numba.prange(e_sd.shape[0]):
-                    rejuvenate_row(x, w, m, i, e_sd, e_step, e_c)
+                    rejuvenate_row(x, w, m, i, e_sd, e_step, e_c, e_rho)
             elif e_sd.shape[0]:
-                rejuvenate(x, w, m, e_sd, e_step, e_c)
+                rejuvenate(x, w, m, e_sd, e_step, e_c, e_rho)
             if drawn:  # by the last tick's resampling, beside its ancestors
                 drawn = False
             else:

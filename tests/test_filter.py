@@ -267,33 +267,55 @@ def test_a_terms_state_rows_follow_their_gauss_markov_prior(arm4):
     assert stats.kstest(pf._x[row] / sd, "norm").pvalue > 1e-3
 
 
-def test_the_compliance_errors_move_keeps_the_clouds_mean_and_spread():
-    # the Liu–West move (filterloop.rejuvenate, then predict_block's row update): for a cloud
-    # of a static parameter, one tick leaves its weighted mean where it was and grows its
-    # variance only by the forgetting (v·E_GROW, fading at the prior's variance) and the walk
-    # (E_WALK² of the prior's); a collapsed cloud still moves. Checked on the moved particles
-    # themselves, against those closed forms.
+def test_the_compliance_errors_move_forgets_old_ticks_towards_the_prior():
+    # the static errors' move (filterloop.rejuvenate, then predict_block's row update e ← ρ·e
+    # + c + step·z): one tick takes a cloud's weighted mean and variance to those of the
+    # stabilised forgetting's target N(ē, v)^λ · N(0, s²)^(1 − λ), λ = 1 − E_GROW, the prior
+    # N(0, s²), plus the walk's E_WALK² s² — checked against the target's moments by
+    # quadrature on a grid (not the closed form the code uses), for the moments the move's
+    # coefficients imply and for the moved particles themselves. A cloud as wide as the prior
+    # goes back towards the prior's mean; a narrow one stays where it is; a collapsed cloud
+    # still moves.
+    from scipy import integrate
+
     from deflect_cli import filterloop as fl
 
     rng = np.random.default_rng(4)
-    N, sd_prior = 400_000, np.array([1.0, 1.0, 1.0])
-    x = np.zeros((3, N))
-    x[0] = 0.3 + 0.1 * rng.standard_normal(N)  # well inside the prior: grows by E_GROW
-    x[1] = -0.2 + 1.5 * rng.standard_normal(N)  # wider than the prior: no growth
-    x[2] = 0.7  # collapsed onto one value
+    N, sd_prior = 400_000, np.array([1.0, 1.0, 1.0, 0.5])
+    x = np.zeros((4, N))
+    x[0] = 0.3 + 0.1 * rng.standard_normal(N)  # well inside the prior: its spread grows
+    x[1] = 2.0 + 1.0 * rng.standard_normal(N)  # as wide as the prior, far off its mean
+    x[2] = -0.2 + 1.5 * rng.standard_normal(N)  # wider than the prior
+    x[3] = 0.7  # collapsed onto one value
     w = np.full(N, 1.0 / N)
-    step, c = np.zeros(3), np.zeros(3)
-    fl.rejuvenate(x, w, 0, sd_prior, step, c)
-    rho = np.full(3, np.sqrt(1.0 - fl.E_H**2))  # the filter's constant ρ for these rows
-    moved = rho[:, None] * x + c[:, None] + (step[:, None] / 100.0) * rng.standard_normal((3, N))
+    step, c, rho = np.zeros(4), np.zeros(4), np.zeros(4)
+    fl.rejuvenate(x, w, 0, sd_prior, step, c, rho)
     mean, var = x.mean(axis=1), x.var(axis=1)
+    lam = 1.0 - fl.E_GROW
     walk = (fl.E_WALK * sd_prior) ** 2
-    expect = var * (1.0 + fl.E_GROW * np.clip(1.0 - var / sd_prior**2, 0.0, 1.0)) + walk
-    assert np.all(np.abs(moved.mean(axis=1) - mean) < 5.0 * np.sqrt(expect / N))
-    np.testing.assert_allclose(moved.var(axis=1), expect, rtol=0.004)
+    for i in range(3):
+        grid = np.linspace(-12.0, 12.0, 200_001)
+        logp = (lam * -0.5 * (grid - mean[i]) ** 2 / var[i]
+                + (1.0 - lam) * -0.5 * grid ** 2 / sd_prior[i] ** 2)
+        p = np.exp(logp - logp.max())
+        p /= integrate.trapezoid(p, grid)
+        m_t = integrate.trapezoid(grid * p, grid)
+        v_t = integrate.trapezoid((grid - m_t) ** 2 * p, grid) + walk[i]
+        implied_mean = rho[i] * mean[i] + c[i]
+        implied_var = rho[i] ** 2 * var[i] + (step[i] / 100.0) ** 2
+        np.testing.assert_allclose([implied_mean, implied_var], [m_t, v_t], rtol=1e-7)
+    moved = rho[:, None] * x + c[:, None] + (step[:, None] / 100.0) * rng.standard_normal((4, N))
+    implied = rho * mean + c
+    assert np.all(np.abs(moved.mean(axis=1) - implied) < 5.0 * np.sqrt(moved.var(axis=1) / N))
+    np.testing.assert_allclose(moved[:3].var(axis=1), rho[:3] ** 2 * var[:3]
+                               + (step[:3] / 100.0) ** 2, rtol=0.01)
+    # the wide cloud goes back towards the prior's mean by about E_GROW·ē a tick, the narrow
+    # one by E_GROW·(v/s²)·ē (a hundredth of that)
+    np.testing.assert_allclose(mean[1] - implied[1], fl.E_GROW * mean[1], rtol=0.05)
+    assert abs(mean[0] - implied[0]) < 0.02 * fl.E_GROW * mean[0]
     # each particle moves by about h of the spread (not the prior's scale)
     assert np.std(moved[0] - x[0]) < 2.0 * fl.E_H * np.sqrt(var[0])
-    assert np.std(moved[2]) > 0.0
+    assert np.std(moved[3]) > 0.0 and implied[3] == pytest.approx(0.7)
 
 
 def test_the_play_errors_learn_a_backlash_the_model_does_not_know(arm4):

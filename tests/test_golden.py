@@ -46,6 +46,9 @@ same commit (``python -m tests.test_golden``) and says why, here:
   Zen ones moved the angles by up to 2.7e-15 rad, ESS by 2.5e-11, the log-evidence by 3.4e-13
   (numba's code for another CPU, and numpy without its AVX2 loops, by nothing). A change of
   one particle's ancestor at one tick moves the estimate by far more than these tolerances.
+* golden_estimate.npz, 2026-12-25: the static errors' forgetting goes towards their prior
+  (filterloop.rejuvenate: N(ē, v)^λ · prior^(1 − λ)) instead of growing the cloud's spread
+  about its own mean.
 """
 
 from __future__ import annotations
