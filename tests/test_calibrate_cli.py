@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from deflect_cli.cli import main
 
-from .conftest import ARM4_JOINTS, shared_data
+from .conftest import robot_spec
 
 MOUNT_DEG, OFFSET_S = 5.0, 0.02
 
@@ -29,23 +29,8 @@ def deflect(*args: str) -> tuple[int, str, str]:
     return res.exit_code, res.stdout, res.stderr
 
 
-def _robot(name: str) -> dict[str, Any]:
-    if name == "arm4":
-        return {"urdf": "arm4", "joints": list(ARM4_JOINTS), "imus": ["link2_imu", "link3_imu"],
-                "ee": "grasp_point"}
-    if name == "ur5":
-        return {"urdf": str(shared_data("urdf", "ur5_robot.urdf")),
-                "joints": ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
-                           "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"],
-                "imus": ["upper_arm_link", "forearm_link", "wrist_2_link"], "ee": "tool0"}
-    return {"urdf": str(shared_data("urdf", "panda.urdf")),
-            "joints": [f"panda_joint{i}" for i in range(1, 8)],
-            "hold": {"panda_finger_joint1": 0.02, "panda_finger_joint2": 0.02},
-            "imus": ["panda_link2", "panda_link4", "panda_link6"], "ee": "panda_hand"}
-
-
 def _config(folder: Path, name: str, **simulate: float) -> Path:
-    r = _robot(name)
+    r = robot_spec(name)
     robot: dict[str, Any] = {"urdf": r["urdf"], "joints": r["joints"]}
     if "hold" in r:
         robot["hold"] = r["hold"]
@@ -81,7 +66,7 @@ def _joint_rms(out: Path, log: Path, joints: list[str]) -> dict[str, float]:
 
 
 def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
-    r = _robot(name)
+    r = robot_spec(name)
     cfg = _config(tmp_path, name)
     bad_cfg = _config(tmp_path, name, imu_mount_error_deg=MOUNT_DEG, imu_time_offset_s=OFFSET_S)
     clean, bad = tmp_path / "clean.mcap", tmp_path / "bad.mcap"
