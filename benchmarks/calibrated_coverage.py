@@ -21,6 +21,13 @@ accelerometer bias; ``--mount-widening`` (a diagnostic) widens each tick's inter
 spread the fitted mounts' standard errors give the estimate, carried through the filter
 (central differences; 6 more filter runs per IMU). Prints a table per robot, each joint's
 coverage over the seeds together, and the worst and best coverage over every seed and joint.
+
+Beside each joint's coverage over the seeds it prints how often a *perfect* 95 % interval
+would land within 90–99 % over as many recordings (:func:`perfect_interval_in_band`): the
+joint's errors measured here are split into a bias per recording and a slow part within one
+(its sd and correlation time), and an interval that holds exactly 95 % of such errors over
+all recordings is scored on five of them, many times. A joint whose error is mostly a bias
+per recording is within the band by chance: that is the criterion's own resolution.
 """
 
 from __future__ import annotations
@@ -105,12 +112,55 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     side = np.where(err > 0, (hi - res.mean)[ok], (res.mean - lo)[ok])
     need = np.abs(err) / np.maximum(side, 1e-12)
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
-            "sampled": sampled,
+            "sampled": sampled, "bias_deg": np.degrees(err.mean(axis=0)),
+            "within_sd_deg": np.degrees(err.std(axis=0)),
+            "tau_ticks": np.array([correlation_ticks(err[:, k]) for k in range(err.shape[1])]),
+            "ticks": int(err.shape[0]),
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
             "half_width_deg": np.degrees(np.mean(hi - lo, axis=0)) / 2,
             "coverage": inside.mean(axis=0), "mount_err_deg": mount_err,
             "scale_needed": np.quantile(need, 0.95, axis=0),
             "compliance_ratio": compliance}
+
+
+def correlation_ticks(x: np.ndarray) -> float:
+    """The integrated autocorrelation time of a series (ticks; Sokal's window of 5 τ)."""
+    d = x - x.mean()
+    n = d.size
+    if n < 2 or not np.any(d):
+        return 1.0
+    f = np.fft.rfft(d, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / ac[0]
+    tau = 1.0
+    for k in range(1, n):
+        tau += 2.0 * ac[k]
+        if k >= 5.0 * tau:
+            break
+    return max(float(tau), 1.0)
+
+
+def perfect_interval_in_band(bias_sd: float, within_sd: float, tau: float, ticks: int,
+                             recordings: int, rng: np.random.Generator,
+                             trials: int = 2000) -> float:
+    """How often a perfect 95 % interval would hold the truth on 90–99 % of the ticks of
+    ``recordings`` recordings together: the error a bias per recording, N(0, bias_sd²), plus
+    a Gauss–Markov part of sd ``within_sd`` and correlation time ``tau`` ticks (the structure
+    the calibrated runs' errors show), the interval ±1.96·√(bias_sd² + within_sd²) about the
+    truth — exactly 95 % over recordings. A joint whose error is mostly a per-recording bias
+    is in the band by luck, with five recordings, even for that interval."""
+    rho = float(np.exp(-1.0 / max(tau, 1e-9)))
+    hw = 1.959963984540054 * np.hypot(bias_sd, within_sd)
+    n = trials * recordings
+    w = rng.standard_normal(n) * within_sd
+    b = rng.standard_normal(n) * bias_sd
+    inside = np.zeros(n)
+    step = within_sd * np.sqrt(1.0 - rho * rho)
+    for _ in range(ticks):
+        inside += np.abs(b + w) < hw
+        w = rho * w + step * rng.standard_normal(n)
+    cov = (inside / ticks).reshape(trials, recordings).mean(axis=1)
+    return float(np.mean((cov >= 0.90) & (cov <= 0.99)))
 
 
 def _mount_spread(cfg: Any, work: Path, log: Path, fit: Any, overrides: list[str]) -> np.ndarray:
@@ -187,6 +237,7 @@ def main() -> None:
     every = []
     rms_all = []
     pooled_all: list[float] = []
+    chance_all: list[float] = []
     for robot in robots:
         mine = sorted((r for r in rows if r["robot"] == robot), key=lambda r: r["seed"])
         joints = mine[0]["joints"]
@@ -211,6 +262,20 @@ def main() -> None:
         pooled_all += [float(np.mean([r["coverage"][k] for r in mine]))
                        for k in range(len(joints)) if all(r["sampled"][k] for r in mine)]
         print("  over the seeds: " + ", ".join(pooled))
+        # what a perfect interval would give: each joint's error structure over the seeds
+        rng = np.random.default_rng(0)
+        chance = []
+        for k, j in enumerate(joints):
+            if not all(r["sampled"][k] for r in mine):
+                continue
+            b = float(np.sqrt(np.mean([r["bias_deg"][k] ** 2 for r in mine])))
+            w = float(np.sqrt(np.mean([r["within_sd_deg"][k] ** 2 for r in mine])))
+            tau = float(np.median([r["tau_ticks"][k] for r in mine]))
+            p = perfect_interval_in_band(b, w, tau, mine[0]["ticks"], len(mine), rng)
+            chance_all.append(p)
+            chance.append(f"{j} {p:.2f} (bias {b:.3f}°, within {w:.3f}°, τ {tau:.0f})")
+        print("  a perfect 95 % interval within 90–99 % over these seeds, how often: "
+              + ", ".join(chance))
     inband = sum(0.90 <= c <= 0.99 for c in every)
     below = sum(c < 0.90 for c in every)
     print(f"\ncoverage over every seed and sampled joint: worst {min(every):.3f}, best "
@@ -218,7 +283,10 @@ def main() -> None:
           f"{len(every) - inband - below} above")
     print(f"over the seeds, per robot and joint: {sum(0.90 <= c <= 0.99 for c in pooled_all)} "
           f"of {len(pooled_all)} within 90–99 %, {sum(c < 0.90 for c in pooled_all)} below "
-          f"(worst {min(pooled_all):.3f})")
+          f"(worst {min(pooled_all):.3f}); a perfect interval would put all "
+          f"{len(chance_all)} in the band with a chance of {np.prod(chance_all):.2g} (each "
+          f"{min(chance_all):.2f}–{max(chance_all):.2f})")
+    print(f"over every seed and sampled joint's ticks together: {np.mean(every):.3f}")
     rms = np.asarray(rms_all)
     print(f"RMS error over every seed and sampled joint {np.sqrt(np.mean(rms ** 2)):.3f}°, "
           f"largest {rms.max():.2f}°")
