@@ -100,6 +100,10 @@ class FilterConfig:
     threads: int = key(number(1, 256, integer=True), _FILTER.threads)
     # offset state: the prior allows the most loaded joint to deflect this much (1σ, degrees)
     prior_bend_deg: float = key(number(0.0, 90.0), 5.0)
+    # offset state: the compliance errors' prior sd (rad/(N·m)) of the joints without a
+    # compliance model; 0 (the default): the one prior_bend_deg gives (deflect calibrate writes
+    # the largest compliance it determined)
+    prior_compliance: float = key(number(0.0, 10.0), 0.0)
     # offset state: each sampled joint's play (backlash) the model does not know (1σ, degrees);
     # 0 (the default): no play errors carried (README: measured on and off)
     prior_play_deg: float = key(number(0.0, 10.0), 0.0)

@@ -115,6 +115,12 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     expect = [1.0 / (DEVIATION_VARIANCE_FACTOR * math.radians(sd[j]) ** 2) for j in r["joints"]]
     assert kw == pytest.approx(expect, rel=1e-3)
     assert frag["filter"]["kappa_system"] == pytest.approx(max(kw), rel=1e-3)
+    # the compliance errors' prior for the joints whose compliance is undetermined: the
+    # largest compliance the fit determined (every robot here has a bending joint it leaves)
+    determined = [c["value"] for c in cal["compliance"].values() if c["se"] is not None]
+    assert frag["filter"]["prior_compliance"] == pytest.approx(max(map(abs, determined)),
+                                                                rel=1e-3)
+    assert "filter.prior_compliance = " in stdout, stdout
     assert "reference.kappa = " in stdout and "the encoders' noise" in stdout, stdout
     for item in frag["imu"]:
         i = cal["imus"][item["name"]]

@@ -136,6 +136,23 @@ def test_filter_threads_reach_the_filter():
     assert filter_settings(build_config(BASE, overrides=[("filter.threads", 2)])).threads == 2
 
 
+def test_the_compliance_errors_prior_per_joint():
+    # offset state: a joint without a compliance model gets the sd that bends the most loaded
+    # joint by filter.prior_bend_deg at its largest torque, or filter.prior_compliance when
+    # set (deflect calibrate writes it); a modelled joint a quarter of its compliance; a joint
+    # that carries no torque none
+    from deflect_cli.pipeline.run import compliance_prior
+
+    joints = ("link1_yaw_joint", "link2_pitch_joint", "link3_pitch_joint", "link4_pitch_joint")
+    g = np.array([[0.0, 2.0, -0.5, 0.1], [0.0, -4.0, 0.2, 0.1]])  # N·m; the yaw carries none
+    tree = {**BASE, "robot": {"urdf": "arm4", "joints": list(joints),
+                              "compliance": {"link4_pitch_joint": 0.02}}}
+    sd = compliance_prior(build_config(tree), g, joints)
+    np.testing.assert_allclose(sd, [0.0, np.radians(5.0) / 4.0, np.radians(5.0) / 4.0, 0.005])
+    cfg = build_config(tree, overrides=[("filter.prior_compliance", 0.003)])
+    np.testing.assert_allclose(compliance_prior(cfg, g, joints), [0.0, 0.003, 0.003, 0.005])
+
+
 def test_compare_runs_two_filters_only_with_cores_and_memory_for_two(monkeypatch):
     import deflect_cli.resources as res
     from deflect_cli.commands import common

@@ -68,6 +68,10 @@ def calibrate(config: Path, logs: tuple[Path, ...], out: Path, calibration: Path
                    f"{max(frag['reference.kappa']):.3g} (the encoders' noise "
                    f"{min(noise, default=0.0):.4f}–{max(noise, default=0.0):.4f}°)"
                    + ("" if kv is None else f", filter.kappa_system = {kv:.3g}"))
+    if "filter.prior_compliance" in frag:
+        click.echo(f"filter.prior_compliance = {frag['filter.prior_compliance']:.4g} rad/N·m "
+                   "(the largest compliance determined: the prior of the undetermined ones' "
+                   "errors in the filter)")
     for name in r.mount:
         if f"imu.{name}.tilt_bias_deg" in frag:
             click.echo(f"imu.{name}.tilt_bias_deg = {frag[f'imu.{name}.tilt_bias_deg']:.3g}° "

@@ -147,7 +147,11 @@ class CalibrateResult:
         (``imu.NAME.tilt_bias_deg``) from its residual's slow part and its mount's standard
         error together: what the attitude stage's slow error and the mount the fit could not
         pin down leave in the IMU's tilt. Both are widened by the factors below, which the
-        calibrated coverage benchmark set."""
+        calibrated coverage benchmark set. And the prior of the compliance errors the filter
+        carries for the joints whose compliance the fit left undetermined
+        (``filter.prior_compliance``): the largest compliance it determined — the default,
+        a bend of ``prior_bend_deg`` for the most loaded joint, is the scale of that one joint,
+        which on the Panda is the stiffest (README, Limitations)."""
         frag = self.result.config_fragment(include_undetermined=False)
         frag.update(self._uncertainty())
         kappa = self.result.autocorrelation_ticks
@@ -181,6 +185,12 @@ class CalibrateResult:
             if cfg.filter.kappa_system:
                 kv = max(cfg.filter.kappa_system, float(kw.max()))
                 out["filter.kappa_system"] = float(f"{kv:.4g}")
+        if cfg.filter.state == "offset":
+            fit = self.result
+            determined = [abs(c) for j, c in fit.compliance.items()
+                          if fit.is_determined(f"robot.compliance.{j}")]
+            if determined and len(determined) < len(fit.compliance):
+                out["filter.prior_compliance"] = float(f"{max(determined):.4g}")
         for imu in cfg.imu:
             n = imu.name
             slow = self.result.tilt_slow_deg.get(n, np.nan)

@@ -107,8 +107,9 @@ def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> 
     compliance as the model's error; a joint that carries no torque has none."""
     top = float(np.max(np.abs(g))) if g.size else 0.0
     gmax = np.max(np.abs(g), axis=0) if g.size else np.zeros(len(joints))
-    sd = np.where(gmax > 1e-9 * max(top, 1e-300),
-                  np.radians(config.filter.prior_bend_deg) / top if top > 0 else 0.0, 0.0)
+    scale = (config.filter.prior_compliance if config.filter.prior_compliance > 0 else
+             np.radians(config.filter.prior_bend_deg) / top if top > 0 else 0.0)
+    sd = np.where(gmax > 1e-9 * max(top, 1e-300), scale, 0.0)
     for k, j in enumerate(joints):
         c = config.robot.compliance.get(j)
         if c is not None and gmax[k] > 0:
