@@ -103,7 +103,8 @@ def model_mean(config: Config, inputs: Inputs, g: np.ndarray | None = None,
 def compliance_prior(config: Config, g: np.ndarray, joints: tuple[str, ...]) -> np.ndarray:
     """Per joint, the prior spread (rad per N·m) of its compliance error e (offset state): the
     most loaded joint of the recording may bend by ``filter.prior_bend_deg`` at its largest
-    torque (1σ), whatever the joint; a joint with a compliance model keeps a quarter of its
+    torque (1σ), whatever the joint, or ``filter.prior_compliance`` when set (a calibration's
+    largest determined compliance); a joint with a compliance model keeps a quarter of its
     compliance as the model's error; a joint that carries no torque has none."""
     top = float(np.max(np.abs(g))) if g.size else 0.0
     gmax = np.max(np.abs(g), axis=0) if g.size else np.zeros(len(joints))
