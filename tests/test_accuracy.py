@@ -167,3 +167,46 @@ def test_a_full_pose_marker_resolves_the_wrist(folder):
     err = np.linalg.norm(fk(wrap(pose.mean[ok]))[0][:, 0] - p_true, axis=1).mean()
     naive = np.linalg.norm(fk(inputs.reference_held[ok])[0][:, 0] - p_true, axis=1).mean()
     assert err <= 0.03 * naive, (err, naive)
+
+
+@pytest.mark.slow
+def test_calibrated_intervals_hold_the_truth_on_90_to_99_percent_of_the_ticks(tmp_path):
+    # deflect calibrate on each recording itself (5° IMU mounts, a 20 ms IMU clock lag, a 3 mm
+    # marker fused; arm4, UR5 and Panda, seeds 1–5, 40 s), then run with the calibration: over
+    # every fused-observed joint's ticks of the 15 recordings together, the 95 % interval
+    # holds the truth on 90–99 % of them. Together, not per joint: a calibration's error is a
+    # bias per recording, and with five recordings even a perfect 95 % interval lands within
+    # 90–99 % for a joint on 21–99 % of tries and for all 15 at once on 0.02 %
+    # (benchmarks/calibrated_coverage.py, which prints both). Measured (2026-12-25, filter
+    # seeds 0 / 1): 0.941 / 0.925 (0.904 / 0.911 before calibrate wrote
+    # filter.prior_compliance); arm4 0.95, UR5 0.97, Panda 0.91
+    import tomli_w
+
+    from deflect_cli.config import load_config
+    from deflect_cli.pipeline.calibrate import calibrate_logs
+    from deflect_cli.pipeline.simulate import simulate, write_simulation
+    from deflect_cli.report.calibration import write_calibration
+
+    inside, ticks = 0, 0
+    for robot in ("arm4", "ur5", "panda"):
+        tree = _tree(marker_mm=3.0, duration=40.0, robot=robot)
+        for seed in range(1, 6):
+            work = tmp_path / f"{robot}_{seed}"
+            work.mkdir()
+            bad = dict(tree, simulate=dict(tree["simulate"], imu_mount_error_deg=5.0,
+                                           imu_time_offset_s=0.02))
+            log = work / "rec.mcap"
+            write_simulation(simulate(build_config(bad), seed=seed), log)
+            (work / "config.toml").write_text(tomli_w.dumps(tree))
+            cal = calibrate_logs(load_config(work / "config.toml"), [str(log)])
+            write_calibration(cal, work / "cal", plots=False)
+            cfg = load_config(work / "config.toml", calibration=work / "cal" / "calibration.toml")
+            inputs = pipeline.prepare(cfg, log, truth=True)
+            res = pipeline.run_filter(cfg, inputs)
+            assert inputs.truth_joints is not None
+            ok = np.isfinite(inputs.truth_joints).all(axis=1)
+            hit = np.mod(inputs.truth_joints - res.lo, 2 * np.pi) <= (res.hi - res.lo) + 1e-12
+            observed = np.asarray(res.resolved)
+            inside += int(hit[ok][:, observed].sum())
+            ticks += int(ok.sum()) * int(observed.sum())
+    assert 0.90 <= inside / ticks <= 0.99, inside / ticks
