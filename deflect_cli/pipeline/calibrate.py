@@ -189,7 +189,11 @@ class CalibrateResult:
             fit = self.result
             determined = [abs(c) for j, c in fit.compliance.items()
                           if fit.is_determined(f"robot.compliance.{j}")]
-            if determined and len(determined) < len(fit.compliance):
+            # a joint left undetermined by the data, not structurally (a vertical axis, a joint
+            # no sensor is downstream of: the filter carries no compliance error for those)
+            left = any(u.parameter.startswith("robot.compliance.") and u.direction is None
+                       and math.isfinite(u.standard_error) for u in fit.undetermined)
+            if determined and left:
                 out["filter.prior_compliance"] = float(f"{max(determined):.4g}")
         for imu in cfg.imu:
             n = imu.name
