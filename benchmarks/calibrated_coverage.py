@@ -51,6 +51,7 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
 
     from deflect_cli import pipeline
     from deflect_cli.angles import wrap
+    from deflect_cli.calibration import _autocorrelation_time
     from deflect_cli.config import build_config, load_config
     from deflect_cli.pipeline.calibrate import calibrate_logs
     from deflect_cli.pipeline.simulate import read_truth, simulate, write_simulation
@@ -114,30 +115,15 @@ def evaluate(name: str, seed: int, marker_mm: float, mount_deg: float, offset_s:
     return {"robot": name, "seed": seed, "joints": list(inputs.robot.joints),
             "sampled": sampled, "bias_deg": np.degrees(err.mean(axis=0)),
             "within_sd_deg": np.degrees(err.std(axis=0)),
-            "tau_ticks": np.array([correlation_ticks(err[:, k]) for k in range(err.shape[1])]),
+            # the integrated autocorrelation time calibrate weighs its residuals by (ticks)
+            "tau_ticks": np.array([_autocorrelation_time([err[:, k:k + 1]])
+                                   for k in range(err.shape[1])]),
             "ticks": int(err.shape[0]),
             "rms_deg": np.degrees(np.sqrt(np.nanmean(wrap(res.mean - truth) ** 2, axis=0))),
             "half_width_deg": np.degrees(np.mean(hi - lo, axis=0)) / 2,
             "coverage": inside.mean(axis=0), "mount_err_deg": mount_err,
             "scale_needed": np.quantile(need, 0.95, axis=0),
             "compliance_ratio": compliance}
-
-
-def correlation_ticks(x: np.ndarray) -> float:
-    """The integrated autocorrelation time of a series (ticks; Sokal's window of 5 τ)."""
-    d = x - x.mean()
-    n = d.size
-    if n < 2 or not np.any(d):
-        return 1.0
-    f = np.fft.rfft(d, 2 * n)
-    ac = np.fft.irfft(f * np.conj(f))[:n]
-    ac = ac / ac[0]
-    tau = 1.0
-    for k in range(1, n):
-        tau += 2.0 * ac[k]
-        if k >= 5.0 * tau:
-            break
-    return max(float(tau), 1.0)
 
 
 def perfect_interval_in_band(bias_sd: float, within_sd: float, tau: float, ticks: int,

@@ -176,7 +176,7 @@ def test_calibrated_intervals_hold_the_truth_on_90_to_99_percent_of_the_ticks(tm
     # every fused-observed joint's ticks of the 15 recordings together, the 95 % interval
     # holds the truth on 90–99 % of them. Together, not per joint: a calibration's error is a
     # bias per recording, and with five recordings even a perfect 95 % interval lands within
-    # 90–99 % for a joint on 21–99 % of tries and for all 15 at once on 0.02 %
+    # 90–99 % for a joint on 23–95 % of tries and for all 15 at once on 0.07 %
     # (benchmarks/calibrated_coverage.py, which prints both). Measured (2026-12-25, filter
     # seeds 0 / 1): 0.941 / 0.925 (0.904 / 0.911 before calibrate wrote
     # filter.prior_compliance); arm4 0.95, UR5 0.97, Panda 0.91
