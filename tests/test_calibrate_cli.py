@@ -115,12 +115,19 @@ def _calibrate_and_check(tmp_path: Path, name: str, seed: int) -> None:
     expect = [1.0 / (DEVIATION_VARIANCE_FACTOR * math.radians(sd[j]) ** 2) for j in r["joints"]]
     assert kw == pytest.approx(expect, rel=1e-3)
     assert frag["filter"]["kappa_system"] == pytest.approx(max(kw), rel=1e-3)
-    # the compliance errors' prior for the joints whose compliance is undetermined: the
-    # largest compliance the fit determined (every robot here has a bending joint it leaves)
+    # the compliance errors' prior for the joints whose compliance the data left undetermined
+    # (not the structure: a vertical axis, arm4's wrist with no sensor beyond it here): the
+    # largest compliance the fit determined; UR5's wrist_1 and Panda's roll joints are such
     determined = [c["value"] for c in cal["compliance"].values() if c["se"] is not None]
-    assert frag["filter"]["prior_compliance"] == pytest.approx(max(map(abs, determined)),
-                                                                rel=1e-3)
-    assert "filter.prior_compliance = " in stdout, stdout
+    left = [u for u in cal["undetermined"] if u["parameter"].startswith("robot.compliance.")
+            and u["standard_error"] is not None]
+    assert bool(left) == (name != "arm4"), left
+    if left:
+        assert frag["filter"]["prior_compliance"] == pytest.approx(max(map(abs, determined)),
+                                                                    rel=1e-3)
+        assert "filter.prior_compliance = " in stdout, stdout
+    else:
+        assert "prior_compliance" not in frag.get("filter", {}), frag
     assert "reference.kappa = " in stdout and "the encoders' noise" in stdout, stdout
     for item in frag["imu"]:
         i = cal["imus"][item["name"]]
