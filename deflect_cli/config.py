@@ -105,7 +105,7 @@ class FilterConfig:
     # the largest compliance it determined)
     prior_compliance: float = key(number(0.0, 10.0), 0.0)
     # offset state: each sampled joint's play (backlash) the model does not know (1σ, degrees);
-    # 0 (the default): no play errors carried (README: measured on and off)
+    # 0 (the default): no play errors carried (docs/measurements.md: measured on and off)
     prior_play_deg: float = key(number(0.0, 10.0), 0.0)
     # the estimate's per-tick deviation from its posture-dependent part (μ, and the learnt
     # compliance and play errors) smoothed over this window (s, centred; 0: off, as the paper)

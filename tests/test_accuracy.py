@@ -128,7 +128,7 @@ def test_fusing_an_end_effector_marker_makes_no_joint_worse(folder, robot):
     # or 0.03°). Over the recordings, not each one alone: with the IMUs' slow tilt errors
     # unknown, the exact posterior mean of a linear-Gaussian model that knows every noise
     # level also makes some joint worse on 20–40 % of single recordings while better over
-    # them (benchmarks/marker_oracle.py; the README's Limitations), so "on each recording" is
+    # them (benchmarks/marker_oracle.py; README, Limitations), so "on each recording" is
     # no estimator's property. Measured (2026-12-25, filter seeds 0–2): no joint worse over
     # the recordings; on single ones 3–5 of 170 joint cases of arm4, UR5 and Panda
     for mm in (3.0, 10.0):

@@ -137,7 +137,7 @@ class CalibrateResult:
 
         The mounts' uncertainty is not written as an error state (``imu.NAME.mount_sd_deg``):
         half the fit's standard errors helped with a 3 mm marker and harmed with a 10 mm one
-        (README, Calibration).
+        (docs/measurements.md, Calibration).
 
         What the fit leaves is written as the filter's uncertainty instead: each joint's κw
         (``reference.kappa``) from its encoder's own white noise (the deviation from the
@@ -151,7 +151,7 @@ class CalibrateResult:
         carries for the joints whose compliance the fit left undetermined
         (``filter.prior_compliance``): the largest compliance it determined — the default,
         a bend of ``prior_bend_deg`` for the most loaded joint, is the scale of that one joint,
-        which on the Panda is the stiffest (README, Limitations)."""
+        which on the Panda is the stiffest (docs/measurements.md, Limitations in detail)."""
         frag = self.result.config_fragment(include_undetermined=False)
         frag.update(self._uncertainty())
         kappa = self.result.autocorrelation_ticks
@@ -217,7 +217,7 @@ TILT_BIAS_TIME_S = 20.0
 #: the IMU's slow residual and mount standard error combined: set by
 #: benchmarks/calibrated_coverage.py (5 seeds of arm4, UR5 and Panda, 3 mm marker), where at
 #: 1 and 1 the 95 % intervals held the truth on fewer than 90 % of the ticks for 54 of 75
-#: joint-seeds, at 2 and 2 for 16 and 20 (two runs; README, Limitations)
+#: joint-seeds, at 2 and 2 for 16 and 20 (two runs; docs/measurements.md, Limitations in detail)
 DEVIATION_VARIANCE_FACTOR = 2.0
 TILT_STATE_FACTOR = 2.0
 
