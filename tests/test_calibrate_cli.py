@@ -182,3 +182,50 @@ def test_calibrate_arm4(tmp_path):
 @pytest.mark.parametrize("name", ["ur5", "panda"])
 def test_calibrate_real_arms(tmp_path, name):
     _calibrate_and_check(tmp_path, name, seed=1)
+
+
+@pytest.mark.slow
+def test_the_readmes_calibration_example_holds(tmp_path):
+    """The README's worked example, command for command (the sample arm's config, seed 7, 5°
+    mounts, a 20 ms lag): the uncalibrated run warns for both IMUs, calibrate leaves the base
+    yaw's and the wrist's compliances undetermined, and the calibrated filter is what the
+    README's table says it is against the simulator's truth (with room for a run's noise)."""
+    import pandas as pd
+
+    from .conftest import ROOT
+
+    cfg = str(ROOT / "configs" / "arm4_imu_ee.toml")
+    bad = tmp_path / "bad.mcap"
+    code, _, err = deflect("simulate", cfg, "-o", str(bad), "--seed", "7", "-q",
+                           "--set", "simulate.imu_mount_error_deg=5",
+                           "--set", "simulate.imu_time_offset_s=0.02")
+    assert code == 0, err
+    off = ["--set", "report.plots=false", "--set", "report.mcap=false"]
+    code, _, err = deflect("run", cfg, str(bad), "-o", str(tmp_path / "raw"), *off)
+    assert code == 0, err
+    assert "imu.link2: its tilt residuals show a systematic" in err
+    assert "imu.link3: its tilt residuals show a systematic" in err
+    code, stdout, err = deflect("calibrate", cfg, str(bad), "-o", str(tmp_path / "cal"))
+    assert code == 0, err
+    said = stdout + err  # the values on stdout, what is undetermined on stderr
+    assert "undetermined: robot.compliance.link1_yaw_joint" in said
+    assert "undetermined: robot.compliance.link4_pitch_joint" in said
+    assert "robot.compliance.link2_pitch_joint = " in said
+    frag = str(tmp_path / "cal" / "calibration.toml")
+    metrics = {}
+    for name, extra in (("cmp_raw", []), ("cmp_cal", ["--calibration", frag])):
+        code, _, err = deflect("compare", cfg, str(bad), "-o", str(tmp_path / name), "-q",
+                               *off, *extra)
+        assert code == 0, err
+        m = pd.read_csv(tmp_path / name / "metrics.csv").set_index("method")
+        metrics[name] = m
+    raw, cal = metrics["cmp_raw"].loc["filter"], metrics["cmp_cal"].loc["filter"]
+    imus = metrics["cmp_cal"].loc["imus_only"]
+    # the README: uncalibrated 1.60° / 2.99°, 21 % / 20 %, 2.54 mm; calibrated 0.028° / 0.042°,
+    # 100 % / 99.7 %, 0.50 mm; IMUs only 0.047° / 0.051°, 0.82 mm
+    for j in ("link2_pitch_joint", "link3_pitch_joint"):
+        assert raw[f"{j}_rms_deg"] > 1.0 and raw[f"{j}_coverage_95"] < 0.5
+        assert cal[f"{j}_rms_deg"] < 0.08 and cal[f"{j}_coverage_95"] >= 0.95
+        assert imus[f"{j}_rms_deg"] < 0.1
+    assert raw["position_mean_mm"] > 2.0
+    assert cal["position_mean_mm"] < 0.75 and imus["position_mean_mm"] < 1.2
