@@ -318,6 +318,65 @@ def test_the_compliance_errors_move_forgets_old_ticks_towards_the_prior():
     assert np.std(moved[3]) > 0.0 and implied[3] == pytest.approx(0.7)
 
 
+@pytest.mark.parametrize("posture_deg, swing_deg, lam, kappa", [
+    (60.0, 30.0, -2e4, 1e5),   # link2 loaded and swinging: its compliance error well seen
+    (0.0, 3.0, -3000.0, 1e5),  # upright, the deflect default λ: weakly seen (sd 0.18 prior's)
+    (0.0, 3.0, -4e5, 2e6),     # a calibrated arm's noise levels: a tight IMU and deviation
+])
+def test_a_compliance_errors_posterior_is_the_exact_one(arm4, posture_deg, swing_deg, lam,
+                                                        kappa):
+    # known answer: only link2 bends, θeff = θref + c·g(θref) with a c the model does not
+    # have; an IMU on link2 with an isotropic Bingham (small-angle noise −2/λ rad² per axis);
+    # the offset state's deviation white at κw = κv. The IMU's pitch residual about link2's
+    # axis is then y = e·g + Δ + ε, linear and Gaussian, and the filter's model of its
+    # compliance error e (the prior N(0, s²), each tick the stabilised forgetting and the walk
+    # of filterloop.rejuvenate, then the tick's likelihood) has an exact posterior: a Kalman
+    # recursion, here in information form. The particles' posterior mean and sd at the end
+    # match it (measured at N = 2048: mean within 0.1 exact sd, sd within 3 %;
+    # benchmarks/static_error_posterior.py scans N).
+    from deflect_cli import filterloop as fl
+
+    T, c, s = 2000, 0.03, 0.03
+    t = np.arange(T) * 0.02
+    ref = np.tile(np.radians([30.0, posture_deg, 20.0, -10.0]), (T, 1))
+    ref[:, 1] += np.radians(swing_deg) * np.sin(2 * np.pi * t / 20.0)
+    g = arm4.gravities(ref).reshape(T, 4)
+    truth = ref.copy()
+    truth[:, 1] += c * g[:, 1]
+    lam4 = np.array([lam, lam, lam, 0.0])
+    noise = bingham_sample(np.eye(4), lam4, T, np.random.default_rng(0))
+    obs = np.array([quat.mul(noise[k], arm4.frame_pose(truth[k], "link2_imu")[1])
+                    for k in range(T)])
+    # the exact posterior: the residual about link2's axis (world axes, by a finite
+    # difference of the IMU frame), then the recursion
+    y = np.empty(T)
+    for k in range(T):
+        q0 = arm4.frame_pose(ref[k], "link2_imu")[1]
+        q1 = arm4.frame_pose(ref[k] + np.array([0.0, 1e-6, 0.0, 0.0]), "link2_imu")[1]
+        axis = quat.mul(q1, quat.conj(q0))[:3]
+        r = quat.mul(obs[k], quat.conj(q0))
+        y[k] = 2.0 * np.sign(r[3]) * r[:3] @ (axis / np.linalg.norm(axis))
+    var = 1.0 / kappa - 2.0 / lam
+    forget, walk = 1.0 - fl.E_GROW, (fl.E_WALK * s) ** 2
+    P, h = 1.0 / s**2, 0.0  # precision, information mean
+    for k in range(T):
+        if k:
+            P, h = forget * P + (1.0 - forget) / s**2, forget * h
+            P2 = 1.0 / (1.0 / P + walk)
+            P, h = P2, h * P2 / P
+        P, h = P + g[k, 1] ** 2 / var, h + g[k, 1] * y[k] / var
+    mean_x, sd_x = h / P, 1.0 / np.sqrt(P)
+    assert sd_x < 0.5 * s  # the data do say something about e
+    pf = ParticleFilter(arm4, [ReferenceAngles(4, kappa), FrameOrientation("imu2", "link2_imu",
+                                                                           lam4)],
+                        FilterSettings(particles=2048, seed=0, kappa_system=kappa),
+                        resolved=np.array([True, True, False, False]),
+                        compliance_sd=np.array([0.0, s, 0.0, 0.0]))
+    mean_f, sd_f = pf.run(ref, [ref, obs], gravity=g).compliance_error["link2_pitch_joint"]
+    assert abs(mean_f - mean_x) < 0.35 * sd_x, (mean_f, mean_x, sd_x)
+    assert 0.85 < sd_f / sd_x < 1.15, (sd_f, sd_x)
+
+
 def test_the_play_errors_learn_a_backlash_the_model_does_not_know(arm4):
     # known truth: link2's pitch joint swings ±10° and lags its encoder by a play of b = 0.3°
     # on the side it last moved towards (θeff = θref + b·s, s from deflect_cli.play); an IMU on
