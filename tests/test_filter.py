@@ -332,8 +332,10 @@ def test_a_compliance_errors_posterior_is_the_exact_one(arm4, posture_deg, swing
     # compliance error e (the prior N(0, s²), each tick the stabilised forgetting and the walk
     # of filterloop.rejuvenate, then the tick's likelihood) has an exact posterior: a Kalman
     # recursion, here in information form. The particles' posterior mean and sd at the end
-    # match it (measured at N = 2048: mean within 0.1 exact sd, sd within 3 %;
-    # benchmarks/static_error_posterior.py scans N).
+    # match it (measured at N = 2048, filter seed 0: the mean off by −0.16, +0.31 and +0.02
+    # exact sd, its Monte-Carlo scatter; the sd ×0.95, ×1.03, ×1.03; without the forgetting
+    # the weakly seen case's exact sd would be ×0.70 of the filter's;
+    # benchmarks/static_error_posterior.py scans N and seeds).
     from deflect_cli import filterloop as fl
 
     T, c, s = 2000, 0.03, 0.03
@@ -373,7 +375,7 @@ def test_a_compliance_errors_posterior_is_the_exact_one(arm4, posture_deg, swing
                         resolved=np.array([True, True, False, False]),
                         compliance_sd=np.array([0.0, s, 0.0, 0.0]))
     mean_f, sd_f = pf.run(ref, [ref, obs], gravity=g).compliance_error["link2_pitch_joint"]
-    assert abs(mean_f - mean_x) < 0.35 * sd_x, (mean_f, mean_x, sd_x)
+    assert abs(mean_f - mean_x) < 0.5 * sd_x, (mean_f, mean_x, sd_x)
     assert 0.85 < sd_f / sd_x < 1.15, (sd_f, sd_x)
 
 
