@@ -89,7 +89,7 @@ LOW_ESS = 0.01
 #: (λ = 1 − E_GROW: ~1/E_GROW ticks of memory; 0.005 measured worse), and a random walk of
 #: E_WALK of the prior's sd per tick (keeps a cloud that collapsed onto one value moving, and
 #: follows an error that drifts with the posture). Measured against the previous move (a walk
-#: of 0.02 of the prior alone) on arm4, UR5 and Panda: see the README's accuracy section;
+#: of 0.02 of the prior alone) on arm4, UR5 and Panda: docs/measurements.md, accuracy;
 #: E_WALK = 0.001 left a calibrated Panda's joint4 at 0.55° RMS (0.11° before), 0.01 without the
 #: growth gave back the marker's harm (arm4 link2 0.05° → 0.10° with a 3 mm marker)
 E_H = 0.1
